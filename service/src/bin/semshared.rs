@@ -1,0 +1,3 @@
+//! `semshared`: the semshare daemon and its offline tools.
+
+fn main() {}

@@ -1,0 +1,10 @@
+//! The inference engine: NHWC `f32` tensors (batch 1), kernels chosen once from the CPU's
+//! features, and safetensors weight loading.
+
+pub mod isa;
+pub mod kernels;
+pub mod tensor;
+pub mod weights;
+
+pub use isa::{Isa, IsaLevel};
+pub use tensor::{Shape, Tensor};
