@@ -1,3 +1,139 @@
 //! `semshared`: the semshare daemon and its offline tools.
 
-fn main() {}
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use semshare_service::engine::weights::WeightFile;
+use semshare_service::engine::{Isa, Shape, Tensor};
+use semshare_service::image::{read_rgb_png, write_label_png, write_overlay_png};
+use semshare_service::model::LrasppMobileNetV3;
+
+#[derive(Debug, Parser)]
+#[command(name = "semshared", version, about = "semshare: dual-camera scene parsing with shared semantics")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the segmentation network on one PNG and write its logits, labels and overlay.
+    Infer(InferArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct InferArgs {
+    /// Weights of torchvision's `lraspp_mobilenet_v3_large` (state-dict names) as safetensors.
+    #[arg(long)]
+    weights: PathBuf,
+    /// Input image: 8-bit RGB or RGBA PNG.
+    #[arg(long)]
+    image: PathBuf,
+    /// Write the head's logits (tensor `logits`, NCHW f32, 1/8 resolution) as safetensors.
+    #[arg(long)]
+    logits_out: Option<PathBuf>,
+    /// Write the label map (8-bit gray PNG of class indices, input resolution).
+    #[arg(long)]
+    labels_out: Option<PathBuf>,
+    /// Write the image with the class colours blended over it (RGB PNG).
+    #[arg(long)]
+    overlay_out: Option<PathBuf>,
+    /// After one warm-up pass, time this many more passes and print `forward_ms_median=`.
+    #[arg(long, default_value_t = 0)]
+    repeat: usize,
+    /// Engine threads.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=256))]
+    threads: u16,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Infer(args) => infer(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn infer(args: &InferArgs) -> Result<()> {
+    let isa = Isa::from_env()?;
+    tracing::info!(kernels = %isa.level(), "kernel path selected");
+    let file = WeightFile::open(&args.weights)?;
+    let model = LrasppMobileNetV3::from_file(&file)?;
+    let image = read_rgb_png(&args.image)?;
+    let view = image.view().with_context(|| format!("{}", args.image.display()))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads as usize)
+        .build()
+        .context("cannot start the engine's threads")?;
+
+    let mut ws = model.workspace(image.height, image.width);
+    let mut labels = vec![0u8; image.width * image.height];
+    let mut run = || model.segment(isa, view, &mut ws, &mut labels, image.width);
+    pool.install(&mut run)?;
+    if args.repeat > 0 {
+        let mut times = Vec::with_capacity(args.repeat);
+        for _ in 0..args.repeat {
+            let start = Instant::now();
+            pool.install(&mut run)?;
+            times.push(start.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(f64::total_cmp);
+        let median = if times.len() % 2 == 1 {
+            times[times.len() / 2]
+        } else {
+            (times[times.len() / 2 - 1] + times[times.len() / 2]) / 2.0
+        };
+        tracing::info!(
+            runs = times.len(),
+            min_ms = times[0],
+            max_ms = times[times.len() - 1],
+            threads = args.threads,
+            "timed forward passes"
+        );
+        println!("forward_ms_median={median:.3}");
+    }
+
+    if let Some(path) = &args.logits_out {
+        let (logits, shape) = ws.logits();
+        write_logits(path, logits, shape)?;
+    }
+    if let Some(path) = &args.labels_out {
+        write_label_png(path, &labels, image.width, image.height)?;
+    }
+    if let Some(path) = &args.overlay_out {
+        write_overlay_png(path, &image, &labels)?;
+    }
+    Ok(())
+}
+
+fn write_logits(path: &Path, logits: &[f32], shape: Shape) -> Result<()> {
+    let nchw = Tensor::from_vec(shape, logits.to_vec()).to_nchw();
+    let bytes: Vec<u8> = nchw.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let view = safetensors::tensor::TensorView::new(
+        safetensors::Dtype::F32,
+        vec![1, shape.c, shape.h, shape.w],
+        &bytes,
+    )?;
+    if path.as_os_str().is_empty() {
+        bail!("--logits-out is empty");
+    }
+    safetensors::serialize_to_file([("logits", view)], None, path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}

@@ -1,1 +1,25 @@
-//! Models built from engine layers.
+//! Models built from engine layers, loaded from PyTorch state dicts with the same key names.
+//!
+//! - [`layers`]: convolution + folded batch norm + activation, squeeze-excitation.
+//! - [`mobilenet_v3`]: torchvision's dilated MobileNetV3-large feature extractor.
+//! - [`lraspp`]: the LR-ASPP segmentation head and the whole `lraspp_mobilenet_v3_large`.
+
+pub mod layers;
+pub mod lraspp;
+pub mod mobilenet_v3;
+
+pub use lraspp::{LrasppMobileNetV3, SegmentationWorkspace};
+pub use mobilenet_v3::{BackboneStage, MobileNetV3Large};
+
+use crate::engine::weights::WeightLoadError;
+
+/// Why a model could not be built from a weight file.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelLoadError {
+    /// A tensor is missing, mis-shaped, of the wrong type, or left over.
+    #[error(transparent)]
+    Weights(#[from] WeightLoadError),
+    /// The weights describe a different architecture than requested.
+    #[error("{0}")]
+    Architecture(String),
+}

@@ -1,0 +1,335 @@
+//! Layers shared by the models: convolutions with batch norm folded in at load, and
+//! squeeze-excitation. Each is built from the PyTorch submodule it mirrors.
+
+use crate::engine::Isa;
+use crate::engine::kernels::Activation;
+use crate::engine::kernels::conv::{Conv2dParams, Conv2dWeights, InputNormalization};
+use crate::engine::kernels::depthwise::{DepthwiseParams, DepthwiseWeights};
+use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm};
+use crate::engine::weights::{WeightLoadError, Weights};
+use crate::engine::{Rgb8Image, Shape};
+
+/// `nn.BatchNorm2d` in inference form: `y = x · scale + shift` per channel.
+#[derive(Clone, Debug)]
+pub struct FoldedBatchNorm {
+    scale: Vec<f64>,
+    shift: Vec<f64>,
+}
+
+impl FoldedBatchNorm {
+    /// Loads `weight`, `bias`, `running_mean`, `running_var` of a `BatchNorm2d(channels, eps)`.
+    pub fn load(w: &Weights<'_>, channels: usize, eps: f64) -> Result<FoldedBatchNorm, WeightLoadError> {
+        let gamma = w.get("weight", &[channels])?;
+        let beta = w.get("bias", &[channels])?;
+        let mean = w.get("running_mean", &[channels])?;
+        let var = w.get("running_var", &[channels])?;
+        let scale: Vec<f64> = gamma
+            .iter()
+            .zip(&var)
+            .map(|(&g, &v)| g as f64 / (v as f64 + eps).sqrt())
+            .collect();
+        let shift = beta
+            .iter()
+            .zip(&mean)
+            .zip(&scale)
+            .map(|((&b, &m), &s)| b as f64 - m as f64 * s)
+            .collect();
+        Ok(FoldedBatchNorm { scale, shift })
+    }
+
+    /// Folds into a conv's weight (`[out][...]`, `per_out` values per output channel) and
+    /// optional bias, returning the new weight and bias.
+    pub fn fold(&self, weight: &[f32], bias: Option<&[f32]>, per_out: usize) -> (Vec<f32>, Vec<f32>) {
+        let folded_weight = weight
+            .chunks_exact(per_out)
+            .zip(&self.scale)
+            .flat_map(|(row, &s)| row.iter().map(move |&v| (v as f64 * s) as f32))
+            .collect();
+        let folded_bias = (0..self.scale.len())
+            .map(|o| {
+                let b = bias.map_or(0.0, |b| b[o] as f64);
+                (b * self.scale[o] + self.shift[o]) as f32
+            })
+            .collect();
+        (folded_weight, folded_bias)
+    }
+}
+
+/// `Conv2dNormActivation` with a 1×1 kernel (`<prefix>.0` conv without bias, `<prefix>.1` BN),
+/// run as a GEMM over pixels.
+#[derive(Clone, Debug)]
+pub struct PointwiseConvBn {
+    weights: PackedB,
+    bias: Vec<f32>,
+    activation: Activation,
+}
+
+impl PointwiseConvBn {
+    /// Loads `<w>.0.weight` `[out, in, 1, 1]` and the batch norm `<w>.1.*`.
+    pub fn load(
+        w: &Weights<'_>,
+        in_channels: usize,
+        out_channels: usize,
+        bn_eps: f64,
+        activation: Activation,
+    ) -> Result<PointwiseConvBn, WeightLoadError> {
+        let weight = w.pp(0).get("weight", &[out_channels, in_channels, 1, 1])?;
+        let bn = FoldedBatchNorm::load(&w.pp(1), out_channels, bn_eps)?;
+        let (weight, bias) = bn.fold(&weight, None, in_channels);
+        Ok(PointwiseConvBn {
+            weights: PackedB::from_conv1x1(out_channels, in_channels, &weight),
+            bias,
+            activation,
+        })
+    }
+
+    /// Input channels.
+    pub fn in_channels(&self) -> usize {
+        self.weights.k()
+    }
+
+    /// Output channels.
+    pub fn out_channels(&self) -> usize {
+        self.weights.n()
+    }
+
+    /// The packed weights, e.g. to fold a per-frame channel scale into a copy.
+    pub fn weights(&self) -> &PackedB {
+        &self.weights
+    }
+
+    /// `out = act(conv(input)) [+ residual]` over `pixels` pixels, using `weights` in place of
+    /// the layer's own (same shape; a squeeze-excitation-scaled copy) when given.
+    pub fn forward(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        pixels: usize,
+        out: &mut [f32],
+        residual: Option<&[f32]>,
+        weights: Option<&PackedB>,
+    ) {
+        let n = self.out_channels();
+        let epilogue = Epilogue {
+            bias: Some(&self.bias),
+            activation: self.activation,
+            residual: residual.map(|r| (r, n)),
+        };
+        let weights = weights.unwrap_or(&self.weights);
+        gemm(isa, pixels, input, self.in_channels(), weights, out, n, &epilogue);
+    }
+}
+
+/// `Conv2dNormActivation` with `groups = channels` (`<prefix>.0` conv, `<prefix>.1` BN).
+#[derive(Debug)]
+pub struct DepthwiseConvBn {
+    weights: DepthwiseWeights,
+    params: DepthwiseParams,
+    activation: Activation,
+}
+
+impl DepthwiseConvBn {
+    /// Loads `<w>.0.weight` `[c, 1, k, k]` and the batch norm `<w>.1.*`.
+    pub fn load(
+        w: &Weights<'_>,
+        channels: usize,
+        params: DepthwiseParams,
+        bn_eps: f64,
+        activation: Activation,
+    ) -> Result<DepthwiseConvBn, WeightLoadError> {
+        let k = params.kernel;
+        let weight = w.pp(0).get("weight", &[channels, 1, k, k])?;
+        let bn = FoldedBatchNorm::load(&w.pp(1), channels, bn_eps)?;
+        let (weight, bias) = bn.fold(&weight, None, k * k);
+        Ok(DepthwiseConvBn {
+            weights: DepthwiseWeights::from_pytorch(channels, k, &weight, Some(&bias)),
+            params,
+            activation,
+        })
+    }
+
+    /// The output shape for `input`, if the input is large enough.
+    pub fn output_shape(&self, input: Shape) -> Option<Shape> {
+        self.params.output_shape(input)
+    }
+
+    /// `out = act(dwconv(input))`; with `channel_sums`, also the per-channel sums of `out`.
+    pub fn forward(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        in_shape: Shape,
+        out: &mut [f32],
+        out_shape: Shape,
+        channel_sums: Option<&mut [f32]>,
+    ) {
+        crate::engine::kernels::depthwise::depthwise_conv(
+            isa,
+            input,
+            in_shape,
+            &self.weights,
+            &self.params,
+            out,
+            out_shape,
+            self.activation,
+            channel_sums,
+        );
+    }
+}
+
+/// The stem `Conv2dNormActivation(3, c, 3, stride 2)` reading camera bytes directly, with the
+/// ImageNet normalisation applied as the bytes are read.
+#[derive(Debug)]
+pub struct RgbStemConvBn {
+    weights: Conv2dWeights,
+    params: Conv2dParams,
+    out_channels: usize,
+    activation: Activation,
+}
+
+/// torchvision's ImageNet normalisation: `(byte / 255 − mean) / std` per RGB channel.
+pub fn imagenet_normalization() -> InputNormalization {
+    const MEAN: [f64; 3] = [0.485, 0.456, 0.406];
+    const STD: [f64; 3] = [0.229, 0.224, 0.225];
+    InputNormalization {
+        scale: [0, 1, 2].map(|c| (1.0 / (255.0 * STD[c])) as f32),
+        shift: [0, 1, 2].map(|c| (-MEAN[c] / STD[c]) as f32),
+    }
+}
+
+impl RgbStemConvBn {
+    /// Loads `<w>.0.weight` `[out, 3, k, k]` and the batch norm `<w>.1.*`.
+    pub fn load(
+        w: &Weights<'_>,
+        out_channels: usize,
+        params: Conv2dParams,
+        bn_eps: f64,
+        activation: Activation,
+    ) -> Result<RgbStemConvBn, WeightLoadError> {
+        let (kh, kw) = (params.kernel_h, params.kernel_w);
+        let weight = w.pp(0).get("weight", &[out_channels, 3, kh, kw])?;
+        let bn = FoldedBatchNorm::load(&w.pp(1), out_channels, bn_eps)?;
+        let (weight, bias) = bn.fold(&weight, None, 3 * kh * kw);
+        Ok(RgbStemConvBn {
+            weights: Conv2dWeights::from_pytorch(out_channels, 3, &params, &weight, Some(&bias)),
+            params,
+            out_channels,
+            activation,
+        })
+    }
+
+    /// The output shape for an image of `height × width`.
+    pub fn output_shape(&self, height: usize, width: usize) -> Option<Shape> {
+        self.params
+            .output_shape(Shape::new(height, width, 3), self.out_channels)
+    }
+
+    /// Normalises and convolves `image` into `out`.
+    pub fn forward(&self, isa: Isa, image: Rgb8Image<'_>, out: &mut [f32], out_shape: Shape) {
+        crate::engine::kernels::conv::conv2d_from_rgb8(
+            isa,
+            image.data(),
+            image.height(),
+            image.width(),
+            image.row_stride(),
+            &imagenet_normalization(),
+            &self.weights,
+            &self.params,
+            out,
+            out_shape,
+            self.activation,
+        );
+    }
+}
+
+/// torchvision's `SqueezeExcitation`: global average pool → `fc1` (1×1, bias) → ReLU →
+/// `fc2` (1×1, bias) → `scale_activation`, giving one scale per channel.
+#[derive(Clone, Debug)]
+pub struct SqueezeExcitation {
+    channels: usize,
+    squeeze: usize,
+    fc1_weight: Vec<f32>,
+    fc1_bias: Vec<f32>,
+    fc2_weight: Vec<f32>,
+    fc2_bias: Vec<f32>,
+    scale_activation: Activation,
+}
+
+impl SqueezeExcitation {
+    /// Loads `<w>.fc1.{weight,bias}` `[squeeze, c, 1, 1]` and `<w>.fc2.*` `[c, squeeze, 1, 1]`.
+    pub fn load(
+        w: &Weights<'_>,
+        channels: usize,
+        squeeze: usize,
+        scale_activation: Activation,
+    ) -> Result<SqueezeExcitation, WeightLoadError> {
+        Ok(SqueezeExcitation {
+            channels,
+            squeeze,
+            fc1_weight: w.pp("fc1").get("weight", &[squeeze, channels, 1, 1])?,
+            fc1_bias: w.pp("fc1").get("bias", &[squeeze])?,
+            fc2_weight: w.pp("fc2").get("weight", &[channels, squeeze, 1, 1])?,
+            fc2_bias: w.pp("fc2").get("bias", &[channels])?,
+            scale_activation,
+        })
+    }
+
+    /// Channels scaled.
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Width of the bottleneck.
+    pub fn squeeze_channels(&self) -> usize {
+        self.squeeze
+    }
+
+    /// Per-channel scales from per-channel means; `hidden` holds `squeeze` values of scratch.
+    pub fn scales(&self, means: &[f32], hidden: &mut [f32], scales: &mut [f32]) {
+        let (c, s) = (self.channels, self.squeeze);
+        for (j, h) in hidden[..s].iter_mut().enumerate() {
+            let row = &self.fc1_weight[j * c..(j + 1) * c];
+            let dot: f32 = row.iter().zip(means).map(|(w, x)| w * x).sum();
+            *h = (dot + self.fc1_bias[j]).max(0.0);
+        }
+        for (i, out) in scales[..c].iter_mut().enumerate() {
+            let row = &self.fc2_weight[i * s..(i + 1) * s];
+            let dot: f32 = row.iter().zip(&hidden[..s]).map(|(w, x)| w * x).sum();
+            *out = self.scale_activation.apply(dot + self.fc2_bias[i]);
+        }
+    }
+}
+
+/// torchvision's `_make_divisible`: rounds `v` to the nearest multiple of `divisor`, never more
+/// than 10% below `v`.
+pub fn make_divisible(v: usize, divisor: usize) -> usize {
+    let rounded = ((v + divisor / 2) / divisor * divisor).max(divisor);
+    if (rounded as f64) < 0.9 * v as f64 {
+        rounded + divisor
+    } else {
+        rounded
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn make_divisible_matches_torchvision() {
+        assert_eq!(make_divisible(72 / 4, 8), 24);
+        assert_eq!(make_divisible(120 / 4, 8), 32);
+        assert_eq!(make_divisible(480 / 4, 8), 120);
+        assert_eq!(make_divisible(672 / 4, 8), 168);
+        assert_eq!(make_divisible(960 / 4, 8), 240);
+        assert_eq!(make_divisible(3, 8), 8);
+    }
+
+    #[test]
+    fn imagenet_normalization_maps_bytes_like_torchvision() {
+        let n = imagenet_normalization();
+        let byte = 200.0f32;
+        let expected = (200.0 / 255.0 - 0.456) / 0.224;
+        assert!((byte * n.scale[1] + n.shift[1] - expected).abs() < 1e-6);
+    }
+}
