@@ -1,1 +1,1110 @@
-//! (being written)
+//! Matrix multiply with a fused epilogue: the 1×1 convolution, and the micro-kernel that the
+//! dense convolutions ([`conv`](super::conv), [`deconv`](super::deconv)) reuse.
+//!
+//! `C = act(A · B + bias) + residual`, with `A` the NHWC activations viewed as an `m × k`
+//! row-major matrix (one row per pixel, possibly a channel slice of a wider tensor), `B` the
+//! weights packed once at load time into [`PackedB`], and `C` written in place (possibly a
+//! channel slice of a wider tensor, which makes concatenation free).
+//!
+//! Fast paths: register-blocked micro-kernels, `MR` rows × `NV` panels of 16 columns,
+//! broadcasting one `A` value per row and multiply-adding it with the `B` panel rows; the bias is
+//! the accumulators' initial value and the activation and residual are applied as the tile is
+//! stored (partial column panels use masked loads and stores). AVX-512 uses
+//! `(MR, NV) ∈ {(6, 4), (8, 3), (12, 2), (16, 1)}` zmm tiles, AVX2 `(6, 1), (3, 2)` with two
+//! ymm per panel, the portable path 4 × 1 panels the compiler vectorises. Rows are split into
+//! tasks for rayon's current pool; problems too small to pay for a task run on the caller.
+
+use super::Activation;
+use crate::engine::{Isa, IsaLevel};
+use rayon::prelude::*;
+use std::fmt;
+
+/// Columns per packed panel of `B`: one AVX-512 register of `f32`.
+pub const PANEL_WIDTH: usize = 16;
+
+/// One row of one panel: 16 `f32`, 64-byte aligned (one cache line, one zmm load).
+#[repr(C, align(64))]
+#[derive(Clone, Copy, PartialEq)]
+struct PanelRow([f32; PANEL_WIDTH]);
+
+/// The right-hand matrix `B` (`k × n`, e.g. input × output channels), packed for the
+/// micro-kernels: `ceil(n / 16)` panels of 16 columns, each panel `k` rows of 16 contiguous,
+/// 64-byte aligned values; columns past `n` are zero.
+#[derive(Clone, PartialEq)]
+pub struct PackedB {
+    k: usize,
+    n: usize,
+    panels: usize,
+    rows: Vec<PanelRow>,
+}
+
+impl fmt::Debug for PackedB {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("PackedB")
+            .field("k", &self.k)
+            .field("n", &self.n)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PackedB {
+    /// Packs a row-major `[k][n]` matrix (`k` = input channels, `n` = output channels).
+    ///
+    /// # Panics
+    /// If `b_kn.len() != k · n`.
+    pub fn pack(k: usize, n: usize, b_kn: &[f32]) -> PackedB {
+        assert_eq!(
+            b_kn.len(),
+            k * n,
+            "PackedB::pack: b_kn must hold k·n = {k}·{n} values"
+        );
+        PackedB::from_fn(k, n, |p, j| b_kn[p * n + j])
+    }
+
+    /// Packs a PyTorch 1×1 convolution weight `[n][k][1][1]` (= `[n][k]` row-major).
+    ///
+    /// # Panics
+    /// If `weight_oi.len() != n · k`.
+    pub fn from_conv1x1(n: usize, k: usize, weight_oi: &[f32]) -> PackedB {
+        assert_eq!(
+            weight_oi.len(),
+            n * k,
+            "PackedB::from_conv1x1: weight must hold n·k = {n}·{k} values"
+        );
+        PackedB::from_fn(k, n, |p, j| weight_oi[j * k + p])
+    }
+
+    /// Packs the `k × n` matrix whose element `(p, j)` is `value(p, j)`.
+    pub(crate) fn from_fn(k: usize, n: usize, value: impl Fn(usize, usize) -> f32) -> PackedB {
+        let panels = n.div_ceil(PANEL_WIDTH);
+        let mut rows = vec![PanelRow([0.0; PANEL_WIDTH]); panels * k];
+        for panel in 0..panels {
+            for p in 0..k {
+                let row = &mut rows[panel * k + p].0;
+                for (jj, v) in row.iter_mut().enumerate() {
+                    let j = panel * PANEL_WIDTH + jj;
+                    if j < n {
+                        *v = value(p, j);
+                    }
+                }
+            }
+        }
+        PackedB { k, n, panels, rows }
+    }
+
+    /// Rows of `B` (the reduction length, input channels).
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Columns of `B` (output channels).
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Element `(p, j)` of `B`.
+    pub fn get(&self, p: usize, j: usize) -> f32 {
+        assert!(
+            p < self.k && j < self.n,
+            "PackedB::get({p}, {j}) outside {}×{}",
+            self.k,
+            self.n
+        );
+        self.rows[(j / PANEL_WIDTH) * self.k + p].0[j % PANEL_WIDTH]
+    }
+
+    /// `self := src` with row `p` multiplied by `scale[p]` (folds a squeeze-excitation scale of
+    /// the input channels into the following 1×1 convolution, once per frame). No allocation.
+    ///
+    /// # Panics
+    /// If the shapes differ or `scale.len() != k`.
+    pub fn assign_scaled_rows(&mut self, src: &PackedB, scale: &[f32]) {
+        assert!(
+            self.k == src.k && self.n == src.n,
+            "assign_scaled_rows: shape {}×{} differs from source {}×{}",
+            self.k,
+            self.n,
+            src.k,
+            src.n
+        );
+        assert_eq!(
+            scale.len(),
+            self.k,
+            "assign_scaled_rows: one scale per row (k)"
+        );
+        for (dst_panel, src_panel) in self
+            .rows
+            .chunks_exact_mut(self.k.max(1))
+            .zip(src.rows.chunks_exact(self.k.max(1)))
+        {
+            for ((dst, src), &s) in dst_panel.iter_mut().zip(src_panel).zip(scale) {
+                for (d, &v) in dst.0.iter_mut().zip(&src.0) {
+                    *d = v * s;
+                }
+            }
+        }
+    }
+
+    fn as_ptr(&self) -> *const f32 {
+        self.rows.as_ptr().cast()
+    }
+}
+
+/// What is applied to each accumulated value as it is stored:
+/// `c[i][j] = activation(acc + bias[j]) + residual[i][j]`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Epilogue<'a> {
+    /// One value per output column (`n`), added before the activation.
+    pub bias: Option<&'a [f32]>,
+    /// Applied after the bias.
+    pub activation: Activation,
+    /// A matrix added after the activation, with its row stride (≥ `n`), e.g. a residual branch.
+    pub residual: Option<(&'a [f32], usize)>,
+}
+
+/// `c[i][j] = act(Σ_p a[i][p]·b[p][j] + bias[j]) + residual[i][j]` for `i < m`, `j < n`.
+///
+/// Rows of `a` are `lda ≥ k` apart and rows of `c` are `ldc ≥ n` apart, so either can be a
+/// channel slice of a wider NHWC tensor; `c` values outside the `m × n` block are untouched.
+/// Runs in rayon's current pool (split over rows of `m`).
+///
+/// # Panics
+/// If `lda < k`, `ldc < n`, a slice is too short for its `m` rows, or the bias length is not `n`.
+pub fn gemm(
+    isa: Isa,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epilogue: &Epilogue<'_>,
+) {
+    let (k, n) = (b.k, b.n);
+    assert!(lda >= k, "gemm: lda {lda} < k {k}");
+    assert!(ldc >= n, "gemm: ldc {ldc} < n {n}");
+    if let Some(bias) = epilogue.bias {
+        assert_eq!(bias.len(), n, "gemm: bias must have n = {n} values");
+    }
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        a.len() >= (m - 1) * lda + k,
+        "gemm: a has {} values, {m} rows of stride {lda} need {}",
+        a.len(),
+        (m - 1) * lda + k
+    );
+    let c_len = (m - 1) * ldc + n;
+    assert!(
+        c.len() >= c_len,
+        "gemm: c has {} values, {m} rows of stride {ldc} need {c_len}",
+        c.len()
+    );
+    if let Some((residual, ld)) = epilogue.residual {
+        assert!(ld >= n, "gemm: residual stride {ld} < n {n}");
+        assert!(
+            residual.len() >= (m - 1) * ld + n,
+            "gemm: residual has {} values, {m} rows of stride {ld} need {}",
+            residual.len(),
+            (m - 1) * ld + n
+        );
+    }
+    let c = &mut c[..c_len];
+    // Rows per cache block: keep the A block (rows × k) within about 128 KiB of L2.
+    let cache_rows = (32 * 1024 / k.max(1)).clamp(48, 4096) / 48 * 48;
+    let run_rows = |row0: usize, rows: usize, c_rows: &mut [f32]| {
+        let mut done = 0;
+        while done < rows {
+            let block_rows = cache_rows.min(rows - done);
+            let r = row0 + done;
+            let job = RowBlock {
+                rows: block_rows,
+                a: a[r * lda..].as_ptr(),
+                lda,
+                k,
+                window: TapWindow::SINGLE,
+                b_first_row: 0,
+                c: c_rows[done * ldc..].as_mut_ptr(),
+                ldc,
+                bias: epilogue.bias.map_or(std::ptr::null(), <[f32]>::as_ptr),
+                residual: epilogue
+                    .residual
+                    .map_or(std::ptr::null(), |(res, ld)| res[r * ld..].as_ptr()),
+                ld_residual: epilogue.residual.map_or(0, |(_, ld)| ld),
+                activation: epilogue.activation,
+            };
+            // SAFETY: the asserts above prove that rows r..r+block_rows of a (k values each,
+            // stride lda), of c and of the residual (n values each) lie inside their slices;
+            // c_rows is this task's exclusive part of c; bias holds n values; the single tap
+            // reads B rows 0..k.
+            unsafe { compute_row_block(isa, b, &job) };
+            done += block_rows;
+        }
+    };
+    let rows_per_task = rows_per_task(m, 2 * k * n, 48);
+    if rows_per_task >= m {
+        run_rows(0, m, c);
+    } else {
+        c.par_chunks_mut(rows_per_task * ldc)
+            .enumerate()
+            .for_each(|(task, c_rows)| {
+                let row0 = task * rows_per_task;
+                run_rows(row0, rows_per_task.min(m - row0), c_rows);
+            });
+    }
+}
+
+/// Splits `rows` units of `flops_per_row` work into tasks for the current rayon pool: about four
+/// tasks per thread, each a multiple of `granule` rows and worth at least ~0.5 MFLOP; returns
+/// `rows` (one task, run on the caller) when splitting does not pay.
+pub(crate) fn rows_per_task(rows: usize, flops_per_row: usize, granule: usize) -> usize {
+    const MIN_TASK_FLOPS: usize = 1 << 19;
+    let threads = rayon::current_num_threads();
+    let total = rows.saturating_mul(flops_per_row.max(1));
+    if threads <= 1 || total < 2 * MIN_TASK_FLOPS {
+        return rows.max(1);
+    }
+    let by_balance = rows.div_ceil(threads * 4);
+    let by_size = MIN_TASK_FLOPS.div_ceil(flops_per_row.max(1));
+    let per_task = by_balance.max(by_size).div_ceil(granule) * granule;
+    per_task.min(rows).max(1)
+}
+
+/// Which taps (positions of a convolution window) one output row sums over, as strides from the
+/// first tap: `taps_y × taps_x` taps; tap `(ty, tx)` reads `A` at
+/// `a + ty·a_step_y + tx·a_step_x` and `B` rows from `b_first_row + ty·b_step_y + tx·b_step_x`,
+/// `k` consecutive values/rows each. A plain GEMM is one tap.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct TapWindow {
+    pub taps_y: usize,
+    pub taps_x: usize,
+    pub a_step_y: isize,
+    pub a_step_x: isize,
+    pub b_step_y: usize,
+    pub b_step_x: usize,
+}
+
+impl TapWindow {
+    /// One tap: a plain matrix multiply.
+    pub const SINGLE: TapWindow = TapWindow {
+        taps_y: 1,
+        taps_x: 1,
+        a_step_y: 0,
+        a_step_x: 0,
+        b_step_y: 0,
+        b_step_x: 0,
+    };
+}
+
+/// A block of output rows for the micro-kernels, in raw pointers (see [`compute_row_block`]).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RowBlock {
+    /// Output rows in the block.
+    pub rows: usize,
+    /// Row 0's `A` values at the first tap.
+    pub a: *const f32,
+    /// Distance between consecutive rows' `A` values.
+    pub lda: usize,
+    /// Values per tap (input channels read per tap).
+    pub k: usize,
+    pub window: TapWindow,
+    /// Row of `B` that the first tap's first value multiplies.
+    pub b_first_row: usize,
+    /// Row 0 of the output.
+    pub c: *mut f32,
+    pub ldc: usize,
+    /// `n` values, or null.
+    pub bias: *const f32,
+    /// Row 0 of the residual (`n` values per row, `ld_residual` apart), or null.
+    pub residual: *const f32,
+    pub ld_residual: usize,
+    pub activation: Activation,
+}
+
+/// Computes `job.rows` output rows against all columns of `b`.
+///
+/// # Safety
+/// For every row `r < job.rows`, tap `(ty, tx)` of the window and `p < job.k`,
+/// `job.a + r·lda + ty·a_step_y + tx·a_step_x + p` must be readable, and
+/// `b_first_row + ty·b_step_y + tx·b_step_x + p < b.k()`; `job.c + r·ldc + j` must be writable
+/// and not accessed by anyone else for `j < b.n()`; `job.bias` must be null or hold `b.n()`
+/// values; `job.residual` null or readable at `r·ld_residual + j` for `j < b.n()`.
+pub(crate) unsafe fn compute_row_block(isa: Isa, b: &PackedB, job: &RowBlock) {
+    if job.rows == 0 || b.n == 0 {
+        return;
+    }
+    let mut job = *job;
+    // Taps along x that read consecutive A values and consecutive B rows (dilation 1, one group)
+    // are one long tap.
+    let w = job.window;
+    if w.taps_x > 1 && w.a_step_x == job.k as isize && w.b_step_x == job.k {
+        job.k *= w.taps_x;
+        job.window.taps_x = 1;
+    }
+    if job.window.taps_y == 0 || job.window.taps_x == 0 {
+        job.k = 0;
+        job.window = TapWindow::SINGLE;
+    }
+    match isa.level() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the token proves the CPU supports AVX-512F/BW/DQ/VL and FMA; the caller
+        // guarantees the memory contract.
+        IsaLevel::Avx512 => unsafe { avx512::row_block(b, &job) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the token proves the CPU supports AVX2 and FMA; the caller guarantees the
+        // memory contract.
+        IsaLevel::Avx2Fma => unsafe { avx2::row_block(b, &job) },
+        // SAFETY: the caller guarantees the memory contract.
+        _ => unsafe { portable::row_block(b, &job) },
+    }
+}
+
+/// Panels in the next column block when `left` panels remain, at most `max_nv`; splits 5 as
+/// 3 + 2 rather than leaving a lone 1-panel block.
+#[inline(always)]
+fn column_block_width(left: usize, max_nv: usize) -> usize {
+    if max_nv == 4 && left == 5 {
+        3
+    } else {
+        left.min(max_nv)
+    }
+}
+
+/// Row offsets of a tile's `A` rows: `r·lda`, clamped to the last valid row for partial tiles
+/// (their extra rows are computed but not stored).
+#[inline(always)]
+fn tile_row_offsets<const MR: usize, const PARTIAL: bool>(lda: usize, rows: usize) -> [usize; MR] {
+    std::array::from_fn(|r| {
+        if PARTIAL {
+            r.min(rows - 1) * lda
+        } else {
+            r * lda
+        }
+    })
+}
+
+/// Walks the rows of one column block in tiles: full `MR` tiles, then the tail as a partial
+/// `MR` tile, partial `SMALL` tiles or single rows.
+macro_rules! row_tiles {
+    ($job:expr, $mr:literal, $small:literal, $tile:ident, $nv:literal, $($arg:expr),*) => {{
+        let rows = $job.rows;
+        let mut r = 0;
+        while r + $mr <= rows {
+            $tile::<$mr, $nv, false>($($arg,)* r, $mr);
+            r += $mr;
+        }
+        while r < rows {
+            let left = rows - r;
+            if left == 1 {
+                $tile::<1, $nv, false>($($arg,)* r, 1);
+                r += 1;
+            } else if left <= $small {
+                $tile::<$small, $nv, true>($($arg,)* r, left);
+                r += left;
+            } else {
+                $tile::<$mr, $nv, true>($($arg,)* r, left);
+                r += left;
+            }
+        }
+    }};
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, column_block_width, tile_row_offsets};
+    use core::arch::x86_64::*;
+
+    /// # Safety
+    /// AVX-512F/BW/DQ/VL and FMA must be available; the memory contract of
+    /// [`super::compute_row_block`] holds and the window is normalised (taps ≥ 1).
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
+    pub(super) unsafe fn row_block(b: &PackedB, job: &RowBlock) {
+        let mut panel = 0;
+        while panel < b.panels {
+            let nv = column_block_width(b.panels - panel, 4);
+            let cols = (b.n - panel * PANEL_WIDTH).min(nv * PANEL_WIDTH);
+            // SAFETY: forwarded contract; every panel of the block holds ≥ 1 of the `cols`.
+            unsafe {
+                match nv {
+                    4 => row_tiles!(job, 6, 4, tile, 4, b, job, panel, cols),
+                    3 => row_tiles!(job, 8, 4, tile, 3, b, job, panel, cols),
+                    2 => row_tiles!(job, 12, 4, tile, 2, b, job, panel, cols),
+                    _ => row_tiles!(job, 16, 4, tile, 1, b, job, panel, cols),
+                }
+            }
+            panel += nv;
+        }
+    }
+
+    /// Applies `activation` to 16 lanes (Hardswish/Hardsigmoid divide by 6 as a multiply by
+    /// `1/6`, within one rounding of the formula; Sigmoid is computed per lane in scalar).
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
+    fn activate(x: __m512, activation: Activation) -> __m512 {
+        let zero = _mm512_setzero_ps();
+        match activation {
+            Activation::None => x,
+            Activation::Relu => _mm512_max_ps(x, zero),
+            Activation::Hardswish => {
+                let gate = _mm512_min_ps(
+                    _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), zero),
+                    _mm512_set1_ps(6.0),
+                );
+                _mm512_mul_ps(_mm512_mul_ps(x, gate), _mm512_set1_ps(1.0 / 6.0))
+            }
+            Activation::Hardsigmoid => {
+                let gate = _mm512_min_ps(
+                    _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), zero),
+                    _mm512_set1_ps(6.0),
+                );
+                _mm512_mul_ps(gate, _mm512_set1_ps(1.0 / 6.0))
+            }
+            Activation::LeakyRelu(slope) => {
+                let non_negative = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
+                _mm512_mask_blend_ps(non_negative, _mm512_mul_ps(x, _mm512_set1_ps(slope)), x)
+            }
+            Activation::Sigmoid => {
+                let mut lanes = [0.0f32; 16];
+                // SAFETY: `lanes` holds 16 values.
+                unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), x) };
+                for v in &mut lanes {
+                    *v = activation.apply(*v);
+                }
+                // SAFETY: `lanes` holds 16 values.
+                unsafe { _mm512_loadu_ps(lanes.as_ptr()) }
+            }
+        }
+    }
+
+    /// One `MR × (NV·16)` tile at output row `row0` (`rows ≤ MR` of them stored).
+    ///
+    /// # Safety
+    /// As [`row_block`]; rows `row0..row0 + rows` are within the job; every one of the `NV`
+    /// panels from `panel` holds at least one of the `cols` columns.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
+    unsafe fn tile<const MR: usize, const NV: usize, const PARTIAL: bool>(
+        b: &PackedB,
+        job: &RowBlock,
+        panel: usize,
+        cols: usize,
+        row0: usize,
+        rows: usize,
+    ) {
+        let panel_stride = b.k * PANEL_WIDTH;
+        let col0 = panel * PANEL_WIDTH;
+        let masks: [__mmask16; NV] = std::array::from_fn(|v| {
+            let n = (cols - v * PANEL_WIDTH).min(PANEL_WIDTH);
+            ((1u32 << n) - 1) as __mmask16
+        });
+        let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
+        let w = job.window;
+        // SAFETY: all pointers below stay within the regions the contract of
+        // `compute_row_block` names: B rows < k inside panels < b.panels, A values of rows
+        // < job.rows (partial tiles clamp to the last row), bias/residual/c columns < n
+        // (masked lanes are not accessed).
+        unsafe {
+            let mut init = [_mm512_setzero_ps(); NV];
+            if !job.bias.is_null() {
+                for v in 0..NV {
+                    init[v] = _mm512_maskz_loadu_ps(masks[v], job.bias.add(col0 + v * PANEL_WIDTH));
+                }
+            }
+            let mut acc = [init; MR];
+            let a_tile = job.a.add(row0 * job.lda);
+            let b_block = b
+                .as_ptr()
+                .add(panel * panel_stride + job.b_first_row * PANEL_WIDTH);
+            for ty in 0..w.taps_y {
+                for tx in 0..w.taps_x {
+                    let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
+                    let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
+                    for p in 0..job.k {
+                        let b_row: [__m512; NV] = std::array::from_fn(|v| {
+                            _mm512_load_ps(b_tap.add(v * panel_stride + p * PANEL_WIDTH))
+                        });
+                        for r in 0..MR {
+                            let a_value = _mm512_set1_ps(*a_tap.add(row_offsets[r] + p));
+                            for v in 0..NV {
+                                acc[r][v] = _mm512_fmadd_ps(a_value, b_row[v], acc[r][v]);
+                            }
+                        }
+                    }
+                }
+            }
+            for r in 0..MR {
+                if PARTIAL && r >= rows {
+                    break;
+                }
+                let c_row = job.c.add((row0 + r) * job.ldc + col0);
+                for v in 0..NV {
+                    let mut x = activate(acc[r][v], job.activation);
+                    if !job.residual.is_null() {
+                        let res = job.residual.add((row0 + r) * job.ld_residual + col0);
+                        x = _mm512_add_ps(
+                            x,
+                            _mm512_maskz_loadu_ps(masks[v], res.add(v * PANEL_WIDTH)),
+                        );
+                    }
+                    _mm512_mask_storeu_ps(c_row.add(v * PANEL_WIDTH), masks[v], x);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, column_block_width, tile_row_offsets};
+    use core::arch::x86_64::*;
+
+    /// # Safety
+    /// AVX2 and FMA must be available; the memory contract of [`super::compute_row_block`]
+    /// holds and the window is normalised (taps ≥ 1).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn row_block(b: &PackedB, job: &RowBlock) {
+        let mut panel = 0;
+        while panel < b.panels {
+            let nv = column_block_width(b.panels - panel, 2);
+            let cols = (b.n - panel * PANEL_WIDTH).min(nv * PANEL_WIDTH);
+            // SAFETY: forwarded contract; every panel of the block holds ≥ 1 of the `cols`.
+            unsafe {
+                match nv {
+                    2 => row_tiles!(job, 3, 2, tile, 2, b, job, panel, cols),
+                    _ => row_tiles!(job, 6, 4, tile, 1, b, job, panel, cols),
+                }
+            }
+            panel += nv;
+        }
+    }
+
+    /// Applies `activation` to 8 lanes (see the AVX-512 version for the rounding).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn activate(x: __m256, activation: Activation) -> __m256 {
+        let zero = _mm256_setzero_ps();
+        match activation {
+            Activation::None => x,
+            Activation::Relu => _mm256_max_ps(x, zero),
+            Activation::Hardswish => {
+                let gate = _mm256_min_ps(
+                    _mm256_max_ps(_mm256_add_ps(x, _mm256_set1_ps(3.0)), zero),
+                    _mm256_set1_ps(6.0),
+                );
+                _mm256_mul_ps(_mm256_mul_ps(x, gate), _mm256_set1_ps(1.0 / 6.0))
+            }
+            Activation::Hardsigmoid => {
+                let gate = _mm256_min_ps(
+                    _mm256_max_ps(_mm256_add_ps(x, _mm256_set1_ps(3.0)), zero),
+                    _mm256_set1_ps(6.0),
+                );
+                _mm256_mul_ps(gate, _mm256_set1_ps(1.0 / 6.0))
+            }
+            Activation::LeakyRelu(slope) => {
+                let non_negative = _mm256_cmp_ps::<_CMP_GE_OQ>(x, zero);
+                _mm256_blendv_ps(_mm256_mul_ps(x, _mm256_set1_ps(slope)), x, non_negative)
+            }
+            Activation::Sigmoid => {
+                let mut lanes = [0.0f32; 8];
+                // SAFETY: `lanes` holds 8 values.
+                unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), x) };
+                for v in &mut lanes {
+                    *v = activation.apply(*v);
+                }
+                // SAFETY: `lanes` holds 8 values.
+                unsafe { _mm256_loadu_ps(lanes.as_ptr()) }
+            }
+        }
+    }
+
+    /// One `MR × (NV·16)` tile, two ymm per panel; see the AVX-512 version.
+    ///
+    /// # Safety
+    /// As the AVX-512 `tile`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile<const MR: usize, const NV: usize, const PARTIAL: bool>(
+        b: &PackedB,
+        job: &RowBlock,
+        panel: usize,
+        cols: usize,
+        row0: usize,
+        rows: usize,
+    ) {
+        let panel_stride = b.k * PANEL_WIDTH;
+        let col0 = panel * PANEL_WIDTH;
+        // Valid lanes of each half panel (0..=8).
+        let lanes: [[usize; 2]; NV] = std::array::from_fn(|v| {
+            std::array::from_fn(|h| cols.saturating_sub(v * PANEL_WIDTH + h * 8).min(8))
+        });
+        let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let masks: [[__m256i; 2]; NV] = std::array::from_fn(|v| {
+            std::array::from_fn(|h| _mm256_cmpgt_epi32(_mm256_set1_epi32(lanes[v][h] as i32), iota))
+        });
+        let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
+        let w = job.window;
+        // SAFETY: as in the AVX-512 tile; half panels without a valid lane are skipped, partial
+        // ones use masked loads and stores.
+        unsafe {
+            let mut init = [[_mm256_setzero_ps(); 2]; NV];
+            if !job.bias.is_null() {
+                for v in 0..NV {
+                    for h in 0..2 {
+                        if lanes[v][h] > 0 {
+                            init[v][h] = _mm256_maskload_ps(
+                                job.bias.add(col0 + v * PANEL_WIDTH + h * 8),
+                                masks[v][h],
+                            );
+                        }
+                    }
+                }
+            }
+            let mut acc = [init; MR];
+            let a_tile = job.a.add(row0 * job.lda);
+            let b_block = b
+                .as_ptr()
+                .add(panel * panel_stride + job.b_first_row * PANEL_WIDTH);
+            for ty in 0..w.taps_y {
+                for tx in 0..w.taps_x {
+                    let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
+                    let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
+                    for p in 0..job.k {
+                        let b_row: [[__m256; 2]; NV] = std::array::from_fn(|v| {
+                            let row = b_tap.add(v * panel_stride + p * PANEL_WIDTH);
+                            [_mm256_load_ps(row), _mm256_load_ps(row.add(8))]
+                        });
+                        for r in 0..MR {
+                            let a_value = _mm256_set1_ps(*a_tap.add(row_offsets[r] + p));
+                            for v in 0..NV {
+                                for h in 0..2 {
+                                    acc[r][v][h] =
+                                        _mm256_fmadd_ps(a_value, b_row[v][h], acc[r][v][h]);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            for r in 0..MR {
+                if PARTIAL && r >= rows {
+                    break;
+                }
+                let c_row = job.c.add((row0 + r) * job.ldc + col0);
+                for v in 0..NV {
+                    for h in 0..2 {
+                        let n = lanes[v][h];
+                        if n == 0 {
+                            continue;
+                        }
+                        let offset = v * PANEL_WIDTH + h * 8;
+                        let mut x = activate(acc[r][v][h], job.activation);
+                        if !job.residual.is_null() {
+                            let res = job
+                                .residual
+                                .add((row0 + r) * job.ld_residual + col0 + offset);
+                            let res = if n == 8 {
+                                _mm256_loadu_ps(res)
+                            } else {
+                                _mm256_maskload_ps(res, masks[v][h])
+                            };
+                            x = _mm256_add_ps(x, res);
+                        }
+                        if n == 8 {
+                            _mm256_storeu_ps(c_row.add(offset), x);
+                        } else {
+                            _mm256_maskstore_ps(c_row.add(offset), masks[v][h], x);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+mod portable {
+    use super::{PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
+
+    /// # Safety
+    /// The memory contract of [`super::compute_row_block`] holds and the window is normalised.
+    pub(super) unsafe fn row_block(b: &PackedB, job: &RowBlock) {
+        for panel in 0..b.panels {
+            let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
+            // SAFETY: forwarded contract.
+            unsafe { row_tiles!(job, 4, 2, tile, 1, b, job, panel, cols) }
+        }
+    }
+
+    /// One `MR × 16` tile in plain Rust (the compiler vectorises the 16-wide inner loops).
+    ///
+    /// # Safety
+    /// As the AVX-512 `tile` with `NV == 1`.
+    #[inline]
+    unsafe fn tile<const MR: usize, const NV: usize, const PARTIAL: bool>(
+        b: &PackedB,
+        job: &RowBlock,
+        panel: usize,
+        cols: usize,
+        row0: usize,
+        rows: usize,
+    ) {
+        debug_assert_eq!(NV, 1);
+        let panel_stride = b.k * PANEL_WIDTH;
+        let col0 = panel * PANEL_WIDTH;
+        let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
+        let w = job.window;
+        // SAFETY: as in the AVX-512 tile; only the `cols` valid columns of bias, residual and c
+        // are accessed.
+        unsafe {
+            let mut init = [0.0f32; PANEL_WIDTH];
+            if !job.bias.is_null() {
+                for j in 0..cols {
+                    init[j] = *job.bias.add(col0 + j);
+                }
+            }
+            let mut acc = [init; MR];
+            let a_tile = job.a.add(row0 * job.lda);
+            let b_block = b
+                .as_ptr()
+                .add(panel * panel_stride + job.b_first_row * PANEL_WIDTH);
+            for ty in 0..w.taps_y {
+                for tx in 0..w.taps_x {
+                    let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
+                    let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
+                    for p in 0..job.k {
+                        let b_row = &*b_tap.add(p * PANEL_WIDTH).cast::<[f32; PANEL_WIDTH]>();
+                        for r in 0..MR {
+                            let a_value = *a_tap.add(row_offsets[r] + p);
+                            for j in 0..PANEL_WIDTH {
+                                acc[r][j] += a_value * b_row[j];
+                            }
+                        }
+                    }
+                }
+            }
+            for r in 0..MR {
+                if PARTIAL && r >= rows {
+                    break;
+                }
+                let c_row = job.c.add((row0 + r) * job.ldc + col0);
+                for j in 0..cols {
+                    let mut x = job.activation.apply(acc[r][j]);
+                    if !job.residual.is_null() {
+                        x += *job.residual.add((row0 + r) * job.ld_residual + col0 + j);
+                    }
+                    *c_row.add(j) = x;
+                }
+            }
+        }
+    }
+}
+
+/// Plain scalar definitions.
+pub mod reference {
+    use super::Epilogue;
+
+    /// [`gemm`](super::gemm) with `B` as a plain row-major `[k][n]` matrix, accumulating in
+    /// `f64`.
+    pub fn gemm(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f32],
+        lda: usize,
+        b_kn: &[f32],
+        c: &mut [f32],
+        ldc: usize,
+        epilogue: &Epilogue<'_>,
+    ) {
+        for i in 0..m {
+            for j in 0..n {
+                let mut sum = 0.0f64;
+                for p in 0..k {
+                    sum += f64::from(a[i * lda + p]) * f64::from(b_kn[p * n + j]);
+                }
+                if let Some(bias) = epilogue.bias {
+                    sum += f64::from(bias[j]);
+                }
+                let mut x = epilogue.activation.apply(sum as f32);
+                if let Some((residual, ld)) = epilogue.residual {
+                    x += residual[i * ld + j];
+                }
+                c[i * ldc + j] = x;
+            }
+        }
+    }
+}
+
+/// Helpers shared by the kernel tests of this module and its users.
+#[cfg(test)]
+pub(crate) mod test_util {
+    use super::Activation;
+    use proptest::prelude::*;
+
+    /// Deterministic values in `[-1, 1)` from `seed` (SplitMix64).
+    pub fn random_values(seed: u64, len: usize) -> Vec<f32> {
+        let mut state = seed;
+        (0..len)
+            .map(|_| {
+                state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                let mut z = state;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                z ^= z >> 31;
+                ((z >> 40) as f32) / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    /// Every activation, LeakyRelu with PWC-Net's slope.
+    pub fn any_activation() -> impl Strategy<Value = Activation> {
+        prop_oneof![
+            Just(Activation::None),
+            Just(Activation::Relu),
+            Just(Activation::Hardswish),
+            Just(Activation::Hardsigmoid),
+            Just(Activation::Sigmoid),
+            Just(Activation::LeakyRelu(0.1)),
+        ]
+    }
+
+    /// Sizes that stress the tails (1, 3, 7, 63, 65, …) or anything in `1..=max`.
+    pub fn odd_size(max: usize) -> impl Strategy<Value = usize> {
+        prop_oneof![
+            prop::sample::select(vec![1usize, 3, 7, 16, 17, 63, 65]).prop_map(move |s| s.min(max)),
+            1..=max,
+        ]
+    }
+
+    /// Checks `|fast − reference| ≤ 2e-5 · (1 + magnitude)` elementwise, where `magnitude` is
+    /// the same computation on absolute values (Σ|terms|).
+    pub fn assert_close(fast: &[f32], reference: &[f32], magnitude: &[f32], what: &str) {
+        assert_eq!(fast.len(), reference.len());
+        for (i, ((&f, &r), &mag)) in fast.iter().zip(reference).zip(magnitude).enumerate() {
+            let bound = 2e-5 * (1.0 + mag.abs());
+            assert!(
+                (f - r).abs() <= bound || (f.is_nan() && r.is_nan()),
+                "{what}: element {i}: fast {f} vs reference {r} (bound {bound})"
+            );
+        }
+    }
+
+    /// `values` with every value replaced by its absolute value.
+    pub fn abs_all(values: &[f32]) -> Vec<f32> {
+        values.iter().map(|v| v.abs()).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_util::*;
+    use super::*;
+    use proptest::prelude::*;
+
+    #[derive(Clone, Debug)]
+    struct Case {
+        m: usize,
+        k: usize,
+        n: usize,
+        lda_extra: usize,
+        ldc_extra: usize,
+        with_bias: bool,
+        activation: Activation,
+        residual_stride_extra: Option<usize>,
+        seed: u64,
+    }
+
+    fn check(case: &Case) {
+        let Case {
+            m,
+            k,
+            n,
+            lda_extra,
+            ldc_extra,
+            with_bias,
+            activation,
+            residual_stride_extra,
+            seed,
+        } = *case;
+        let (lda, ldc) = (k + lda_extra, n + ldc_extra);
+        let a = random_values(seed, m * lda);
+        let b_kn = random_values(seed ^ 1, k * n);
+        let bias = with_bias.then(|| random_values(seed ^ 2, n));
+        let ld_res = residual_stride_extra.map(|extra| n + extra);
+        let residual = ld_res.map(|ld| random_values(seed ^ 3, m * ld));
+        let epilogue = Epilogue {
+            bias: bias.as_deref(),
+            activation,
+            residual: residual.as_deref().zip(ld_res),
+        };
+        let fill = -7.5f32;
+        let mut expected = vec![fill; m * ldc];
+        reference::gemm(m, k, n, &a, lda, &b_kn, &mut expected, ldc, &epilogue);
+        let (abs_bias, abs_res) = (
+            bias.as_deref().map(abs_all),
+            residual.as_deref().map(abs_all),
+        );
+        let abs_epilogue = Epilogue {
+            bias: abs_bias.as_deref(),
+            activation: Activation::None,
+            residual: abs_res.as_deref().zip(ld_res),
+        };
+        let mut magnitude = vec![0.0; m * ldc];
+        reference::gemm(
+            m,
+            k,
+            n,
+            &abs_all(&a),
+            lda,
+            &abs_all(&b_kn),
+            &mut magnitude,
+            ldc,
+            &abs_epilogue,
+        );
+        let packed = PackedB::pack(k, n, &b_kn);
+        for isa in Isa::all_supported() {
+            let mut c = vec![fill; m * ldc];
+            gemm(isa, m, &a, lda, &packed, &mut c, ldc, &epilogue);
+            assert_close(
+                &c,
+                &expected,
+                &magnitude,
+                &format!("{:?} on {}", case, isa.level()),
+            );
+        }
+    }
+
+    fn case_strategy(max_m: usize, max_k: usize, max_n: usize) -> impl Strategy<Value = Case> {
+        (
+            (
+                odd_size(max_m),
+                prop_oneof![Just(0usize), odd_size(max_k)],
+                odd_size(max_n),
+            ),
+            (0usize..3, 0usize..3, any::<bool>()),
+            (any_activation(), prop::option::of(0usize..3), any::<u64>()),
+        )
+            .prop_map(
+                |((m, k, n), (lda_extra, ldc_extra, with_bias), (activation, res, seed))| Case {
+                    m,
+                    k,
+                    n,
+                    lda_extra,
+                    ldc_extra,
+                    with_bias,
+                    activation,
+                    residual_stride_extra: res,
+                    seed,
+                },
+            )
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+        #[test]
+        fn fast_paths_match_reference(case in case_strategy(130, 100, 130)) {
+            check(&case);
+        }
+    }
+
+    #[test]
+    fn large_parallel_problem_matches_reference() {
+        // Big enough to split into rayon tasks; awkward n and m tails.
+        check(&Case {
+            m: 1001,
+            k: 72,
+            n: 88,
+            lda_extra: 1,
+            ldc_extra: 2,
+            with_bias: true,
+            activation: Activation::Hardswish,
+            residual_stride_extra: Some(0),
+            seed: 11,
+        });
+    }
+
+    #[test]
+    fn network_shapes_match_reference() {
+        for &(k, n) in &[
+            (16, 64),
+            (16, 16),
+            (64, 24),
+            (72, 40),
+            (40, 120),
+            (120, 40),
+            (80, 200),
+            (960, 160),
+        ] {
+            check(&Case {
+                m: 97,
+                k,
+                n,
+                lda_extra: 0,
+                ldc_extra: 0,
+                with_bias: true,
+                activation: Activation::Relu,
+                residual_stride_extra: None,
+                seed: (k * 1000 + n) as u64,
+            });
+        }
+    }
+
+    #[test]
+    fn from_conv1x1_is_the_transpose() {
+        let (n, k) = (5, 3);
+        let w_oi = random_values(5, n * k);
+        let packed = PackedB::from_conv1x1(n, k, &w_oi);
+        for p in 0..k {
+            for j in 0..n {
+                assert_eq!(packed.get(p, j), w_oi[j * k + p]);
+            }
+        }
+    }
+
+    #[test]
+    fn assign_scaled_rows_scales_each_input_channel() {
+        let (k, n) = (7, 33);
+        let b_kn = random_values(3, k * n);
+        let src = PackedB::pack(k, n, &b_kn);
+        let scale = random_values(4, k);
+        let mut dst = PackedB::pack(k, n, &vec![0.0; k * n]);
+        dst.assign_scaled_rows(&src, &scale);
+        for p in 0..k {
+            for j in 0..n {
+                assert_eq!(dst.get(p, j), b_kn[p * n + j] * scale[p]);
+            }
+        }
+        assert_eq!(dst.rows[k * 2].0[1], 0.0, "padding columns stay zero");
+    }
+
+    #[test]
+    fn leaves_values_outside_the_block_untouched() {
+        let (m, k, n, ldc) = (5, 4, 3, 8);
+        let a = random_values(1, m * k);
+        let packed = PackedB::pack(k, n, &random_values(2, k * n));
+        for isa in Isa::all_supported() {
+            let mut c = vec![9.0; (m - 1) * ldc + n];
+            gemm(isa, m, &a, k, &packed, &mut c, ldc, &Epilogue::default());
+            for i in 0..m - 1 {
+                assert!(c[i * ldc + n..(i + 1) * ldc].iter().all(|&v| v == 9.0));
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "gemm: a has")]
+    fn short_a_panics() {
+        let packed = PackedB::pack(4, 4, &[0.0; 16]);
+        let mut c = vec![0.0; 8];
+        gemm(
+            Isa::portable(),
+            2,
+            &[0.0; 7],
+            4,
+            &packed,
+            &mut c,
+            4,
+            &Epilogue::default(),
+        );
+    }
+}
