@@ -1,1 +1,935 @@
-//! (being written)
+//! Dense 2-D convolution (any kernel size, stride, zero padding, dilation and groups) and the
+//! first layer reading the camera's RGB8 image directly.
+//!
+//! Fast path: implicit GEMM. The weights of each group are packed once into a [`PackedB`] of
+//! `kernel_h · kernel_w · cin_per_group` rows (tap-major, then input channel) by
+//! `cout_per_group` columns. An output row is one GEMM row block whose `A` rows are the input
+//! pixels under each tap (`lda = stride_w · C_in`), summed over the taps in the
+//! [`gemm`](super::gemm) micro-kernels' registers, so no im2col buffer is built and the bias and
+//! activation are fused into the store. Taps outside the image are skipped: rows that lose taps
+//! vertically simply run fewer taps, and the few output columns near the left/right edges run as
+//! single rows with their own tap range. With dilation 1 and one group, the taps of a kernel row
+//! read consecutive memory and run as one long reduction.
+
+use super::Activation;
+use super::gemm::{PackedB, RowBlock, TapWindow, compute_row_block, rows_per_task};
+use crate::engine::{Isa, Shape};
+use rayon::prelude::*;
+
+/// Geometry of a 2-D convolution, as `nn.Conv2d`'s arguments.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dParams {
+    pub kernel_h: usize,
+    pub kernel_w: usize,
+    pub stride_h: usize,
+    pub stride_w: usize,
+    /// Zero padding above and below.
+    pub pad_h: usize,
+    /// Zero padding left and right.
+    pub pad_w: usize,
+    pub dilation_h: usize,
+    pub dilation_w: usize,
+    /// Channel groups: input and output channels must both be multiples.
+    pub groups: usize,
+}
+
+impl Conv2dParams {
+    /// A square `kernel × kernel` convolution with the same stride, padding and dilation along
+    /// both axes and one group.
+    pub const fn square(kernel: usize, stride: usize, padding: usize, dilation: usize) -> Self {
+        Conv2dParams {
+            kernel_h: kernel,
+            kernel_w: kernel,
+            stride_h: stride,
+            stride_w: stride,
+            pad_h: padding,
+            pad_w: padding,
+            dilation_h: dilation,
+            dilation_w: dilation,
+            groups: 1,
+        }
+    }
+
+    /// The output shape for `input`, PyTorch's formula
+    /// `floor((H + 2p − d(k−1) − 1) / s) + 1` per axis; `None` if an output axis would be empty
+    /// or a kernel size, stride, dilation or group count is zero.
+    pub fn output_shape(&self, input: Shape, out_channels: usize) -> Option<Shape> {
+        fn axis(
+            size: usize,
+            kernel: usize,
+            stride: usize,
+            pad: usize,
+            dilation: usize,
+        ) -> Option<usize> {
+            if kernel == 0 || stride == 0 || dilation == 0 {
+                return None;
+            }
+            let span = dilation * (kernel - 1) + 1;
+            let padded = size + 2 * pad;
+            (padded >= span).then(|| (padded - span) / stride + 1)
+        }
+        if self.groups == 0 {
+            return None;
+        }
+        let h = axis(
+            input.h,
+            self.kernel_h,
+            self.stride_h,
+            self.pad_h,
+            self.dilation_h,
+        )?;
+        let w = axis(
+            input.w,
+            self.kernel_w,
+            self.stride_w,
+            self.pad_w,
+            self.dilation_w,
+        )?;
+        Some(Shape::new(h, w, out_channels))
+    }
+}
+
+/// Convolution weights, packed once from PyTorch's layout, and the optional bias.
+#[derive(Clone, Debug)]
+pub struct Conv2dWeights {
+    out_channels: usize,
+    in_channels: usize,
+    kernel_h: usize,
+    kernel_w: usize,
+    /// One packed matrix per group: rows `(ky · kernel_w + kx) · cin_g + ci`, columns the
+    /// group's output channels.
+    per_group: Vec<PackedB>,
+    bias: Option<Vec<f32>>,
+}
+
+impl Conv2dWeights {
+    /// Packs a PyTorch weight `[cout][cin / groups][kh][kw]` (OIHW) and an optional bias of
+    /// `cout` values.
+    ///
+    /// # Panics
+    /// If the channel counts are not multiples of `params.groups` or a slice has the wrong length.
+    pub fn from_pytorch(
+        out_channels: usize,
+        in_channels: usize,
+        params: &Conv2dParams,
+        weight_oihw: &[f32],
+        bias: Option<&[f32]>,
+    ) -> Conv2dWeights {
+        let groups = params.groups;
+        assert!(
+            groups > 0 && in_channels.is_multiple_of(groups) && out_channels.is_multiple_of(groups),
+            "Conv2dWeights: {in_channels} → {out_channels} channels do not split into {groups} groups"
+        );
+        let (kh, kw) = (params.kernel_h, params.kernel_w);
+        let (cin_g, cout_g) = (in_channels / groups, out_channels / groups);
+        assert_eq!(
+            weight_oihw.len(),
+            out_channels * cin_g * kh * kw,
+            "Conv2dWeights: weight must be [{out_channels}][{cin_g}][{kh}][{kw}]"
+        );
+        if let Some(bias) = bias {
+            assert_eq!(
+                bias.len(),
+                out_channels,
+                "Conv2dWeights: bias must have {out_channels} values"
+            );
+        }
+        let per_group = (0..groups)
+            .map(|g| {
+                PackedB::from_fn(kh * kw * cin_g, cout_g, |row, j| {
+                    let (tap, ci) = (row / cin_g, row % cin_g);
+                    let (ky, kx) = (tap / kw, tap % kw);
+                    let co = g * cout_g + j;
+                    weight_oihw[((co * cin_g + ci) * kh + ky) * kw + kx]
+                })
+            })
+            .collect();
+        Conv2dWeights {
+            out_channels,
+            in_channels,
+            kernel_h: kh,
+            kernel_w: kw,
+            per_group,
+            bias: bias.map(<[f32]>::to_vec),
+        }
+    }
+
+    /// Output channels.
+    pub fn out_channels(&self) -> usize {
+        self.out_channels
+    }
+
+    /// Input channels.
+    pub fn in_channels(&self) -> usize {
+        self.in_channels
+    }
+
+    fn check_params(&self, params: &Conv2dParams) {
+        assert!(
+            params.kernel_h == self.kernel_h
+                && params.kernel_w == self.kernel_w
+                && params.groups == self.per_group.len(),
+            "conv2d: params {params:?} do not match the packed weights ({}×{} kernel, {} groups)",
+            self.kernel_h,
+            self.kernel_w,
+            self.per_group.len()
+        );
+    }
+}
+
+/// Scratch that [`conv2d`] needs, in `f32` values: none (the implicit GEMM reads the input in
+/// place); kept so callers can plan buffers if a later strategy needs some.
+pub fn conv2d_scratch_len(_params: &Conv2dParams, _input: Shape, _out: Shape) -> usize {
+    0
+}
+
+/// `out = activation(conv2d(input, weights) + bias)`, NHWC, zero padding; the bias is the one
+/// given to [`Conv2dWeights::from_pytorch`]. Runs in rayon's current pool (split over output
+/// rows).
+///
+/// # Panics
+/// If a shape or length does not match: `in_shape.c` must be the weights' input channels,
+/// `out_shape` must be `params.output_shape(in_shape, out_channels)`, slices must have exactly
+/// their shapes' lengths and `scratch` at least [`conv2d_scratch_len`] values.
+pub fn conv2d(
+    isa: Isa,
+    input: &[f32],
+    in_shape: Shape,
+    weights: &Conv2dWeights,
+    params: &Conv2dParams,
+    out: &mut [f32],
+    out_shape: Shape,
+    activation: Activation,
+    scratch: &mut [f32],
+) {
+    weights.check_params(params);
+    assert_eq!(
+        in_shape.c, weights.in_channels,
+        "conv2d: input channels differ from the weights'"
+    );
+    assert_eq!(
+        input.len(),
+        in_shape.len(),
+        "conv2d: input length does not match {in_shape:?}"
+    );
+    assert_eq!(
+        Some(out_shape),
+        params.output_shape(in_shape, weights.out_channels),
+        "conv2d: output shape does not match the input shape and params"
+    );
+    assert_eq!(
+        out.len(),
+        out_shape.len(),
+        "conv2d: output length does not match {out_shape:?}"
+    );
+    assert!(scratch.len() >= conv2d_scratch_len(params, in_shape, out_shape));
+    if out.is_empty() {
+        return;
+    }
+    let groups = weights.per_group.len();
+    let (cin_g, cout_g) = (in_shape.c / groups, out_shape.c / groups);
+    let row_len = out_shape.w * out_shape.c;
+    let run_rows = |oy0: usize, out_rows: &mut [f32]| {
+        for (i, out_row) in out_rows.chunks_exact_mut(row_len).enumerate() {
+            let oy = oy0 + i;
+            for (g, packed) in weights.per_group.iter().enumerate() {
+                let row = ConvRow {
+                    input: input.as_ptr(),
+                    in_h: in_shape.h,
+                    in_w: in_shape.w,
+                    pixel_stride: in_shape.c,
+                    channel_offset: g * cin_g,
+                    cin: cin_g,
+                    kernel_h: params.kernel_h,
+                    kernel_w: params.kernel_w,
+                    stride_w: params.stride_w,
+                    dilation_h: params.dilation_h,
+                    dilation_w: params.dilation_w,
+                    iy0: (oy * params.stride_h) as isize - params.pad_h as isize,
+                    x_origin: -(params.pad_w as isize),
+                    out_w: out_shape.w,
+                    packed,
+                    bias: weights
+                        .bias
+                        .as_ref()
+                        .map_or(std::ptr::null(), |b| b[g * cout_g..].as_ptr()),
+                    activation,
+                };
+                // SAFETY: `input` holds exactly `in_shape` (asserted), which `ConvRow` describes;
+                // the packed matrix has `kernel_h·kernel_w·cin_g` rows (checked params); the
+                // output row holds `out_w` pixels of `out_shape.c ≥ (g+1)·cout_g` channels and
+                // belongs to this task alone; the bias, when present, holds `cout` values.
+                unsafe { conv_row(isa, &row, out_row[g * cout_g..].as_mut_ptr(), out_shape.c) };
+            }
+        }
+    };
+    let flops_per_row = 2 * out_shape.w * out_shape.c * cin_g * params.kernel_h * params.kernel_w;
+    let rows_per_task = rows_per_task(out_shape.h, flops_per_row, 1);
+    if rows_per_task >= out_shape.h {
+        run_rows(0, out);
+    } else {
+        out.par_chunks_mut(rows_per_task * row_len)
+            .enumerate()
+            .for_each(|(task, rows)| run_rows(task * rows_per_task, rows));
+    }
+}
+
+/// One output row of a convolution over an NHWC input: the shared driver of [`conv2d`],
+/// [`conv2d_from_rgb8`] and the transposed convolution's phases.
+#[derive(Debug)]
+pub(crate) struct ConvRow<'a> {
+    /// Input pixel (0, 0), channel 0.
+    pub input: *const f32,
+    pub in_h: usize,
+    pub in_w: usize,
+    /// Values per input pixel.
+    pub pixel_stride: usize,
+    /// First input channel read (the group's).
+    pub channel_offset: usize,
+    /// Input channels read per tap.
+    pub cin: usize,
+    pub kernel_h: usize,
+    pub kernel_w: usize,
+    pub stride_w: usize,
+    pub dilation_h: usize,
+    pub dilation_w: usize,
+    /// Input row under kernel row 0 (may be outside the image).
+    pub iy0: isize,
+    /// Input column under kernel column 0 for output column 0 (`−pad_w`).
+    pub x_origin: isize,
+    /// Output columns.
+    pub out_w: usize,
+    /// `kernel_h · kernel_w · cin` rows, tap-major.
+    pub packed: &'a PackedB,
+    /// `packed.n()` values or null.
+    pub bias: *const f32,
+    pub activation: Activation,
+}
+
+/// The kernel positions `lo..hi` whose input coordinate `origin + t·dilation` is inside
+/// `0..size`.
+fn valid_taps(origin: isize, size: usize, dilation: usize, taps: usize) -> (usize, usize) {
+    let d = dilation as isize;
+    let lo = if origin >= 0 {
+        0
+    } else {
+        ((-origin + d - 1) / d) as usize
+    };
+    let last = size as isize - 1 - origin;
+    let hi = if last < 0 { 0 } else { (last / d + 1) as usize };
+    let (lo, hi) = (lo.min(taps), hi.min(taps));
+    (lo, hi.max(lo))
+}
+
+/// Computes one output row: `out_w` pixels of `row.packed.n()` channels, pixel `x` at
+/// `c + x·ldc`.
+///
+/// # Safety
+/// `row.input` must hold an `in_h × in_w` image of `pixel_stride` values per pixel with
+/// `channel_offset + cin ≤ pixel_stride`; `row.packed` must have `kernel_h·kernel_w·cin` rows;
+/// `c + x·ldc + j` must be writable by this thread alone for `x < out_w`, `j < packed.n()`;
+/// `row.bias` null or `packed.n()` values.
+pub(crate) unsafe fn conv_row(isa: Isa, row: &ConvRow<'_>, c: *mut f32, ldc: usize) {
+    debug_assert_eq!(row.packed.k(), row.kernel_h * row.kernel_w * row.cin);
+    let (ky_lo, ky_hi) = valid_taps(row.iy0, row.in_h, row.dilation_h, row.kernel_h);
+    let (sw, dw) = (row.stride_w as isize, row.dilation_w);
+    // Output columns whose every kernel column is inside the image.
+    let x_lo = if row.x_origin >= 0 {
+        0
+    } else {
+        (-row.x_origin + sw - 1) / sw
+    } as usize;
+    let last = row.in_w as isize - 1 - row.x_origin - ((row.kernel_w - 1) * dw) as isize;
+    let x_hi = if last < 0 {
+        0
+    } else {
+        (last / sw + 1) as usize
+    };
+    let x_lo = x_lo.min(row.out_w);
+    let x_hi = x_hi.clamp(x_lo, row.out_w);
+    let ps = row.pixel_stride as isize;
+    let block = |x: usize, pixels: usize, kx_lo: usize, kx_hi: usize| {
+        let taps_y = ky_hi - ky_lo;
+        let taps_x = kx_hi - kx_lo;
+        let a = if taps_y == 0 || taps_x == 0 {
+            row.input
+        } else {
+            let iy = row.iy0 + (ky_lo * row.dilation_h) as isize;
+            let ix = row.x_origin + x as isize * sw + (kx_lo * dw) as isize;
+            // SAFETY: (iy, ix) is a valid tap, so inside the image.
+            unsafe {
+                row.input
+                    .offset((iy * row.in_w as isize + ix) * ps + row.channel_offset as isize)
+            }
+        };
+        RowBlock {
+            rows: pixels,
+            a,
+            lda: row.stride_w * row.pixel_stride,
+            k: row.cin,
+            window: TapWindow {
+                taps_y,
+                taps_x,
+                a_step_y: (row.dilation_h * row.in_w) as isize * ps,
+                a_step_x: dw as isize * ps,
+                b_step_y: row.kernel_w * row.cin,
+                b_step_x: row.cin,
+            },
+            b_first_row: (ky_lo * row.kernel_w + kx_lo) * row.cin,
+            // SAFETY: x < out_w, inside the caller's row.
+            c: unsafe { c.add(x * ldc) },
+            ldc,
+            bias: row.bias,
+            residual: std::ptr::null(),
+            ld_residual: 0,
+            activation: row.activation,
+        }
+    };
+    if x_hi > x_lo {
+        let job = block(x_lo, x_hi - x_lo, 0, row.kernel_w);
+        // SAFETY: every pixel of x_lo..x_hi has all kernel columns inside the image and rows
+        // ky_lo..ky_hi inside it, so all A reads are in the image; B rows are < packed.k();
+        // the output pixels are the caller's.
+        unsafe { compute_row_block(isa, row.packed, &job) };
+    }
+    for x in (0..x_lo).chain(x_hi..row.out_w) {
+        let base = row.x_origin + x as isize * sw;
+        let (kx_lo, kx_hi) = valid_taps(base, row.in_w, dw, row.kernel_w);
+        let job = block(x, 1, kx_lo, kx_hi);
+        // SAFETY: as above, with this pixel's own range of valid kernel columns.
+        unsafe { compute_row_block(isa, row.packed, &job) };
+    }
+}
+
+/// Per input channel affine normalisation applied while reading bytes:
+/// `x = byte · scale[c] + shift[c]` (ImageNet: `scale = 1/(255·std)`, `shift = −mean/std`).
+/// Out-of-image taps read 0, i.e. zero padding in the normalised space, as PyTorch.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InputNormalization {
+    pub scale: [f32; 3],
+    pub shift: [f32; 3],
+}
+
+impl InputNormalization {
+    /// torchvision's ImageNet normalisation of `[0, 1]` images
+    /// (mean 0.485, 0.456, 0.406; std 0.229, 0.224, 0.225).
+    pub fn imagenet() -> InputNormalization {
+        let mean = [0.485f32, 0.456, 0.406];
+        let std = [0.229f32, 0.224, 0.225];
+        InputNormalization {
+            scale: std::array::from_fn(|c| 1.0 / (255.0 * std[c])),
+            shift: std::array::from_fn(|c| -mean[c] / std[c]),
+        }
+    }
+
+    /// The normalised value of `byte` in channel `c`.
+    #[inline(always)]
+    pub fn apply(&self, byte: u8, c: usize) -> f32 {
+        f32::from(byte) * self.scale[c] + self.shift[c]
+    }
+}
+
+/// Capacity of the on-stack normalised input patch of [`conv2d_from_rgb8`], in `f32`.
+const RGB_PATCH_CAPACITY: usize = 4096;
+
+/// [`conv2d`] of the normalised image, reading the interleaved RGB8 `image` (rows
+/// `row_stride_bytes ≥ 3·width` apart) directly: each tile of output columns converts the input
+/// window it needs into a small stack buffer (zero outside the image) and runs the GEMM
+/// micro-kernels on it; no normalised copy of the image is made.
+///
+/// # Panics
+/// If the weights do not have 3 input channels and one group, the image is too short, the
+/// output shape is not `params.output_shape((height, width, 3), out_channels)`, or the kernel
+/// window of a single output pixel does not fit the patch buffer (4096 values).
+pub fn conv2d_from_rgb8(
+    isa: Isa,
+    image: &[u8],
+    height: usize,
+    width: usize,
+    row_stride_bytes: usize,
+    normalization: &InputNormalization,
+    weights: &Conv2dWeights,
+    params: &Conv2dParams,
+    out: &mut [f32],
+    out_shape: Shape,
+    activation: Activation,
+) {
+    weights.check_params(params);
+    assert!(
+        weights.in_channels == 3 && weights.per_group.len() == 1,
+        "conv2d_from_rgb8: weights must read 3 channels in one group"
+    );
+    assert!(
+        row_stride_bytes >= 3 * width,
+        "conv2d_from_rgb8: row stride < 3·width"
+    );
+    assert!(
+        height == 0 || image.len() >= (height - 1) * row_stride_bytes + 3 * width,
+        "conv2d_from_rgb8: image has {} bytes, {height} rows of stride {row_stride_bytes} need more",
+        image.len()
+    );
+    let in_shape = Shape::new(height, width, 3);
+    assert_eq!(
+        Some(out_shape),
+        params.output_shape(in_shape, weights.out_channels),
+        "conv2d_from_rgb8: output shape does not match the image and params"
+    );
+    assert_eq!(
+        out.len(),
+        out_shape.len(),
+        "conv2d_from_rgb8: output length does not match {out_shape:?}"
+    );
+    if out.is_empty() {
+        return;
+    }
+    let (sh, sw, dh, dw) = (
+        params.stride_h,
+        params.stride_w,
+        params.dilation_h,
+        params.dilation_w,
+    );
+    let patch_rows = (params.kernel_h - 1) * dh + 1;
+    let span = |tile: usize| (tile - 1) * sw + (params.kernel_w - 1) * dw + 1;
+    let mut tile_w = out_shape.w.min(128);
+    while tile_w > 1 && patch_rows * span(tile_w) * 3 > RGB_PATCH_CAPACITY {
+        tile_w -= 1;
+    }
+    assert!(
+        patch_rows * span(tile_w) * 3 <= RGB_PATCH_CAPACITY,
+        "conv2d_from_rgb8: kernel window too large for the patch buffer"
+    );
+    let packed = &weights.per_group[0];
+    let row_len = out_shape.w * out_shape.c;
+    let run_rows = |oy0: usize, out_rows: &mut [f32]| {
+        let mut patch = [0.0f32; RGB_PATCH_CAPACITY];
+        for (i, out_row) in out_rows.chunks_exact_mut(row_len).enumerate() {
+            let oy = oy0 + i;
+            let iy0 = (oy * sh) as isize - params.pad_h as isize;
+            for x0 in (0..out_shape.w).step_by(tile_w) {
+                let tile = tile_w.min(out_shape.w - x0);
+                let tile_span = span(tile);
+                let ix0 = (x0 * sw) as isize - params.pad_w as isize;
+                for r in 0..patch_rows {
+                    let iy = iy0 + r as isize;
+                    let dst = &mut patch[r * tile_span * 3..(r + 1) * tile_span * 3];
+                    if iy < 0 || iy >= height as isize {
+                        dst.fill(0.0);
+                        continue;
+                    }
+                    let src_row = &image[iy as usize * row_stride_bytes..][..3 * width];
+                    for (q, px) in dst.chunks_exact_mut(3).enumerate() {
+                        let ix = ix0 + q as isize;
+                        if ix < 0 || ix >= width as isize {
+                            px.fill(0.0);
+                        } else {
+                            let bytes = &src_row[ix as usize * 3..ix as usize * 3 + 3];
+                            for c in 0..3 {
+                                px[c] = normalization.apply(bytes[c], c);
+                            }
+                        }
+                    }
+                }
+                let job = RowBlock {
+                    rows: tile,
+                    a: patch.as_ptr(),
+                    lda: sw * 3,
+                    k: 3,
+                    window: TapWindow {
+                        taps_y: params.kernel_h,
+                        taps_x: params.kernel_w,
+                        a_step_y: (dh * tile_span * 3) as isize,
+                        a_step_x: (dw * 3) as isize,
+                        b_step_y: params.kernel_w * 3,
+                        b_step_x: 3,
+                    },
+                    b_first_row: 0,
+                    c: out_row[x0 * out_shape.c..].as_mut_ptr(),
+                    ldc: out_shape.c,
+                    bias: weights
+                        .bias
+                        .as_ref()
+                        .map_or(std::ptr::null(), |b| b.as_ptr()),
+                    residual: std::ptr::null(),
+                    ld_residual: 0,
+                    activation,
+                };
+                // SAFETY: the patch holds `patch_rows × tile_span` pixels of 3 values, which
+                // covers every tap of the `tile` output pixels (pixel t, tap (ky, kx) reads
+                // patch pixel (ky·dh, t·sw + kx·dw)); B has kh·kw·3 rows; the tile's output
+                // pixels are in this task's rows; the bias holds cout values.
+                unsafe { compute_row_block(isa, packed, &job) };
+            }
+        }
+    };
+    let flops_per_row = 2 * out_shape.w * out_shape.c * 3 * params.kernel_h * params.kernel_w;
+    let rows_per_task = rows_per_task(out_shape.h, flops_per_row, 1);
+    if rows_per_task >= out_shape.h {
+        run_rows(0, out);
+    } else {
+        out.par_chunks_mut(rows_per_task * row_len)
+            .enumerate()
+            .for_each(|(task, rows)| run_rows(task * rows_per_task, rows));
+    }
+}
+
+/// Plain scalar definitions.
+pub mod reference {
+    use super::{Conv2dParams, InputNormalization};
+    use crate::engine::Shape;
+    use crate::engine::kernels::Activation;
+
+    /// `out[oy][ox][co] = act(bias[co] + Σ in[iy][ix][g·cin_g + ci] · w[co][ci][ky][kx])` with
+    /// `iy = oy·s − p + ky·d` (likewise x), out-of-image taps zero, `g = co / cout_g`;
+    /// accumulates in `f64`. `weight_oihw` is PyTorch's layout; `out_shape` must be the output
+    /// shape.
+    pub fn conv2d(
+        input: &[f32],
+        in_shape: Shape,
+        weight_oihw: &[f32],
+        bias: Option<&[f32]>,
+        params: &Conv2dParams,
+        out: &mut [f32],
+        out_shape: Shape,
+        activation: Activation,
+    ) {
+        let groups = params.groups;
+        let (cin_g, cout_g) = (in_shape.c / groups, out_shape.c / groups);
+        let (kh, kw) = (params.kernel_h, params.kernel_w);
+        for oy in 0..out_shape.h {
+            for ox in 0..out_shape.w {
+                for co in 0..out_shape.c {
+                    let g = co / cout_g;
+                    let mut sum = bias.map_or(0.0, |b| f64::from(b[co]));
+                    for ky in 0..kh {
+                        let iy = (oy * params.stride_h + ky * params.dilation_h) as isize
+                            - params.pad_h as isize;
+                        if iy < 0 || iy >= in_shape.h as isize {
+                            continue;
+                        }
+                        for kx in 0..kw {
+                            let ix = (ox * params.stride_w + kx * params.dilation_w) as isize
+                                - params.pad_w as isize;
+                            if ix < 0 || ix >= in_shape.w as isize {
+                                continue;
+                            }
+                            let pixel = (iy as usize * in_shape.w + ix as usize) * in_shape.c;
+                            for ci in 0..cin_g {
+                                let w = weight_oihw[((co * cin_g + ci) * kh + ky) * kw + kx];
+                                sum += f64::from(input[pixel + g * cin_g + ci]) * f64::from(w);
+                            }
+                        }
+                    }
+                    out[(oy * out_shape.w + ox) * out_shape.c + co] = activation.apply(sum as f32);
+                }
+            }
+        }
+    }
+
+    /// The image normalised into an NHWC `(height, width, 3)` tensor.
+    pub fn normalize_rgb8(
+        image: &[u8],
+        height: usize,
+        width: usize,
+        row_stride_bytes: usize,
+        normalization: &InputNormalization,
+    ) -> Vec<f32> {
+        let mut out = Vec::with_capacity(height * width * 3);
+        for y in 0..height {
+            for x in 0..width {
+                for c in 0..3 {
+                    out.push(normalization.apply(image[y * row_stride_bytes + x * 3 + c], c));
+                }
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::kernels::gemm::test_util::*;
+    use proptest::prelude::*;
+
+    #[derive(Clone, Debug)]
+    struct Case {
+        in_shape: Shape,
+        out_channels: usize,
+        params: Conv2dParams,
+        with_bias: bool,
+        activation: Activation,
+        seed: u64,
+    }
+
+    fn check(case: &Case) {
+        let Case {
+            in_shape,
+            out_channels,
+            params,
+            with_bias,
+            activation,
+            seed,
+        } = *case;
+        let out_shape = params
+            .output_shape(in_shape, out_channels)
+            .expect("valid case");
+        let cin_g = in_shape.c / params.groups;
+        let input = random_values(seed, in_shape.len());
+        let weight = random_values(
+            seed ^ 1,
+            out_channels * cin_g * params.kernel_h * params.kernel_w,
+        );
+        let bias = with_bias.then(|| random_values(seed ^ 2, out_channels));
+        let mut expected = vec![0.0; out_shape.len()];
+        reference::conv2d(
+            &input,
+            in_shape,
+            &weight,
+            bias.as_deref(),
+            &params,
+            &mut expected,
+            out_shape,
+            activation,
+        );
+        let mut magnitude = vec![0.0; out_shape.len()];
+        let abs_bias = bias.as_deref().map(abs_all);
+        reference::conv2d(
+            &abs_all(&input),
+            in_shape,
+            &abs_all(&weight),
+            abs_bias.as_deref(),
+            &params,
+            &mut magnitude,
+            out_shape,
+            Activation::None,
+        );
+        let weights = Conv2dWeights::from_pytorch(
+            out_channels,
+            in_shape.c,
+            &params,
+            &weight,
+            bias.as_deref(),
+        );
+        let mut scratch = vec![0.0; conv2d_scratch_len(&params, in_shape, out_shape)];
+        for isa in Isa::all_supported() {
+            let mut out = vec![f32::NAN; out_shape.len()];
+            conv2d(
+                isa,
+                &input,
+                in_shape,
+                &weights,
+                &params,
+                &mut out,
+                out_shape,
+                activation,
+                &mut scratch,
+            );
+            assert_close(
+                &out,
+                &expected,
+                &magnitude,
+                &format!("{case:?} on {}", isa.level()),
+            );
+        }
+    }
+
+    fn case_strategy() -> impl Strategy<Value = Case> {
+        (
+            (
+                odd_size(40),
+                odd_size(40),
+                1usize..=3,
+                1usize..=12,
+                1usize..=12,
+            ),
+            (
+                1usize..=5,
+                1usize..=5,
+                1usize..=3,
+                1usize..=3,
+                0usize..=3,
+                0usize..=3,
+            ),
+            (
+                1usize..=3,
+                1usize..=3,
+                any::<bool>(),
+                any_activation(),
+                any::<u64>(),
+            ),
+        )
+            .prop_filter_map(
+                "empty output",
+                |(
+                    (h, w, groups, cin_g, cout_g),
+                    (kh, kw, sh, sw, ph, pw),
+                    (dh, dw, with_bias, activation, seed),
+                )| {
+                    let params = Conv2dParams {
+                        kernel_h: kh,
+                        kernel_w: kw,
+                        stride_h: sh,
+                        stride_w: sw,
+                        pad_h: ph,
+                        pad_w: pw,
+                        dilation_h: dh,
+                        dilation_w: dw,
+                        groups,
+                    };
+                    let in_shape = Shape::new(h, w, groups * cin_g);
+                    params.output_shape(in_shape, groups * cout_g)?;
+                    Some(Case {
+                        in_shape,
+                        out_channels: groups * cout_g,
+                        params,
+                        with_bias,
+                        activation,
+                        seed,
+                    })
+                },
+            )
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+        #[test]
+        fn fast_paths_match_reference(case in case_strategy()) {
+            check(&case);
+        }
+    }
+
+    #[test]
+    fn pwc_net_like_shapes_match_reference() {
+        let cases = [
+            (Shape::new(9, 13, 64), 64, Conv2dParams::square(3, 1, 1, 1)),
+            (Shape::new(11, 8, 35), 33, Conv2dParams::square(3, 2, 1, 1)),
+            (
+                Shape::new(21, 40, 34),
+                18,
+                Conv2dParams::square(3, 1, 16, 16),
+            ),
+            (Shape::new(10, 19, 32), 17, Conv2dParams::square(3, 1, 4, 4)),
+            (Shape::new(65, 63, 3), 16, Conv2dParams::square(3, 2, 1, 1)),
+            (Shape::new(40, 40, 32), 40, Conv2dParams::square(3, 1, 1, 1)),
+        ];
+        for (i, (in_shape, out_channels, params)) in cases.into_iter().enumerate() {
+            check(&Case {
+                in_shape,
+                out_channels,
+                params,
+                with_bias: true,
+                activation: Activation::LeakyRelu(0.1),
+                seed: i as u64,
+            });
+        }
+    }
+
+    #[test]
+    fn output_shape_follows_pytorch() {
+        let p = Conv2dParams::square(3, 2, 1, 1);
+        assert_eq!(
+            p.output_shape(Shape::new(604, 960, 3), 16),
+            Some(Shape::new(302, 480, 16))
+        );
+        assert_eq!(
+            Conv2dParams::square(3, 1, 16, 16).output_shape(Shape::new(5, 7, 2), 2),
+            Some(Shape::new(5, 7, 2))
+        );
+        assert_eq!(
+            Conv2dParams::square(5, 1, 0, 1).output_shape(Shape::new(4, 9, 1), 1),
+            None
+        );
+        assert_eq!(
+            Conv2dParams::square(3, 0, 0, 1).output_shape(Shape::new(4, 9, 1), 1),
+            None
+        );
+    }
+
+    fn check_rgb8(
+        height: usize,
+        width: usize,
+        padding_bytes: usize,
+        params: Conv2dParams,
+        seed: u64,
+    ) {
+        let stride = 3 * width + padding_bytes;
+        let image: Vec<u8> = random_values(seed, height * stride)
+            .iter()
+            .map(|v| ((v + 1.0) * 127.9) as u8)
+            .collect();
+        let normalization = InputNormalization::imagenet();
+        let in_shape = Shape::new(height, width, 3);
+        let out_shape = params.output_shape(in_shape, 16).expect("valid case");
+        let weight = random_values(seed ^ 1, 16 * 3 * params.kernel_h * params.kernel_w);
+        let bias = random_values(seed ^ 2, 16);
+        let normalized = reference::normalize_rgb8(&image, height, width, stride, &normalization);
+        let mut expected = vec![0.0; out_shape.len()];
+        reference::conv2d(
+            &normalized,
+            in_shape,
+            &weight,
+            Some(&bias),
+            &params,
+            &mut expected,
+            out_shape,
+            Activation::Hardswish,
+        );
+        let mut magnitude = vec![0.0; out_shape.len()];
+        reference::conv2d(
+            &abs_all(&normalized),
+            in_shape,
+            &abs_all(&weight),
+            Some(&abs_all(&bias)),
+            &params,
+            &mut magnitude,
+            out_shape,
+            Activation::None,
+        );
+        let weights = Conv2dWeights::from_pytorch(16, 3, &params, &weight, Some(&bias));
+        for isa in Isa::all_supported() {
+            let mut out = vec![f32::NAN; out_shape.len()];
+            // Extra bytes after the last row's pixels are not required.
+            let used = (height - 1) * stride + 3 * width;
+            conv2d_from_rgb8(
+                isa,
+                &image[..used],
+                height,
+                width,
+                stride,
+                &normalization,
+                &weights,
+                &params,
+                &mut out,
+                out_shape,
+                Activation::Hardswish,
+            );
+            let what = format!(
+                "rgb8 {height}×{width} +{padding_bytes} {params:?} on {}",
+                isa.level()
+            );
+            assert_close(&out, &expected, &magnitude, &what);
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 32, ..ProptestConfig::default() })]
+        #[test]
+        fn rgb8_stem_matches_normalize_then_reference(
+            height in odd_size(70),
+            width in odd_size(300),
+            padding_bytes in prop_oneof![Just(0usize), 1usize..9],
+            stride in 1usize..=2,
+            seed in any::<u64>(),
+        ) {
+            check_rgb8(height, width, padding_bytes, Conv2dParams::square(3, stride, 1, 1), seed);
+        }
+    }
+
+    #[test]
+    fn rgb8_stem_odd_geometries() {
+        check_rgb8(7, 65, 5, Conv2dParams::square(3, 2, 1, 1), 1);
+        check_rgb8(1, 1, 0, Conv2dParams::square(3, 2, 1, 1), 2);
+        check_rgb8(9, 140, 1, Conv2dParams::square(5, 2, 3, 2), 3);
+        check_rgb8(64, 64, 0, Conv2dParams::square(7, 1, 0, 1), 4);
+    }
+}
