@@ -1,1 +1,945 @@
-//! (being written)
+//! Depthwise 2-D convolution (`groups == channels`, one `k × k` filter per channel), NHWC, with
+//! bias and activation fused into the store and, optionally, the squeeze-excitation global sum
+//! fused into the same pass.
+//!
+//! The fast paths keep one vector of channels in flight per output pixel, walk the taps with
+//! fused multiply-adds, and compute four adjacent interior output pixels at once so every weight
+//! vector loaded is used four times. Border pixels take the same code with the tap ranges
+//! clipped to the image (zero padding), so no tap is ever bounds-checked.
+
+use std::sync::Mutex;
+
+use rayon::prelude::*;
+
+use crate::engine::isa::{Isa, IsaLevel};
+use crate::engine::kernels::Activation;
+use crate::engine::kernels::elementwise::simd::{self, Simd};
+use crate::engine::tensor::Shape;
+
+/// Weights and bias are padded to a multiple of this many channels, so full vectors of every
+/// supported ISA can be loaded from them.
+const CHANNEL_PAD: usize = 16;
+
+/// Channels handled per pass over a row band (bounds the stack buffers of the fused sums).
+const CHANNEL_BLOCK: usize = 1024;
+
+/// Geometry of a depthwise convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DepthwiseParams {
+    /// Filter size `k` (the filter is `k × k`); MobileNetV3 uses 3 and 5, any `k ≥ 1` works.
+    pub kernel: usize,
+    /// Stride, both axes (`≥ 1`).
+    pub stride: usize,
+    /// Zero padding on every side.
+    pub padding: usize,
+    /// Dilation, both axes (`≥ 1`).
+    pub dilation: usize,
+}
+
+impl DepthwiseParams {
+    /// The output shape for `input`, PyTorch's
+    /// `floor((H + 2p − d(k − 1) − 1) / s) + 1` per axis, same channels; `None` when a parameter
+    /// is zero or the dilated filter does not fit the padded input.
+    pub fn output_shape(&self, input: Shape) -> Option<Shape> {
+        if self.kernel == 0 || self.stride == 0 || self.dilation == 0 {
+            return None;
+        }
+        let span = self.dilation * (self.kernel - 1) + 1;
+        let axis = |n: usize| {
+            let padded = n + 2 * self.padding;
+            (padded >= span).then(|| (padded - span) / self.stride + 1)
+        };
+        Some(Shape::new(axis(input.h)?, axis(input.w)?, input.c))
+    }
+}
+
+/// Depthwise filters in the kernels' layout: `[ky][kx][c]` with channels padded with zeros to a
+/// multiple of 16, plus a (zero-padded) bias.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DepthwiseWeights {
+    channels: usize,
+    padded: usize,
+    kernel: usize,
+    /// `kernel · kernel · padded` values, `[ky][kx][c]`.
+    weights: Vec<f32>,
+    /// `padded` values.
+    bias: Vec<f32>,
+}
+
+impl DepthwiseWeights {
+    /// Converts PyTorch's `[channels][1][kernel][kernel]` weight and optional `[channels]` bias.
+    ///
+    /// # Panics
+    /// If `kernel` or `channels` is zero or a length does not match.
+    pub fn from_pytorch(
+        channels: usize,
+        kernel: usize,
+        weight: &[f32],
+        bias: Option<&[f32]>,
+    ) -> DepthwiseWeights {
+        assert!(
+            channels > 0 && kernel > 0,
+            "depthwise weights need channels and a kernel"
+        );
+        assert_eq!(
+            weight.len(),
+            channels * kernel * kernel,
+            "depthwise weight must be [{channels}][1][{kernel}][{kernel}]"
+        );
+        let padded = channels.div_ceil(CHANNEL_PAD) * CHANNEL_PAD;
+        let taps = kernel * kernel;
+        let mut weights = vec![0.0; taps * padded];
+        for c in 0..channels {
+            for t in 0..taps {
+                weights[t * padded + c] = weight[c * taps + t];
+            }
+        }
+        let mut padded_bias = vec![0.0; padded];
+        if let Some(bias) = bias {
+            assert_eq!(
+                bias.len(),
+                channels,
+                "depthwise bias must have {channels} values"
+            );
+            padded_bias[..channels].copy_from_slice(bias);
+        }
+        DepthwiseWeights {
+            channels,
+            padded,
+            kernel,
+            weights,
+            bias: padded_bias,
+        }
+    }
+
+    /// Number of channels (input = output).
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Filter size `k`.
+    pub fn kernel(&self) -> usize {
+        self.kernel
+    }
+
+    /// The weight of channel `c` at tap `(ky, kx)`.
+    fn at(&self, ky: usize, kx: usize, c: usize) -> f32 {
+        self.weights[(ky * self.kernel + kx) * self.padded + c]
+    }
+}
+
+/// Checks every length and shape the unsafe paths rely on.
+fn check(
+    input: &[f32],
+    in_shape: Shape,
+    weights: &DepthwiseWeights,
+    params: &DepthwiseParams,
+    out: &[f32],
+    out_shape: Shape,
+    channel_sums: Option<&[f32]>,
+) {
+    assert_eq!(
+        input.len(),
+        in_shape.len(),
+        "depthwise input does not fit {in_shape:?}"
+    );
+    assert_eq!(
+        out.len(),
+        out_shape.len(),
+        "depthwise output does not fit {out_shape:?}"
+    );
+    assert_eq!(
+        weights.kernel, params.kernel,
+        "depthwise weights are {0}×{0}, params say {1}",
+        weights.kernel, params.kernel
+    );
+    assert_eq!(
+        weights.channels, in_shape.c,
+        "depthwise weights have {} channels, input {}",
+        weights.channels, in_shape.c
+    );
+    assert_eq!(
+        params.output_shape(in_shape),
+        Some(out_shape),
+        "depthwise output shape does not match {params:?} on {in_shape:?}"
+    );
+    if let Some(sums) = channel_sums {
+        assert_eq!(
+            sums.len(),
+            in_shape.c,
+            "channel_sums must have one value per channel"
+        );
+    }
+}
+
+/// `out = act(dwconv(input) + bias)` with zero padding; `out_shape` must be
+/// `params.output_shape(in_shape)`.
+///
+/// If `channel_sums` is `Some`, it receives, per channel, the sum over all output pixels of the
+/// activated output (the squeeze-excitation global pool, fused into this pass). The sums are
+/// within about `1e-5` relative of the [`reference`] (accumulated per row in `f32`, across rows
+/// in `f64`); with several threads their last bits may depend on scheduling.
+///
+/// # Panics
+/// On any shape, length or channel mismatch.
+pub fn depthwise_conv(
+    isa: Isa,
+    input: &[f32],
+    in_shape: Shape,
+    weights: &DepthwiseWeights,
+    params: &DepthwiseParams,
+    out: &mut [f32],
+    out_shape: Shape,
+    activation: Activation,
+    mut channel_sums: Option<&mut [f32]>,
+) {
+    check(
+        input,
+        in_shape,
+        weights,
+        params,
+        out,
+        out_shape,
+        channel_sums.as_deref(),
+    );
+    if let Some(sums) = channel_sums.as_deref_mut() {
+        sums.fill(0.0);
+    }
+    if out_shape.is_empty() {
+        return;
+    }
+    let geo = Geometry {
+        in_h: in_shape.h,
+        in_w: in_shape.w,
+        c: in_shape.c,
+        out_h: out_shape.h,
+        out_w: out_shape.w,
+        k: params.kernel,
+        s: params.stride,
+        d: params.dilation,
+        p: params.padding,
+    };
+    let sums = channel_sums.map(Mutex::new);
+    let row_len = out_shape.w * out_shape.c;
+    let work = out_shape.len() * params.kernel * params.kernel;
+    let threads = rayon::current_num_threads();
+    if threads == 1 || work < (1 << 17) || out_shape.h == 1 {
+        band(isa, &geo, input, weights, out, 0, activation, sums.as_ref());
+        return;
+    }
+    let bands = (threads * 4).min(out_shape.h);
+    let rows_per_band = out_shape.h.div_ceil(bands);
+    out.par_chunks_mut(rows_per_band * row_len)
+        .enumerate()
+        .for_each(|(i, chunk)| {
+            band(
+                isa,
+                &geo,
+                input,
+                weights,
+                chunk,
+                i * rows_per_band,
+                activation,
+                sums.as_ref(),
+            );
+        });
+}
+
+/// Everything the row loops need about the convolution.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    in_h: usize,
+    in_w: usize,
+    c: usize,
+    out_h: usize,
+    out_w: usize,
+    k: usize,
+    s: usize,
+    d: usize,
+    p: usize,
+}
+
+impl Geometry {
+    /// Taps `[lo, hi)` of a filter starting at input coordinate `base` that fall inside
+    /// `[0, n)`.
+    #[inline(always)]
+    fn taps(&self, base: isize, n: usize) -> (usize, usize) {
+        let d = self.d as isize;
+        let lo = if base >= 0 { 0 } else { (-base + d - 1) / d };
+        let last = n as isize - 1 - base;
+        let hi = if last < 0 {
+            0
+        } else {
+            (last / d + 1).min(self.k as isize)
+        };
+        let lo = lo.min(self.k as isize);
+        (lo as usize, hi.max(lo) as usize)
+    }
+
+    /// Output columns `[lo, hi)` whose whole filter row lies inside the input.
+    fn interior_columns(&self) -> (usize, usize) {
+        let lo = self.p.div_ceil(self.s).min(self.out_w);
+        let reach = self.in_w as isize - 1 + self.p as isize - ((self.k - 1) * self.d) as isize;
+        let hi = if reach < 0 {
+            0
+        } else {
+            (reach as usize / self.s + 1).min(self.out_w)
+        };
+        (lo, hi.max(lo))
+    }
+}
+
+/// Computes output rows `[oy0, oy0 + out_band.len() / row_len)` on the ISA of `isa`.
+fn band(
+    isa: Isa,
+    geo: &Geometry,
+    input: &[f32],
+    weights: &DepthwiseWeights,
+    out_band: &mut [f32],
+    oy0: usize,
+    act: Activation,
+    sums: Option<&Mutex<&mut [f32]>>,
+) {
+    let rows = out_band.len() / (geo.out_w * geo.c);
+    assert!(oy0 + rows <= geo.out_h && rows * geo.out_w * geo.c == out_band.len());
+    match isa.level() {
+        #[cfg(target_arch = "x86_64")]
+        IsaLevel::Avx512 => {
+            // SAFETY: the `Isa` token proves AVX-512F/BW/DQ/VL and FMA; every slice length was
+            // checked against the geometry by `check` and the assertion above.
+            unsafe { band_avx512(geo, input, weights, out_band, oy0, rows, act, sums) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        IsaLevel::Avx2Fma => {
+            // SAFETY: the `Isa` token proves AVX2 and FMA; lengths checked as above.
+            unsafe { band_avx2(geo, input, weights, out_band, oy0, rows, act, sums) }
+        }
+        _ => {
+            // SAFETY: portable code; lengths checked as above.
+            unsafe {
+                band_generic::<simd::Portable>(geo, input, weights, out_band, oy0, rows, act, sums)
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
+unsafe fn band_avx512(
+    geo: &Geometry,
+    input: &[f32],
+    weights: &DepthwiseWeights,
+    out_band: &mut [f32],
+    oy0: usize,
+    rows: usize,
+    act: Activation,
+    sums: Option<&Mutex<&mut [f32]>>,
+) {
+    // SAFETY: forwarded contract of `band_generic`; AVX-512 is enabled here.
+    unsafe { band_generic::<simd::Avx512>(geo, input, weights, out_band, oy0, rows, act, sums) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn band_avx2(
+    geo: &Geometry,
+    input: &[f32],
+    weights: &DepthwiseWeights,
+    out_band: &mut [f32],
+    oy0: usize,
+    rows: usize,
+    act: Activation,
+    sums: Option<&Mutex<&mut [f32]>>,
+) {
+    // SAFETY: forwarded contract of `band_generic`; AVX2 and FMA are enabled here.
+    unsafe { band_generic::<simd::Avx2>(geo, input, weights, out_band, oy0, rows, act, sums) }
+}
+
+/// `f32` buffer aligned for any vector width.
+#[repr(C, align(64))]
+struct Aligned<const N: usize>([f32; N]);
+
+/// # Safety
+/// `S` must be supported by the CPU; `input` holds `in_h · in_w · c` values, `out_band` holds
+/// `rows` output rows starting at `oy0`, `weights` match `geo`.
+#[inline(always)]
+unsafe fn band_generic<S: Simd>(
+    geo: &Geometry,
+    input: &[f32],
+    weights: &DepthwiseWeights,
+    out_band: &mut [f32],
+    oy0: usize,
+    rows: usize,
+    act: Activation,
+    sums: Option<&Mutex<&mut [f32]>>,
+) {
+    let row_len = geo.out_w * geo.c;
+    let mut row_sums = Aligned([0.0f32; CHANNEL_BLOCK + CHANNEL_PAD]);
+    let mut band_sums = [0.0f64; CHANNEL_BLOCK];
+    for c0 in (0..geo.c).step_by(CHANNEL_BLOCK) {
+        let c1 = (c0 + CHANNEL_BLOCK).min(geo.c);
+        band_sums[..c1 - c0].fill(0.0);
+        for r in 0..rows {
+            let out_row = out_band[r * row_len..(r + 1) * row_len].as_mut_ptr();
+            if sums.is_some() {
+                row_sums.0[..c1 - c0].fill(0.0);
+                // SAFETY: contract of this function; `row_sums` has `c1 - c0` rounded up to a
+                // vector of room.
+                unsafe {
+                    row::<S, true>(
+                        geo,
+                        input.as_ptr(),
+                        weights,
+                        out_row,
+                        oy0 + r,
+                        c0,
+                        c1,
+                        act,
+                        row_sums.0.as_mut_ptr(),
+                    )
+                };
+                for (b, &s) in band_sums.iter_mut().zip(&row_sums.0[..c1 - c0]) {
+                    *b += f64::from(s);
+                }
+            } else {
+                // SAFETY: contract of this function; the sums pointer is never used.
+                unsafe {
+                    row::<S, false>(
+                        geo,
+                        input.as_ptr(),
+                        weights,
+                        out_row,
+                        oy0 + r,
+                        c0,
+                        c1,
+                        act,
+                        std::ptr::null_mut(),
+                    )
+                };
+            }
+        }
+        if let Some(sums) = sums {
+            let mut total = sums.lock().unwrap_or_else(|e| e.into_inner());
+            for (t, &b) in total[c0..c1].iter_mut().zip(&band_sums[..c1 - c0]) {
+                *t += b as f32;
+            }
+        }
+    }
+}
+
+/// One output row, channels `[c0, c1)`.
+///
+/// # Safety
+/// As [`band_generic`]; `out_row` points at the start of output row `oy`; with `SUMS`,
+/// `row_sums` is valid for `c1 - c0` values rounded up to a multiple of `S::LANES`.
+#[inline(always)]
+unsafe fn row<S: Simd, const SUMS: bool>(
+    geo: &Geometry,
+    input: *const f32,
+    weights: &DepthwiseWeights,
+    out_row: *mut f32,
+    oy: usize,
+    c0: usize,
+    c1: usize,
+    act: Activation,
+    row_sums: *mut f32,
+) {
+    let iy_base = (oy * geo.s) as isize - geo.p as isize;
+    let (ky_lo, ky_hi) = geo.taps(iy_base, geo.in_h);
+    let (x_lo, x_hi) = geo.interior_columns();
+    let px = |ox: usize| Pixel {
+        ix_base: (ox * geo.s) as isize - geo.p as isize,
+        // SAFETY: `ox < out_w`, inside the row.
+        out: unsafe { out_row.add(ox * geo.c) },
+    };
+    let taps = |ox: usize| geo.taps((ox * geo.s) as isize - geo.p as isize, geo.in_w);
+    let rows = (ky_lo, ky_hi);
+    // SAFETY: tap ranges are clipped to the input by `Geometry::taps`, or
+    // are the full filter on interior columns; pointers stay inside the row and buffers.
+    unsafe {
+        for ox in 0..x_lo {
+            pixels::<S, SUMS, 1>(
+                geo,
+                input,
+                weights,
+                iy_base,
+                rows,
+                taps(ox),
+                [px(ox)],
+                c0,
+                c1,
+                act,
+                row_sums,
+            );
+        }
+        let mut ox = x_lo;
+        while ox + 4 <= x_hi {
+            let block = [px(ox), px(ox + 1), px(ox + 2), px(ox + 3)];
+            pixels::<S, SUMS, 4>(
+                geo,
+                input,
+                weights,
+                iy_base,
+                rows,
+                (0, geo.k),
+                block,
+                c0,
+                c1,
+                act,
+                row_sums,
+            );
+            ox += 4;
+        }
+        while ox < x_hi {
+            pixels::<S, SUMS, 1>(
+                geo,
+                input,
+                weights,
+                iy_base,
+                rows,
+                (0, geo.k),
+                [px(ox)],
+                c0,
+                c1,
+                act,
+                row_sums,
+            );
+            ox += 1;
+        }
+        for ox in x_hi.max(x_lo)..geo.out_w {
+            pixels::<S, SUMS, 1>(
+                geo,
+                input,
+                weights,
+                iy_base,
+                rows,
+                taps(ox),
+                [px(ox)],
+                c0,
+                c1,
+                act,
+                row_sums,
+            );
+        }
+    }
+}
+
+/// An output pixel: where its filter starts horizontally and where it is stored.
+#[derive(Clone, Copy)]
+struct Pixel {
+    ix_base: isize,
+    out: *mut f32,
+}
+
+/// `P` output pixels of one row sharing the tap ranges `rows` × `cols`, channels `[c0, c1)`.
+///
+/// # Safety
+/// Every tap in the ranges is inside the input for every pixel; see [`row`].
+#[inline(always)]
+unsafe fn pixels<S: Simd, const SUMS: bool, const P: usize>(
+    geo: &Geometry,
+    input: *const f32,
+    weights: &DepthwiseWeights,
+    iy_base: isize,
+    (ky_lo, ky_hi): (usize, usize),
+    (kx_lo, kx_hi): (usize, usize),
+    px: [Pixel; P],
+    c0: usize,
+    c1: usize,
+    act: Activation,
+    row_sums: *mut f32,
+) {
+    let c = geo.c;
+    let k = geo.k;
+    let cp = weights.padded;
+    let w = weights.weights.as_ptr();
+    let b = weights.bias.as_ptr();
+    // SAFETY: see the function contract; weights and bias are padded to a
+    // multiple of 16 ≥ any vector, so full loads from them at `cv < c1` are in bounds.
+    unsafe {
+        // Offsets of each pixel's first tap column, in values.
+        let x_off: [isize; P] = std::array::from_fn(|i| px[i].ix_base * c as isize);
+        let mut cv = c0;
+        while cv < c1 {
+            let n = (c1 - cv).min(S::LANES);
+            let full = n == S::LANES;
+            let mut acc = [S::load(b.add(cv)); P];
+            for ky in ky_lo..ky_hi {
+                let iy = (iy_base + (ky * geo.d) as isize) as usize;
+                let row_ptr = input.add(iy * geo.in_w * c + cv);
+                let w_row = w.add(ky * k * cp + cv);
+                for kx in kx_lo..kx_hi {
+                    let wv = S::load(w_row.add(kx * cp));
+                    let tap = (kx * geo.d * c) as isize;
+                    for i in 0..P {
+                        let p = row_ptr.offset(x_off[i] + tap);
+                        let x = if full { S::load(p) } else { S::load_part(p, n) };
+                        acc[i] = S::fma(x, wv, acc[i]);
+                    }
+                }
+            }
+            for i in 0..P {
+                let y = simd::activate::<S>(acc[i], act, false);
+                let o = px[i].out.add(cv);
+                if full {
+                    S::store(o, y);
+                } else {
+                    S::store_part(o, y, n);
+                }
+                if SUMS {
+                    let s = row_sums.add(cv - c0);
+                    S::store(s, S::add(S::load(s), y));
+                }
+            }
+            cv += S::LANES;
+        }
+    }
+}
+
+/// Plain scalar definitions the fast paths are tested against.
+pub mod reference {
+    use super::*;
+
+    /// Scalar depthwise convolution; same contract as [`depthwise_conv`](super::depthwise_conv).
+    /// Accumulates `bias + Σ x·w` in `f32` in tap order (`ky`, then `kx`); the channel sums in
+    /// `f64`.
+    pub fn depthwise_conv(
+        input: &[f32],
+        in_shape: Shape,
+        weights: &DepthwiseWeights,
+        params: &DepthwiseParams,
+        out: &mut [f32],
+        out_shape: Shape,
+        activation: Activation,
+        channel_sums: Option<&mut [f32]>,
+    ) {
+        check(
+            input,
+            in_shape,
+            weights,
+            params,
+            out,
+            out_shape,
+            channel_sums.as_deref(),
+        );
+        let (k, s, d, p) = (
+            params.kernel,
+            params.stride,
+            params.dilation,
+            params.padding,
+        );
+        let c_n = in_shape.c;
+        let mut sums = vec![0.0f64; c_n];
+        for oy in 0..out_shape.h {
+            for ox in 0..out_shape.w {
+                for c in 0..c_n {
+                    let mut acc = weights.bias[c];
+                    for ky in 0..k {
+                        let iy = (oy * s + ky * d) as isize - p as isize;
+                        if iy < 0 || iy >= in_shape.h as isize {
+                            continue;
+                        }
+                        for kx in 0..k {
+                            let ix = (ox * s + kx * d) as isize - p as isize;
+                            if ix < 0 || ix >= in_shape.w as isize {
+                                continue;
+                            }
+                            let x = input[(iy as usize * in_shape.w + ix as usize) * c_n + c];
+                            acc += x * weights.at(ky, kx, c);
+                        }
+                    }
+                    let y = activation.apply(acc);
+                    out[(oy * out_shape.w + ox) * c_n + c] = y;
+                    sums[c] += f64::from(y);
+                }
+            }
+        }
+        if let Some(out_sums) = channel_sums {
+            for (o, s) in out_sums.iter_mut().zip(sums) {
+                *o = s as f32;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        // Deterministic pseudo-random values in [-2, 2).
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((state >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
+            })
+            .collect()
+    }
+
+    /// Runs every supported ISA against the reference; tolerance `1e-5 · Σ|terms|` per output
+    /// (and per channel sum, `1e-5 · Σ|outputs|`).
+    fn check_all(in_shape: Shape, params: DepthwiseParams, act: Activation, bias: bool, seed: u64) {
+        let Some(out_shape) = params.output_shape(in_shape) else {
+            return;
+        };
+        let c = in_shape.c;
+        let k = params.kernel;
+        let input = values(in_shape.len(), seed);
+        let w = values(c * k * k, seed ^ 0x5555);
+        let b = values(c, seed ^ 0xaaaa);
+        let weights = DepthwiseWeights::from_pytorch(c, k, &w, bias.then_some(&b[..]));
+        let mut expected = vec![0.0; out_shape.len()];
+        let mut expected_sums = vec![0.0; c];
+        reference::depthwise_conv(
+            &input,
+            in_shape,
+            &weights,
+            &params,
+            &mut expected,
+            out_shape,
+            act,
+            Some(&mut expected_sums),
+        );
+        // Magnitudes: the same convolution on absolute values bounds the rounding error.
+        let abs_in: Vec<f32> = input.iter().map(|v| v.abs()).collect();
+        let abs_w: Vec<f32> = w.iter().map(|v| v.abs()).collect();
+        let abs_b: Vec<f32> = b.iter().map(|v| v.abs()).collect();
+        let abs_weights = DepthwiseWeights::from_pytorch(c, k, &abs_w, bias.then_some(&abs_b[..]));
+        let mut magnitude = vec![0.0; out_shape.len()];
+        let mut abs_sums = vec![0.0; c];
+        reference::depthwise_conv(
+            &abs_in,
+            in_shape,
+            &abs_weights,
+            &params,
+            &mut magnitude,
+            out_shape,
+            Activation::None,
+            None,
+        );
+        for (p, m) in magnitude.iter().enumerate() {
+            abs_sums[p % c] += 2.0 * m + 1.0;
+        }
+        for isa in Isa::all_supported() {
+            for with_sums in [false, true] {
+                let mut out = vec![f32::NAN; out_shape.len()];
+                let mut sums = vec![f32::NAN; c];
+                depthwise_conv(
+                    isa,
+                    &input,
+                    in_shape,
+                    &weights,
+                    &params,
+                    &mut out,
+                    out_shape,
+                    act,
+                    with_sums.then_some(&mut sums[..]),
+                );
+                for i in 0..out.len() {
+                    let tol = 2e-6 * magnitude[i] + 5e-7;
+                    assert!(
+                        (out[i] - expected[i]).abs() <= tol,
+                        "{isa:?} {in_shape:?} {params:?} {act:?}: out[{i}] = {} vs {}",
+                        out[i],
+                        expected[i]
+                    );
+                }
+                if with_sums {
+                    for ch in 0..c {
+                        let tol = 1e-5 * abs_sums[ch];
+                        assert!(
+                            (sums[ch] - expected_sums[ch]).abs() <= tol,
+                            "{isa:?} {in_shape:?} {params:?}: sum[{ch}] = {} vs {}",
+                            sums[ch],
+                            expected_sums[ch]
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn output_shape_matches_pytorch() {
+        let p = DepthwiseParams {
+            kernel: 3,
+            stride: 2,
+            padding: 1,
+            dilation: 1,
+        };
+        assert_eq!(
+            p.output_shape(Shape::new(604, 960, 16)),
+            Some(Shape::new(302, 480, 16))
+        );
+        assert_eq!(
+            p.output_shape(Shape::new(151, 240, 8)),
+            Some(Shape::new(76, 120, 8))
+        );
+        let p = DepthwiseParams {
+            kernel: 5,
+            stride: 1,
+            padding: 4,
+            dilation: 2,
+        };
+        assert_eq!(
+            p.output_shape(Shape::new(38, 60, 960)),
+            Some(Shape::new(38, 60, 960))
+        );
+        let p = DepthwiseParams {
+            kernel: 5,
+            stride: 1,
+            padding: 0,
+            dilation: 1,
+        };
+        assert_eq!(p.output_shape(Shape::new(4, 9, 1)), None);
+        let p = DepthwiseParams {
+            kernel: 3,
+            stride: 0,
+            padding: 0,
+            dilation: 1,
+        };
+        assert_eq!(p.output_shape(Shape::new(4, 9, 1)), None);
+    }
+
+    #[test]
+    fn from_pytorch_layout() {
+        // channel 1, tap (ky=0, kx=2) is weight[1*9 + 2].
+        let w: Vec<f32> = (0..18).map(|i| i as f32).collect();
+        let dw = DepthwiseWeights::from_pytorch(2, 3, &w, None);
+        assert_eq!(dw.at(0, 2, 1), 11.0);
+        assert_eq!(dw.at(2, 1, 0), 7.0);
+        assert_eq!((dw.channels(), dw.kernel()), (2, 3));
+    }
+
+    #[test]
+    fn mobilenet_like_shapes() {
+        let cases = [
+            (Shape::new(9, 17, 16), 3, 1, 1, 1),
+            (Shape::new(10, 13, 64), 3, 2, 1, 1),
+            (Shape::new(11, 9, 72), 5, 2, 2, 1),
+            (Shape::new(8, 12, 120), 5, 1, 2, 1),
+            (Shape::new(7, 9, 184), 3, 1, 1, 1),
+            (Shape::new(9, 11, 200), 5, 1, 4, 2),
+        ];
+        for (i, (shape, k, s, p, d)) in cases.into_iter().enumerate() {
+            let params = DepthwiseParams {
+                kernel: k,
+                stride: s,
+                padding: p,
+                dilation: d,
+            };
+            check_all(shape, params, Activation::Hardswish, true, i as u64);
+            check_all(shape, params, Activation::Relu, false, i as u64 + 100);
+        }
+    }
+
+    #[test]
+    fn parallel_bands_match() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let params = DepthwiseParams {
+                kernel: 3,
+                stride: 1,
+                padding: 1,
+                dilation: 1,
+            };
+            check_all(
+                Shape::new(67, 65, 40),
+                params,
+                Activation::Hardswish,
+                true,
+                7,
+            );
+            let params = DepthwiseParams {
+                kernel: 5,
+                stride: 2,
+                padding: 2,
+                dilation: 1,
+            };
+            check_all(Shape::new(63, 70, 72), params, Activation::None, true, 8);
+        });
+    }
+
+    #[test]
+    fn more_channels_than_a_block() {
+        let params = DepthwiseParams {
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+            dilation: 1,
+        };
+        check_all(
+            Shape::new(3, 5, CHANNEL_BLOCK + 24),
+            params,
+            Activation::Relu,
+            true,
+            9,
+        );
+    }
+
+    #[test]
+    fn filter_larger_than_input() {
+        // Every tap of some pixels falls outside: the output is act(bias).
+        let params = DepthwiseParams {
+            kernel: 5,
+            stride: 1,
+            padding: 4,
+            dilation: 2,
+        };
+        check_all(Shape::new(1, 1, 3), params, Activation::Hardswish, true, 10);
+        check_all(Shape::new(3, 1, 7), params, Activation::Sigmoid, true, 11);
+    }
+
+    fn activation() -> impl Strategy<Value = Activation> {
+        prop_oneof![
+            Just(Activation::None),
+            Just(Activation::Relu),
+            Just(Activation::Hardswish),
+            Just(Activation::Hardsigmoid),
+            Just(Activation::Sigmoid),
+            Just(Activation::LeakyRelu(0.1)),
+        ]
+    }
+
+    fn size() -> impl Strategy<Value = usize> {
+        prop_oneof![
+            Just(1usize),
+            Just(3),
+            Just(7),
+            Just(63),
+            Just(65),
+            1usize..20
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+        #[test]
+        fn matches_reference(
+            h in size(),
+            w in size(),
+            c in prop_oneof![Just(1usize), Just(3), Just(7), Just(8), Just(16), Just(63), Just(65), 1usize..40],
+            kernel in prop_oneof![Just(1usize), Just(3), Just(5), Just(2)],
+            stride in 1usize..=3,
+            padding in 0usize..=4,
+            dilation in 1usize..=3,
+            act in activation(),
+            bias in any::<bool>(),
+            seed in any::<u64>(),
+        ) {
+            // Keep each case small enough to stay fast.
+            prop_assume!(h * w * c <= 40_000);
+            let params = DepthwiseParams { kernel, stride, padding, dilation };
+            check_all(Shape::new(h, w, c), params, act, bias, seed);
+        }
+    }
+}
