@@ -37,7 +37,11 @@ impl Shape {
 
     /// The same spatial size with `c` channels.
     pub const fn with_channels(self, c: usize) -> Shape {
-        Shape { h: self.h, w: self.w, c }
+        Shape {
+            h: self.h,
+            w: self.w,
+            c,
+        }
     }
 }
 
@@ -60,7 +64,11 @@ impl Tensor {
     /// # Panics
     /// If `data.len() != shape.len()`.
     pub fn from_vec(shape: Shape, data: Vec<f32>) -> Tensor {
-        assert_eq!(data.len(), shape.len(), "tensor data does not fit {shape:?}");
+        assert_eq!(
+            data.len(),
+            shape.len(),
+            "tensor data does not fit {shape:?}"
+        );
         Tensor {
             data: Array3::from_shape_vec((shape.h, shape.w, shape.c), data)
                 .expect("length checked above"),
@@ -69,7 +77,11 @@ impl Tensor {
 
     /// Converts from NCHW (PyTorch's layout, batch 1): `data[c][h][w]`.
     pub fn from_nchw(shape: Shape, data: &[f32]) -> Tensor {
-        assert_eq!(data.len(), shape.len(), "tensor data does not fit {shape:?}");
+        assert_eq!(
+            data.len(),
+            shape.len(),
+            "tensor data does not fit {shape:?}"
+        );
         let mut out = Tensor::zeros(shape);
         let dst = out.as_mut_slice();
         for c in 0..shape.c {
@@ -131,8 +143,8 @@ impl Tensor {
         }
         let mut data = std::mem::take(&mut self.data).into_raw_vec_and_offset().0;
         data.resize(shape.len(), 0.0);
-        self.data = Array3::from_shape_vec((shape.h, shape.w, shape.c), data)
-            .expect("length set above");
+        self.data =
+            Array3::from_shape_vec((shape.h, shape.w, shape.c), data).expect("length set above");
     }
 }
 

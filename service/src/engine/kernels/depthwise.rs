@@ -23,6 +23,9 @@ const CHANNEL_PAD: usize = 16;
 /// Channels handled per pass over a row band (bounds the stack buffers of the fused sums).
 const CHANNEL_BLOCK: usize = 1024;
 
+/// Channels computed together along a row (a multiple of 16).
+const CHANNEL_TILE: usize = 64;
+
 /// Geometry of a depthwise convolution.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct DepthwiseParams {
@@ -454,73 +457,83 @@ unsafe fn row<S: Simd, const SUMS: bool>(
     };
     let taps = |ox: usize| geo.taps((ox * geo.s) as isize - geo.p as isize, geo.in_w);
     let rows = (ky_lo, ky_hi);
-    // SAFETY: tap ranges are clipped to the input by `Geometry::taps`, or
-    // are the full filter on interior columns; pointers stay inside the row and buffers.
-    unsafe {
-        for ox in 0..x_lo {
-            pixels::<S, SUMS, 1>(
-                geo,
-                input,
-                weights,
-                iy_base,
-                rows,
-                taps(ox),
-                [px(ox)],
-                c0,
-                c1,
-                act,
-                row_sums,
-            );
+    // Channel tiles keep the filter window of a few adjacent pixels in L1 as the block slides
+    // along the row (the whole row of all channels may not even fit L2).
+    let mut t0 = c0;
+    while t0 < c1 {
+        let t1 = (t0 + CHANNEL_TILE).min(c1);
+        // Only dereferenced with `SUMS`, where it stays inside the row sums buffer.
+        let row_sums = row_sums.wrapping_add(t0 - c0);
+        let (c0, c1) = (t0, t1);
+        // SAFETY: tap ranges are clipped to the input by `Geometry::taps`, or
+        // are the full filter on interior columns; pointers stay inside the row and buffers.
+        unsafe {
+            for ox in 0..x_lo {
+                pixels::<S, SUMS, 1>(
+                    geo,
+                    input,
+                    weights,
+                    iy_base,
+                    rows,
+                    taps(ox),
+                    [px(ox)],
+                    c0,
+                    c1,
+                    act,
+                    row_sums,
+                );
+            }
+            let mut ox = x_lo;
+            while ox + 4 <= x_hi {
+                let block = [px(ox), px(ox + 1), px(ox + 2), px(ox + 3)];
+                pixels::<S, SUMS, 4>(
+                    geo,
+                    input,
+                    weights,
+                    iy_base,
+                    rows,
+                    (0, geo.k),
+                    block,
+                    c0,
+                    c1,
+                    act,
+                    row_sums,
+                );
+                ox += 4;
+            }
+            while ox < x_hi {
+                pixels::<S, SUMS, 1>(
+                    geo,
+                    input,
+                    weights,
+                    iy_base,
+                    rows,
+                    (0, geo.k),
+                    [px(ox)],
+                    c0,
+                    c1,
+                    act,
+                    row_sums,
+                );
+                ox += 1;
+            }
+            for ox in x_hi.max(x_lo)..geo.out_w {
+                pixels::<S, SUMS, 1>(
+                    geo,
+                    input,
+                    weights,
+                    iy_base,
+                    rows,
+                    taps(ox),
+                    [px(ox)],
+                    c0,
+                    c1,
+                    act,
+                    row_sums,
+                );
+            }
         }
-        let mut ox = x_lo;
-        while ox + 4 <= x_hi {
-            let block = [px(ox), px(ox + 1), px(ox + 2), px(ox + 3)];
-            pixels::<S, SUMS, 4>(
-                geo,
-                input,
-                weights,
-                iy_base,
-                rows,
-                (0, geo.k),
-                block,
-                c0,
-                c1,
-                act,
-                row_sums,
-            );
-            ox += 4;
-        }
-        while ox < x_hi {
-            pixels::<S, SUMS, 1>(
-                geo,
-                input,
-                weights,
-                iy_base,
-                rows,
-                (0, geo.k),
-                [px(ox)],
-                c0,
-                c1,
-                act,
-                row_sums,
-            );
-            ox += 1;
-        }
-        for ox in x_hi.max(x_lo)..geo.out_w {
-            pixels::<S, SUMS, 1>(
-                geo,
-                input,
-                weights,
-                iy_base,
-                rows,
-                taps(ox),
-                [px(ox)],
-                c0,
-                c1,
-                act,
-                row_sums,
-            );
-        }
+        t0 = t1;
     }
 }
 
