@@ -469,7 +469,7 @@ unsafe fn row<S: Simd, const SUMS: bool>(
         // are the full filter on interior columns; pointers stay inside the row and buffers.
         unsafe {
             for ox in 0..x_lo {
-                pixels::<S, SUMS, 1>(
+                pixels::<S, SUMS, 1, 0>(
                     geo,
                     input,
                     weights,
@@ -486,23 +486,22 @@ unsafe fn row<S: Simd, const SUMS: bool>(
             let mut ox = x_lo;
             while ox + 4 <= x_hi {
                 let block = [px(ox), px(ox + 1), px(ox + 2), px(ox + 3)];
-                pixels::<S, SUMS, 4>(
-                    geo,
-                    input,
-                    weights,
-                    iy_base,
-                    rows,
-                    (0, geo.k),
-                    block,
-                    c0,
-                    c1,
-                    act,
-                    row_sums,
-                );
+                let full = (0, geo.k);
+                match geo.k {
+                    3 => pixels::<S, SUMS, 4, 3>(
+                        geo, input, weights, iy_base, rows, full, block, c0, c1, act, row_sums,
+                    ),
+                    5 => pixels::<S, SUMS, 4, 5>(
+                        geo, input, weights, iy_base, rows, full, block, c0, c1, act, row_sums,
+                    ),
+                    _ => pixels::<S, SUMS, 4, 0>(
+                        geo, input, weights, iy_base, rows, full, block, c0, c1, act, row_sums,
+                    ),
+                }
                 ox += 4;
             }
             while ox < x_hi {
-                pixels::<S, SUMS, 1>(
+                pixels::<S, SUMS, 1, 0>(
                     geo,
                     input,
                     weights,
@@ -518,7 +517,7 @@ unsafe fn row<S: Simd, const SUMS: bool>(
                 ox += 1;
             }
             for ox in x_hi.max(x_lo)..geo.out_w {
-                pixels::<S, SUMS, 1>(
+                pixels::<S, SUMS, 1, 0>(
                     geo,
                     input,
                     weights,
@@ -545,11 +544,12 @@ struct Pixel {
 }
 
 /// `P` output pixels of one row sharing the tap ranges `rows` × `cols`, channels `[c0, c1)`.
+/// `KX > 0` promises `cols == (0, KX)`, so the tap loop is unrolled at compile time.
 ///
 /// # Safety
 /// Every tap in the ranges is inside the input for every pixel; see [`row`].
 #[inline(always)]
-unsafe fn pixels<S: Simd, const SUMS: bool, const P: usize>(
+unsafe fn pixels<S: Simd, const SUMS: bool, const P: usize, const KX: usize>(
     geo: &Geometry,
     input: *const f32,
     weights: &DepthwiseWeights,
@@ -581,6 +581,7 @@ unsafe fn pixels<S: Simd, const SUMS: bool, const P: usize>(
                 let iy = (iy_base + (ky * geo.d) as isize) as usize;
                 let row_ptr = input.add(iy * geo.in_w * c + cv);
                 let w_row = w.add(ky * k * cp + cv);
+                let (kx_lo, kx_hi) = if KX > 0 { (0, KX) } else { (kx_lo, kx_hi) };
                 for kx in kx_lo..kx_hi {
                     let wv = S::load(w_row.add(kx * cp));
                     let tap = (kx * geo.d * c) as isize;
