@@ -103,11 +103,13 @@ pub fn read_rgb_png(path: impl AsRef<Path>) -> Result<RgbImage, PngError> {
             });
         }
     };
-    let size = reader.output_buffer_size().ok_or_else(|| PngError::Unsupported {
-        path: path.to_path_buf(),
-        color,
-        depth,
-    })?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| PngError::Unsupported {
+            path: path.to_path_buf(),
+            color,
+            depth,
+        })?;
     let mut buf = vec![0u8; size];
     let frame = reader.next_frame(&mut buf).map_err(decode_err)?;
     let (width, height) = (frame.width as usize, frame.height as usize);
@@ -154,8 +156,18 @@ pub fn write_label_png(
     width: usize,
     height: usize,
 ) -> Result<(), PngError> {
-    assert_eq!(labels.len(), width * height, "label map does not fit {width}×{height}");
-    write_png(path.as_ref(), width, height, png::ColorType::Grayscale, labels)
+    assert_eq!(
+        labels.len(),
+        width * height,
+        "label map does not fit {width}×{height}"
+    );
+    write_png(
+        path.as_ref(),
+        width,
+        height,
+        png::ColorType::Grayscale,
+        labels,
+    )
 }
 
 /// Blends the class colours over the image, half and half, and writes an RGB PNG.
@@ -165,12 +177,22 @@ pub fn write_overlay_png(
     labels: &[u8],
 ) -> Result<(), PngError> {
     let overlay = overlay(image, labels);
-    write_png(path.as_ref(), image.width, image.height, png::ColorType::Rgb, &overlay)
+    write_png(
+        path.as_ref(),
+        image.width,
+        image.height,
+        png::ColorType::Rgb,
+        &overlay,
+    )
 }
 
 /// The image with each pixel blended half and half with its class colour.
 pub fn overlay(image: &RgbImage, labels: &[u8]) -> Vec<u8> {
-    assert_eq!(labels.len(), image.width * image.height, "label map does not fit the image");
+    assert_eq!(
+        labels.len(),
+        image.width * image.height,
+        "label map does not fit the image"
+    );
     image
         .data
         .chunks_exact(3)
@@ -201,12 +223,20 @@ mod tests {
         let gray = dir.join("labels.png");
         write_label_png(&gray, &[0, 1, 2, 3, 4, 5], 3, 2).unwrap();
         let err = read_rgb_png(&gray).unwrap_err().to_string();
-        assert!(err.contains("Grayscale") && err.contains("labels.png"), "{err}");
+        assert!(
+            err.contains("Grayscale") && err.contains("labels.png"),
+            "{err}"
+        );
 
-        let missing = read_rgb_png(dir.join("missing.png")).unwrap_err().to_string();
+        let missing = read_rgb_png(dir.join("missing.png"))
+            .unwrap_err()
+            .to_string();
         assert!(missing.contains("missing.png"), "{missing}");
         std::fs::write(dir.join("junk.png"), b"not a png").unwrap();
-        assert!(matches!(read_rgb_png(dir.join("junk.png")), Err(PngError::Decode { .. })));
+        assert!(matches!(
+            read_rgb_png(dir.join("junk.png")),
+            Err(PngError::Decode { .. })
+        ));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

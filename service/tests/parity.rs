@@ -45,7 +45,11 @@ fn read_tensor(bytes: &[u8], name: &str) -> (Vec<f32>, Vec<usize>) {
 
 /// NCHW `[1, c, h, w]` → NHWC tensor.
 fn nchw_tensor(values: &[f32], shape: &[usize]) -> Tensor {
-    assert_eq!(shape.len(), 4, "expected an NCHW tensor, got shape {shape:?}");
+    assert_eq!(
+        shape.len(),
+        4,
+        "expected an NCHW tensor, got shape {shape:?}"
+    );
     Tensor::from_nchw(Shape::new(shape[2], shape[3], shape[1]), values)
 }
 
@@ -78,12 +82,16 @@ fn images() -> Vec<(String, PathBuf, PathBuf)> {
             (path.extension()? == "png" && stem.starts_with("img_")).then_some((stem, path))
         })
         .map(|(stem, png)| {
-            let expected = fixtures().join(format!("expected_{}.safetensors", &stem["img_".len()..]));
+            let expected =
+                fixtures().join(format!("expected_{}.safetensors", &stem["img_".len()..]));
             (stem, png, expected)
         })
         .collect();
     found.sort();
-    assert!(found.len() >= 3, "expected at least three fixture images, found {found:?}");
+    assert!(
+        found.len() >= 3,
+        "expected at least three fixture images, found {found:?}"
+    );
     found
 }
 
@@ -91,15 +99,26 @@ fn run_parity(isa: Isa) {
     let file = WeightFile::open(fixtures().join("weights.safetensors")).unwrap();
     let model = LrasppMobileNetV3::from_file(&file).unwrap();
     assert_eq!(model.num_classes(), 6);
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
     for (name, png, expected_path) in images() {
         let image = read_rgb_png(&png).unwrap();
         let expected = std::fs::read(&expected_path)
             .unwrap_or_else(|e| panic!("{}: {e}", expected_path.display()));
         let mut ws = model.workspace(image.height, image.width);
         let mut labels = vec![0u8; image.width * image.height];
-        pool.install(|| model.segment(isa, image.view().unwrap(), &mut ws, &mut labels, image.width))
-            .unwrap();
+        pool.install(|| {
+            model.segment(
+                isa,
+                image.view().unwrap(),
+                &mut ws,
+                &mut labels,
+                image.width,
+            )
+        })
+        .unwrap();
 
         let (logits, logits_shape) = ws.logits();
         let (exp_values, exp_shape) = read_tensor(&expected, "logits");
@@ -112,12 +131,24 @@ fn run_parity(isa: Isa) {
             cmp.max_abs,
             cmp.rel_l2
         );
-        assert!(cmp.max_abs <= MAX_ABS, "{name}: max |Δlogit| {} > {MAX_ABS}", cmp.max_abs);
-        assert!(cmp.rel_l2 <= MAX_REL_L2, "{name}: relative L2 {} > {MAX_REL_L2}", cmp.rel_l2);
+        assert!(
+            cmp.max_abs <= MAX_ABS,
+            "{name}: max |Δlogit| {} > {MAX_ABS}",
+            cmp.max_abs
+        );
+        assert!(
+            cmp.rel_l2 <= MAX_REL_L2,
+            "{name}: relative L2 {} > {MAX_REL_L2}",
+            cmp.rel_l2
+        );
 
         let (exp_labels, label_shape) = read_tensor(&expected, "labels");
         let (margin, _) = read_tensor(&expected, "margin");
-        assert_eq!(label_shape, vec![image.height, image.width], "{name}: labels shape");
+        assert_eq!(
+            label_shape,
+            vec![image.height, image.width],
+            "{name}: labels shape"
+        );
         let tie_margin = 2.0 * cmp.max_abs + 1e-6;
         let mut ties = 0;
         for (i, (&got, &want)) in labels.iter().zip(&exp_labels).enumerate() {
@@ -160,7 +191,10 @@ fn every_backbone_stage_matches_pytorch() {
         let (got, got_shape) = ws.backbone().feature(index);
         assert_eq!(got_shape, want.shape(), "features.{index}: shape");
         let cmp = compare(got, want.as_slice());
-        eprintln!("features.{index}: max|Δ| = {:.3e}, rel L2 = {:.3e}", cmp.max_abs, cmp.rel_l2);
+        eprintln!(
+            "features.{index}: max|Δ| = {:.3e}, rel L2 = {:.3e}",
+            cmp.max_abs, cmp.rel_l2
+        );
         assert!(
             cmp.rel_l2 <= MAX_REL_L2,
             "features.{index} diverges: rel L2 {} (max |Δ| {})",
@@ -184,7 +218,8 @@ fn corrupt_or_mismatched_weight_files_are_errors_naming_the_problem() {
         .map(|(name, view)| (name.to_string(), view))
         .collect();
     let load = |name: &str, entries: Vec<(String, safetensors::tensor::TensorView<'_>)>| {
-        let file = WeightFile::from_bytes(name, safetensors::serialize(entries, None).unwrap()).unwrap();
+        let file =
+            WeightFile::from_bytes(name, safetensors::serialize(entries, None).unwrap()).unwrap();
         LrasppMobileNetV3::from_file(&file).unwrap_err().to_string()
     };
 
@@ -194,25 +229,34 @@ fn corrupt_or_mismatched_weight_files_are_errors_naming_the_problem() {
         .cloned()
         .collect();
     let err = load("missing.safetensors", missing);
-    assert!(err.contains("missing tensor `backbone.5.block.2.fc1.bias`"), "{err}");
+    assert!(
+        err.contains("missing tensor `backbone.5.block.2.fc1.bias`"),
+        "{err}"
+    );
 
     let mut extra = all.clone();
     let bias = tensors.tensor("classifier.low_classifier.bias").unwrap();
     extra.push(("classifier.extra.bias".to_string(), bias));
     let err = load("extra.safetensors", extra);
-    assert!(err.contains("unexpected") && err.contains("classifier.extra.bias"), "{err}");
+    assert!(
+        err.contains("unexpected") && err.contains("classifier.extra.bias"),
+        "{err}"
+    );
 
     // The 1280-channel head of the classification model instead of the 960 one.
     let wrong = vec![0u8; 2 * 1280 * 160];
     let mut misshaped = all.clone();
     for (name, view) in &mut misshaped {
         if name == "backbone.16.0.weight" {
-            *view = safetensors::tensor::TensorView::new(Dtype::F16, vec![1280, 160, 1, 1], &wrong).unwrap();
+            *view = safetensors::tensor::TensorView::new(Dtype::F16, vec![1280, 160, 1, 1], &wrong)
+                .unwrap();
         }
     }
     let err = load("misshaped.safetensors", misshaped);
     assert!(
-        err.contains("backbone.16.0.weight") && err.contains("[1280, 160, 1, 1]") && err.contains("[960, 160, 1, 1]"),
+        err.contains("backbone.16.0.weight")
+            && err.contains("[1280, 160, 1, 1]")
+            && err.contains("[960, 160, 1, 1]"),
         "{err}"
     );
 }

@@ -12,7 +12,11 @@ use semshare_service::image::{read_rgb_png, write_label_png, write_overlay_png};
 use semshare_service::model::LrasppMobileNetV3;
 
 #[derive(Debug, Parser)]
-#[command(name = "semshared", version, about = "semshare: dual-camera scene parsing with shared semantics")]
+#[command(
+    name = "semshared",
+    version,
+    about = "semshare: dual-camera scene parsing with shared semantics"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -76,7 +80,9 @@ fn infer(args: &InferArgs) -> Result<()> {
     let file = WeightFile::open(&args.weights)?;
     let model = LrasppMobileNetV3::from_file(&file)?;
     let image = read_rgb_png(&args.image)?;
-    let view = image.view().with_context(|| format!("{}", args.image.display()))?;
+    let view = image
+        .view()
+        .with_context(|| format!("{}", args.image.display()))?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads as usize)
         .build()

@@ -30,7 +30,9 @@ pub enum ImageViewError {
         min: usize,
     },
     /// The buffer ends before the last row.
-    #[error("image of {width}×{height} with row stride {row_stride} B needs {needed} B, buffer has {len} B")]
+    #[error(
+        "image of {width}×{height} with row stride {row_stride} B needs {needed} B, buffer has {len} B"
+    )]
     BufferTooShort {
         /// Columns.
         width: usize,
@@ -84,7 +86,11 @@ impl<'a> Rgb8Image<'a> {
     }
 
     /// A tightly packed image (`row_stride = 3 · width`).
-    pub fn packed(data: &'a [u8], width: usize, height: usize) -> Result<Rgb8Image<'a>, ImageViewError> {
+    pub fn packed(
+        data: &'a [u8],
+        width: usize,
+        height: usize,
+    ) -> Result<Rgb8Image<'a>, ImageViewError> {
         Rgb8Image::new(data, width, height, width.saturating_mul(3))
     }
 
@@ -126,13 +132,23 @@ mod tests {
         assert!(Rgb8Image::new(&data, 4, 2, 13).is_ok());
         assert_eq!(
             Rgb8Image::new(&data, 4, 2, 11).unwrap_err(),
-            ImageViewError::StrideTooSmall { row_stride: 11, min: 12 }
+            ImageViewError::StrideTooSmall {
+                row_stride: 11,
+                min: 12
+            }
         );
         assert!(matches!(
             Rgb8Image::new(&data, 4, 3, 12),
-            Err(ImageViewError::BufferTooShort { needed: 36, len: 26, .. })
+            Err(ImageViewError::BufferTooShort {
+                needed: 36,
+                len: 26,
+                ..
+            })
         ));
-        assert!(matches!(Rgb8Image::packed(&data, 0, 2), Err(ImageViewError::Empty { .. })));
+        assert!(matches!(
+            Rgb8Image::packed(&data, 0, 2),
+            Err(ImageViewError::Empty { .. })
+        ));
         assert!(matches!(
             Rgb8Image::new(&data, usize::MAX, 1, usize::MAX),
             Err(ImageViewError::Empty { .. })

@@ -120,7 +120,10 @@ impl WeightFile {
     }
 
     /// Validates safetensors bytes; `path` is only used in messages.
-    pub fn from_bytes(path: impl Into<PathBuf>, bytes: Vec<u8>) -> Result<WeightFile, WeightLoadError> {
+    pub fn from_bytes(
+        path: impl Into<PathBuf>,
+        bytes: Vec<u8>,
+    ) -> Result<WeightFile, WeightLoadError> {
         let path = path.into();
         SafeTensors::deserialize(&bytes).map_err(|err| WeightLoadError::Format {
             path: path.clone(),
@@ -196,13 +199,11 @@ impl WeightFile {
 
     fn read(&self, key: &str, expected: &[usize]) -> Result<Vec<f32>, WeightLoadError> {
         let tensors = self.tensors();
-        let view = tensors
-            .tensor(key)
-            .map_err(|_| WeightLoadError::Missing {
-                path: self.path.clone(),
-                key: key.to_string(),
-                expected: expected.to_vec(),
-            })?;
+        let view = tensors.tensor(key).map_err(|_| WeightLoadError::Missing {
+            path: self.path.clone(),
+            key: key.to_string(),
+            expected: expected.to_vec(),
+        })?;
         if view.shape() != expected {
             return Err(WeightLoadError::Shape {
                 path: self.path.clone(),
@@ -308,7 +309,10 @@ mod tests {
         let views: Vec<(String, TensorView<'_>)> = tensors
             .iter()
             .map(|(name, dtype, shape, data)| {
-                (name.to_string(), TensorView::new(*dtype, shape.clone(), data).unwrap())
+                (
+                    name.to_string(),
+                    TensorView::new(*dtype, shape.clone(), data).unwrap(),
+                )
             })
             .collect();
         let bytes = safetensors::serialize(views, None).unwrap();
@@ -333,11 +337,19 @@ mod tests {
             ("a.weight", Dtype::F32, vec![2], f32_bytes(&[1.0, 2.0])),
             ("a.b.weight", Dtype::F16, vec![2, 1], f16),
             ("c", Dtype::BF16, vec![2], bf16),
-            ("bn.num_batches_tracked", Dtype::I64, vec![], 7i64.to_le_bytes().to_vec()),
+            (
+                "bn.num_batches_tracked",
+                Dtype::I64,
+                vec![],
+                7i64.to_le_bytes().to_vec(),
+            ),
         ]);
         let root = file.root();
         assert_eq!(root.pp("a").get("weight", &[2]).unwrap(), vec![1.0, 2.0]);
-        assert_eq!(root.pp("a").pp("b").get("weight", &[2, 1]).unwrap(), vec![1.5, -2.0]);
+        assert_eq!(
+            root.pp("a").pp("b").get("weight", &[2, 1]).unwrap(),
+            vec![1.5, -2.0]
+        );
         let err = file.check_all_used().unwrap_err().to_string();
         assert!(err.contains("`c`"), "{err}");
         assert_eq!(root.get("c", &[2]).unwrap(), vec![0.25, 4.0]);
@@ -347,9 +359,22 @@ mod tests {
     #[test]
     fn errors_name_the_key_and_both_shapes() {
         let file = file_with(&[("x.weight", Dtype::F32, vec![2], f32_bytes(&[1.0, 2.0]))]);
-        let err = file.root().pp("x").get("weight", &[3]).unwrap_err().to_string();
-        assert!(err.contains("x.weight") && err.contains("[2]") && err.contains("[3]"), "{err}");
-        let err = file.root().pp("y").get("bias", &[3]).unwrap_err().to_string();
+        let err = file
+            .root()
+            .pp("x")
+            .get("weight", &[3])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("x.weight") && err.contains("[2]") && err.contains("[3]"),
+            "{err}"
+        );
+        let err = file
+            .root()
+            .pp("y")
+            .get("bias", &[3])
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("missing tensor `y.bias`"), "{err}");
     }
 
@@ -359,7 +384,10 @@ mod tests {
             ("i", Dtype::I32, vec![1], 5i32.to_le_bytes().to_vec()),
             ("n", Dtype::F32, vec![2], f32_bytes(&[1.0, f32::NAN])),
         ]);
-        assert!(matches!(file.root().get("i", &[1]), Err(WeightLoadError::Dtype { .. })));
+        assert!(matches!(
+            file.root().get("i", &[1]),
+            Err(WeightLoadError::Dtype { .. })
+        ));
         assert!(matches!(
             file.root().get("n", &[2]),
             Err(WeightLoadError::NonFinite { index: 1, .. })

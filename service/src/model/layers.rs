@@ -18,7 +18,11 @@ pub struct FoldedBatchNorm {
 
 impl FoldedBatchNorm {
     /// Loads `weight`, `bias`, `running_mean`, `running_var` of a `BatchNorm2d(channels, eps)`.
-    pub fn load(w: &Weights<'_>, channels: usize, eps: f64) -> Result<FoldedBatchNorm, WeightLoadError> {
+    pub fn load(
+        w: &Weights<'_>,
+        channels: usize,
+        eps: f64,
+    ) -> Result<FoldedBatchNorm, WeightLoadError> {
         let gamma = w.get("weight", &[channels])?;
         let beta = w.get("bias", &[channels])?;
         let mean = w.get("running_mean", &[channels])?;
@@ -39,7 +43,12 @@ impl FoldedBatchNorm {
 
     /// Folds into a conv's weight (`[out][...]`, `per_out` values per output channel) and
     /// optional bias, returning the new weight and bias.
-    pub fn fold(&self, weight: &[f32], bias: Option<&[f32]>, per_out: usize) -> (Vec<f32>, Vec<f32>) {
+    pub fn fold(
+        &self,
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        per_out: usize,
+    ) -> (Vec<f32>, Vec<f32>) {
         let folded_weight = weight
             .chunks_exact(per_out)
             .zip(&self.scale)
@@ -116,7 +125,16 @@ impl PointwiseConvBn {
             residual: residual.map(|r| (r, n)),
         };
         let weights = weights.unwrap_or(&self.weights);
-        gemm(isa, pixels, input, self.in_channels(), weights, out, n, &epilogue);
+        gemm(
+            isa,
+            pixels,
+            input,
+            self.in_channels(),
+            weights,
+            out,
+            n,
+            &epilogue,
+        );
     }
 }
 

@@ -225,8 +225,14 @@ impl LrasppMobileNetV3 {
         let (low, low_shape) = ws.backbone.stage(BackboneStage::Low);
         let (high, high_shape) = ws.backbone.stage(BackboneStage::High);
 
-        self.cbr
-            .forward(isa, high, high_shape.pixels(), &mut ws.head_high, None, None);
+        self.cbr.forward(
+            isa,
+            high,
+            high_shape.pixels(),
+            &mut ws.head_high,
+            None,
+            None,
+        );
         global_avg_pool(isa, high, high_shape, &mut ws.pooled);
         for (o, a) in ws.attention.iter_mut().enumerate() {
             let row = &self.scale_weight[o * LAST_CHANNELS..(o + 1) * LAST_CHANNELS];

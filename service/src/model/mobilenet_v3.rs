@@ -149,7 +149,8 @@ impl InvertedResidual {
             padding: (c.kernel - 1) / 2 * c.dilation,
             dilation: c.dilation,
         };
-        let depthwise = DepthwiseConvBn::load(&block.pp(j), c.expanded, params, BN_EPS, activation)?;
+        let depthwise =
+            DepthwiseConvBn::load(&block.pp(j), c.expanded, params, BN_EPS, activation)?;
         j += 1;
         let squeeze_excite = if c.squeeze_excite {
             j += 1;
@@ -162,7 +163,8 @@ impl InvertedResidual {
         } else {
             None
         };
-        let project = PointwiseConvBn::load(&block.pp(j), c.expanded, c.out, BN_EPS, Activation::None)?;
+        let project =
+            PointwiseConvBn::load(&block.pp(j), c.expanded, c.out, BN_EPS, Activation::None)?;
         Ok(InvertedResidual {
             expand,
             depthwise,
@@ -265,7 +267,12 @@ impl MobileNetV3Large {
             let dw_shape = block.depthwise.output_shape(expanded)?;
             depthwise_len = depthwise_len.max(dw_shape.len());
             widest = widest.max(dw_shape.c);
-            scaled_project.push(block.squeeze_excite.as_ref().map(|_| block.project.weights().clone()));
+            scaled_project.push(
+                block
+                    .squeeze_excite
+                    .as_ref()
+                    .map(|_| block.project.weights().clone()),
+            );
             shape = dw_shape.with_channels(block.project.out_channels());
             features.push((vec![0.0; shape.len()], shape));
         }
@@ -320,9 +327,14 @@ impl MobileNetV3Large {
                 (Some(se), Some(scaled)) => {
                     let c = se.channels();
                     let sums = &mut ws.sums[..c];
-                    block
-                        .depthwise
-                        .forward(isa, dw_input, expanded_shape, dw_out, dw_shape, Some(sums));
+                    block.depthwise.forward(
+                        isa,
+                        dw_input,
+                        expanded_shape,
+                        dw_out,
+                        dw_shape,
+                        Some(sums),
+                    );
                     let inv = 1.0 / dw_shape.pixels() as f32;
                     sums.iter_mut().for_each(|s| *s *= inv);
                     se.scales(sums, &mut ws.hidden, &mut ws.scales[..c]);
@@ -337,9 +349,14 @@ impl MobileNetV3Large {
                 }
             };
             let residual = block.residual.then_some(input.as_slice());
-            block
-                .project
-                .forward(isa, dw_out, dw_shape.pixels(), output, residual, project_weights);
+            block.project.forward(
+                isa,
+                dw_out,
+                dw_shape.pixels(),
+                output,
+                residual,
+                project_weights,
+            );
         }
         let (done, rest) = ws.features.split_at_mut(LAST_FEATURE);
         let (input, in_shape) = (&done[LAST_FEATURE - 1].0, done[LAST_FEATURE - 1].1);
