@@ -1,0 +1,71 @@
+//! A forward pass allocates nothing: every buffer is planned by `workspace()` and reused.
+//! Checked with a counting global allocator over the whole process (engine threads included).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use semshare_service::engine::weights::WeightFile;
+use semshare_service::engine::{Isa, Rgb8Image};
+use semshare_service::model::LrasppMobileNetV3;
+
+struct CountingAllocator;
+
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+static BYTES: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards every call to the system allocator unchanged; only counts.
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        BYTES.fetch_add(layout.size(), Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        BYTES.fetch_add(new_size, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+#[test]
+fn forward_and_labels_allocate_nothing_after_planning() {
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp/weights.safetensors");
+    let file = WeightFile::open(weights).unwrap();
+    let model = LrasppMobileNetV3::from_file(&file).unwrap();
+    let (width, height) = (131, 97);
+    let image: Vec<u8> = (0..width * height * 3).map(|i| (i * 31 % 251) as u8).collect();
+    let view = Rgb8Image::packed(&image, width, height).unwrap();
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        for isa in Isa::all_supported() {
+            let mut ws = model.workspace(height, width);
+            let mut labels = vec![0u8; width * height];
+            // Warm-up: thread-local state of the pool's workers is created here.
+            pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width)).unwrap();
+            let (count, bytes) = (ALLOCATIONS.load(Ordering::SeqCst), BYTES.load(Ordering::SeqCst));
+            for _ in 0..3 {
+                pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width)).unwrap();
+            }
+            let count = ALLOCATIONS.load(Ordering::SeqCst) - count;
+            let bytes = BYTES.load(Ordering::SeqCst) - bytes;
+            assert_eq!(
+                (count, bytes),
+                (0, 0),
+                "{threads} thread(s), {}: {count} allocation(s), {bytes} B in three passes",
+                isa.level()
+            );
+        }
+    }
+}
