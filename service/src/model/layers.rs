@@ -343,6 +343,43 @@ mod tests {
         assert_eq!(make_divisible(3, 8), 8);
     }
 
+    /// Folding the squeeze-excitation scales into the projection's weight rows computes
+    /// `project(x · s)`, the order torchvision uses.
+    #[test]
+    fn se_scales_folded_into_projection_equal_scaling_the_input() {
+        let (pixels, c, n) = (37, 24, 10);
+        let x: Vec<f32> = (0..pixels * c)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0)
+            .collect();
+        let weight: Vec<f32> = (0..n * c)
+            .map(|i| ((i * 53 % 97) as f32 - 48.0) / 60.0)
+            .collect();
+        let scales: Vec<f32> = (0..c).map(|i| (i as f32 + 1.0) / c as f32).collect();
+        let layer = PointwiseConvBn {
+            weights: PackedB::from_conv1x1(n, c, &weight),
+            bias: (0..n).map(|j| j as f32 * 0.1).collect(),
+            activation: Activation::None,
+        };
+        for isa in Isa::all_supported() {
+            let mut scaled_input = x.clone();
+            crate::engine::kernels::elementwise::scale_channels(isa, &mut scaled_input, c, &scales);
+            let mut expected = vec![0.0; pixels * n];
+            layer.forward(isa, &scaled_input, pixels, &mut expected, None, None);
+
+            let mut folded = layer.weights().clone();
+            folded.assign_scaled_rows(layer.weights(), &scales);
+            let mut got = vec![0.0; pixels * n];
+            layer.forward(isa, &x, pixels, &mut got, None, Some(&folded));
+            for (g, e) in got.iter().zip(&expected) {
+                assert!(
+                    (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                    "{:?}: {g} vs {e}",
+                    isa.level()
+                );
+            }
+        }
+    }
+
     #[test]
     fn imagenet_normalization_maps_bytes_like_torchvision() {
         let n = imagenet_normalization();
