@@ -516,16 +516,26 @@ pub fn conv2d_from_rgb8(
                         dst.fill(0.0);
                         continue;
                     }
-                    let src_row = &image[iy as usize * row_stride_bytes..][..3 * width];
-                    for (q, px) in dst.chunks_exact_mut(3).enumerate() {
-                        let ix = ix0 + q as isize;
-                        if ix < 0 || ix >= width as isize {
-                            px.fill(0.0);
-                        } else {
-                            let bytes = &src_row[ix as usize * 3..ix as usize * 3 + 3];
-                            for c in 0..3 {
-                                px[c] = normalization.apply(bytes[c], c);
-                            }
+                    // Patch pixels q_lo..q_hi are inside the image; the rest is padding.
+                    let q_lo = (-ix0).clamp(0, tile_span as isize) as usize;
+                    let q_hi =
+                        (width as isize - ix0).clamp(q_lo as isize, tile_span as isize) as usize;
+                    dst[..q_lo * 3].fill(0.0);
+                    dst[q_hi * 3..].fill(0.0);
+                    if q_hi > q_lo {
+                        let first_byte =
+                            iy as usize * row_stride_bytes + (ix0 + q_lo as isize) as usize * 3;
+                        let src = &image[first_byte..first_byte + (q_hi - q_lo) * 3];
+                        let [s0, s1, s2] = normalization.scale;
+                        let [t0, t1, t2] = normalization.shift;
+                        for (px, bytes) in dst[q_lo * 3..q_hi * 3]
+                            .chunks_exact_mut(3)
+                            .zip(src.chunks_exact(3))
+                        {
+                            // Same operations as `InputNormalization::apply`.
+                            px[0] = f32::from(bytes[0]) * s0 + t0;
+                            px[1] = f32::from(bytes[1]) * s1 + t1;
+                            px[2] = f32::from(bytes[2]) * s2 + t2;
                         }
                     }
                 }

@@ -346,17 +346,52 @@ pub(crate) unsafe fn compute_row_block(isa: Isa, b: &PackedB, job: &RowBlock) {
         job.k = 0;
         job.window = TapWindow::SINGLE;
     }
+    // The micro-kernels' stores must not contain calls (the compiler would spill the
+    // accumulators around them, or speculate `exp` into every path), so the sigmoid, and the
+    // residual that follows it, run as a second pass over the freshly stored, cache-hot block.
+    let sigmoid_residual = if job.activation == Activation::Sigmoid {
+        let residual = (job.residual, job.ld_residual);
+        job.activation = Activation::None;
+        job.residual = std::ptr::null();
+        Some(residual)
+    } else {
+        None
+    };
+    // SAFETY: forwarded contract (the window is normalised above).
+    unsafe { row_block_for_isa(isa, b, &job) };
+    if let Some((residual, ld_residual)) = sigmoid_residual {
+        for r in 0..job.rows {
+            for j in 0..b.n {
+                // SAFETY: c and residual element (r, j) are inside the regions of the contract.
+                unsafe {
+                    let out = job.c.add(r * job.ldc + j);
+                    let mut x = Activation::Sigmoid.apply(*out);
+                    if !residual.is_null() {
+                        x += *residual.add(r * ld_residual + j);
+                    }
+                    *out = x;
+                }
+            }
+        }
+    }
+}
+
+/// Runs the micro-kernels of `isa` on a normalised block.
+///
+/// # Safety
+/// As [`compute_row_block`], with a window of at least one tap.
+unsafe fn row_block_for_isa(isa: Isa, b: &PackedB, job: &RowBlock) {
     match isa.level() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the token proves the CPU supports AVX-512F/BW/DQ/VL and FMA; the caller
         // guarantees the memory contract.
-        IsaLevel::Avx512 => unsafe { avx512::row_block(b, &job) },
+        IsaLevel::Avx512 => unsafe { avx512::row_block(b, job) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the token proves the CPU supports AVX2 and FMA; the caller guarantees the
         // memory contract.
-        IsaLevel::Avx2Fma => unsafe { avx2::row_block(b, &job) },
+        IsaLevel::Avx2Fma => unsafe { avx2::row_block(b, job) },
         // SAFETY: the caller guarantees the memory contract.
-        _ => unsafe { portable::row_block(b, &job) },
+        _ => unsafe { portable::row_block(b, job) },
     }
 }
 
@@ -438,7 +473,7 @@ mod avx512 {
     }
 
     /// Applies `activation` to 16 lanes (Hardswish/Hardsigmoid divide by 6 as a multiply by
-    /// `1/6`, within one rounding of the formula; Sigmoid is computed per lane in scalar).
+    /// `1/6`, within one rounding of the formula). Sigmoid never reaches the micro-kernels.
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
     fn activate(x: __m512, activation: Activation) -> __m512 {
@@ -464,16 +499,8 @@ mod avx512 {
                 let non_negative = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
                 _mm512_mask_blend_ps(non_negative, _mm512_mul_ps(x, _mm512_set1_ps(slope)), x)
             }
-            Activation::Sigmoid => {
-                let mut lanes = [0.0f32; 16];
-                // SAFETY: `lanes` holds 16 values.
-                unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), x) };
-                for v in &mut lanes {
-                    *v = activation.apply(*v);
-                }
-                // SAFETY: `lanes` holds 16 values.
-                unsafe { _mm512_loadu_ps(lanes.as_ptr()) }
-            }
+            // Applied after the store by `compute_row_block`.
+            Activation::Sigmoid => x,
         }
     }
 
@@ -605,16 +632,8 @@ mod avx2 {
                 let non_negative = _mm256_cmp_ps::<_CMP_GE_OQ>(x, zero);
                 _mm256_blendv_ps(_mm256_mul_ps(x, _mm256_set1_ps(slope)), x, non_negative)
             }
-            Activation::Sigmoid => {
-                let mut lanes = [0.0f32; 8];
-                // SAFETY: `lanes` holds 8 values.
-                unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), x) };
-                for v in &mut lanes {
-                    *v = activation.apply(*v);
-                }
-                // SAFETY: `lanes` holds 8 values.
-                unsafe { _mm256_loadu_ps(lanes.as_ptr()) }
-            }
+            // Applied after the store by `compute_row_block`.
+            Activation::Sigmoid => x,
         }
     }
 
@@ -723,7 +742,7 @@ mod avx2 {
 }
 
 mod portable {
-    use super::{PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
+    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
 
     /// # Safety
     /// The memory contract of [`super::compute_row_block`] holds and the window is normalised.
@@ -787,8 +806,12 @@ mod portable {
                     break;
                 }
                 let c_row = job.c.add((row0 + r) * job.ldc + col0);
-                for j in 0..cols {
-                    let mut x = job.activation.apply(acc[r][j]);
+                for (j, &v) in acc[r][..cols].iter().enumerate() {
+                    let mut x = match job.activation {
+                        // Applied after the store by `compute_row_block`.
+                        Activation::Sigmoid => v,
+                        activation => activation.apply(v),
+                    };
                     if !job.residual.is_null() {
                         x += *job.residual.add((row0 + r) * job.ld_residual + col0 + j);
                     }
