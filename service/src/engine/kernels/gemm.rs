@@ -15,7 +15,9 @@
 //! tasks for rayon's current pool; problems too small to pay for a task run on the caller.
 
 use super::Activation;
-use crate::engine::{Isa, IsaLevel};
+use crate::engine::Isa;
+#[cfg(target_arch = "x86_64")]
+use crate::engine::IsaLevel;
 use rayon::prelude::*;
 use std::fmt;
 
@@ -398,6 +400,7 @@ unsafe fn row_block_for_isa(isa: Isa, b: &PackedB, job: &RowBlock) {
 /// Panels in the next column block when `left` panels remain, at most `max_nv`; splits 5 as
 /// 3 + 2 rather than leaving a lone 1-panel block.
 #[inline(always)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn column_block_width(left: usize, max_nv: usize) -> usize {
     if max_nv == 4 && left == 5 {
         3
