@@ -543,6 +543,17 @@ mod avx512 {
             }
             let mut acc = [init; MR];
             let a_tile = job.a.add(row0 * job.lda);
+            // Short reductions are bound by streaming A: ask for the next tile's rows early.
+            // (Prefetches never fault; the address is only formed, not dereferenced.)
+            if !PARTIAL && job.k * w.taps_y * w.taps_x <= 32 {
+                for r in 0..MR {
+                    _mm_prefetch::<_MM_HINT_T0>(a_tile.wrapping_add((MR + r) * job.lda).cast());
+                    let c_next = job.c.wrapping_add((row0 + MR + r) * job.ldc + col0);
+                    for v in 0..NV {
+                        _mm_prefetch::<_MM_HINT_ET0>(c_next.wrapping_add(v * PANEL_WIDTH).cast());
+                    }
+                }
+            }
             let b_block = b
                 .as_ptr()
                 .add(panel * panel_stride + job.b_first_row * PANEL_WIDTH);
