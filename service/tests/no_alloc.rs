@@ -41,22 +41,33 @@ static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn forward_and_labels_allocate_nothing_after_planning() {
-    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp/weights.safetensors");
+    let weights =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp/weights.safetensors");
     let file = WeightFile::open(weights).unwrap();
     let model = LrasppMobileNetV3::from_file(&file).unwrap();
     let (width, height) = (131, 97);
-    let image: Vec<u8> = (0..width * height * 3).map(|i| (i * 31 % 251) as u8).collect();
+    let image: Vec<u8> = (0..width * height * 3)
+        .map(|i| (i * 31 % 251) as u8)
+        .collect();
     let view = Rgb8Image::packed(&image, width, height).unwrap();
     for threads in [1, 2] {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         for isa in Isa::all_supported() {
             let mut ws = model.workspace(height, width);
             let mut labels = vec![0u8; width * height];
             // Warm-up: thread-local state of the pool's workers is created here.
-            pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width)).unwrap();
-            let (count, bytes) = (ALLOCATIONS.load(Ordering::SeqCst), BYTES.load(Ordering::SeqCst));
+            pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
+                .unwrap();
+            let (count, bytes) = (
+                ALLOCATIONS.load(Ordering::SeqCst),
+                BYTES.load(Ordering::SeqCst),
+            );
             for _ in 0..3 {
-                pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width)).unwrap();
+                pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
+                    .unwrap();
             }
             let count = ALLOCATIONS.load(Ordering::SeqCst) - count;
             let bytes = BYTES.load(Ordering::SeqCst) - bytes;

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use crate::engine::isa::{Isa, IsaLevel};
 use crate::engine::kernels::Activation;
-use crate::engine::kernels::elementwise::simd::{self, Simd};
+use crate::engine::kernels::simd::{self, Simd};
 use crate::engine::tensor::Shape;
 
 /// Weights and bias are padded to a multiple of this many channels, so full vectors of every

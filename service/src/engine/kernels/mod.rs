@@ -3,7 +3,7 @@
 //!
 //! Conventions shared by every kernel:
 //! - Tensors are batch 1, NHWC, contiguous: element `(y, x, c)` of a `Shape { h, w, c }` is at
-//!   `(y * w + x) * c + c`.
+//!   `(y · w + x) · C + c`, where `C` is the channel count `shape.c`.
 //! - Kernels write into caller-provided buffers and never allocate: the model plans every buffer
 //!   once per input size.
 //! - Kernels parallelise with rayon inside the current thread pool; the caller decides the thread
@@ -19,5 +19,6 @@ pub mod elementwise;
 pub mod gemm;
 pub mod pool;
 pub mod resize;
+pub(crate) mod simd;
 
 pub use activation::Activation;

@@ -3,7 +3,7 @@
 use rayon::prelude::*;
 
 use crate::engine::isa::Isa;
-use crate::engine::kernels::elementwise::{dispatch_fn, simd::Simd};
+use crate::engine::kernels::simd::{Simd, dispatch_fn};
 use crate::engine::tensor::Shape;
 
 /// Channels per parallel task (and per stack accumulator).
