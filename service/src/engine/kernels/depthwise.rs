@@ -430,13 +430,285 @@ unsafe fn band_generic<S: Simd>(
     }
 }
 
-/// One output row, channels `[c0, c1)`.
+/// One output row, channels `[c0, c1)`: the register-blocked path for the filter shapes it is
+/// instantiated for, [`row_generic`] for any other.
 ///
 /// # Safety
 /// As [`band_generic`]; `out_row` points at the start of output row `oy`; with `SUMS`,
 /// `row_sums` is valid for `c1 - c0` values rounded up to a multiple of `S::LANES`.
 #[inline(always)]
 unsafe fn row<S: Simd, const SUMS: bool>(
+    geo: &Geometry,
+    input: *const f32,
+    weights: &DepthwiseWeights,
+    out_row: *mut f32,
+    oy: usize,
+    c0: usize,
+    c1: usize,
+    act: Activation,
+    row_sums: *mut f32,
+) {
+    let args = (geo, input, weights, out_row, oy, c0, c1, act, row_sums);
+    // SAFETY: forwarded contract.
+    unsafe {
+        match (geo.k, geo.s, geo.d) {
+            (3, 1, 1) => row_blocked::<S, SUMS, 3, 1, 1>(args),
+            (3, 2, 1) => row_blocked::<S, SUMS, 3, 2, 1>(args),
+            (5, 1, 1) => row_blocked::<S, SUMS, 5, 1, 1>(args),
+            (5, 2, 1) => row_blocked::<S, SUMS, 5, 2, 1>(args),
+            (5, 1, 2) => row_blocked::<S, SUMS, 5, 1, 2>(args),
+            _ => row_generic::<S, SUMS>(geo, input, weights, out_row, oy, c0, c1, act, row_sums),
+        }
+    }
+}
+
+/// The arguments of [`row`], as one value.
+type RowArgs<'a> = (
+    &'a Geometry,
+    *const f32,
+    &'a DepthwiseWeights,
+    *mut f32,
+    usize,
+    usize,
+    usize,
+    Activation,
+    *mut f32,
+);
+
+/// What the register-blocked kernels need about one output row.
+#[derive(Clone, Copy)]
+struct RowCtx {
+    /// The input value at `(iy_base + ky_lo · d, 0, 0)`: the first filter row inside the image.
+    /// Only offset with `wrapping_offset`, since column `-p` may lie before the buffer.
+    in_row: *const f32,
+    /// Values between vertically adjacent taps (`d · in_w · c`).
+    tap_row_stride: isize,
+    /// Channels (values between horizontally adjacent pixels).
+    c: usize,
+    in_w: usize,
+    pad: usize,
+    /// Filter rows `[ky_lo, ky_hi)` inside the image.
+    ky_lo: usize,
+    ky_hi: usize,
+    /// `[ky][kx][c]` weights, padded channels `cp`.
+    w: *const f32,
+    cp: usize,
+    bias: *const f32,
+    out_row: *mut f32,
+    /// Row sums of channel `c0` (only with `SUMS`).
+    row_sums: *mut f32,
+    c0: usize,
+    act: Activation,
+}
+
+/// [`row`] for a `K × K` filter with stride `SX` and dilation `D`: output pixels in blocks of
+/// 8 (or 4, 1) along the row, each input column loaded once per block and fed to every output
+/// of the block that uses it, accumulators in registers. Channels go in tiles of
+/// [`CHANNEL_TILE`] so a block's input window stays in L1 across the tile. Border blocks take
+/// the same code with out-of-image columns skipped (zero padding).
+///
+/// # Safety
+/// As [`row`].
+#[inline(always)]
+unsafe fn row_blocked<
+    S: Simd,
+    const SUMS: bool,
+    const K: usize,
+    const SX: usize,
+    const D: usize,
+>(
+    (geo, input, weights, out_row, oy, c0, c1, act, row_sums): RowArgs<'_>,
+) {
+    let iy_base = (oy * SX) as isize - geo.p as isize;
+    let (ky_lo, ky_hi) = geo.taps(iy_base, geo.in_h);
+    let (x_lo, x_hi) = geo.interior_columns();
+    let c = geo.c;
+    let ctx = RowCtx {
+        in_row: input.wrapping_offset((iy_base + (ky_lo * D) as isize) * (geo.in_w * c) as isize),
+        tap_row_stride: (D * geo.in_w * c) as isize,
+        c,
+        in_w: geo.in_w,
+        pad: geo.p,
+        ky_lo,
+        ky_hi,
+        w: weights.weights.as_ptr(),
+        cp: weights.padded,
+        bias: weights.bias.as_ptr(),
+        out_row,
+        row_sums,
+        c0,
+        act,
+    };
+    let out_w = geo.out_w;
+    let mut t0 = c0;
+    while t0 < c1 {
+        let mut t1 = (t0 + CHANNEL_TILE).min(c1);
+        if c1 - t1 < CHANNEL_TILE / 2 {
+            // A short last tile would sweep the row again for little work: merge it.
+            t1 = c1;
+        }
+        // SAFETY: blocks stay inside `[0, out_w)`; clipped blocks skip columns outside the
+        // image and unclipped ones lie in `[x_lo, x_hi)`, whose filters are inside it; rows
+        // are clipped by `Geometry::taps`.
+        unsafe {
+            let mut ox = 0;
+            while ox < x_lo {
+                if x_lo - ox >= 4 {
+                    tile::<S, SUMS, K, SX, D, 4, true>(&ctx, ox, t0, t1);
+                    ox += 4;
+                } else {
+                    tile::<S, SUMS, K, SX, D, 1, true>(&ctx, ox, t0, t1);
+                    ox += 1;
+                }
+            }
+            if S::LANES >= 16 {
+                while ox + 8 <= x_hi {
+                    tile::<S, SUMS, K, SX, D, 8, false>(&ctx, ox, t0, t1);
+                    ox += 8;
+                }
+            }
+            while ox + 4 <= x_hi {
+                tile::<S, SUMS, K, SX, D, 4, false>(&ctx, ox, t0, t1);
+                ox += 4;
+            }
+            while ox < x_hi {
+                tile::<S, SUMS, K, SX, D, 1, false>(&ctx, ox, t0, t1);
+                ox += 1;
+            }
+            while ox < out_w {
+                if out_w - ox >= 4 {
+                    tile::<S, SUMS, K, SX, D, 4, true>(&ctx, ox, t0, t1);
+                    ox += 4;
+                } else {
+                    tile::<S, SUMS, K, SX, D, 1, true>(&ctx, ox, t0, t1);
+                    ox += 1;
+                }
+            }
+        }
+        t0 = t1;
+    }
+}
+
+/// Output pixels `[ox, ox + P)` of the row, channels `[t0, t1)`, one vector at a time.
+/// `CLIP` skips input columns outside the image; without it every column must be inside.
+///
+/// # Safety
+/// `ox + P ≤ out_w`; without `CLIP`, the block's filters lie inside the image horizontally.
+#[inline(always)]
+unsafe fn tile<
+    S: Simd,
+    const SUMS: bool,
+    const K: usize,
+    const SX: usize,
+    const D: usize,
+    const P: usize,
+    const CLIP: bool,
+>(
+    ctx: &RowCtx,
+    ox: usize,
+    t0: usize,
+    t1: usize,
+) {
+    let ix0 = (ox * SX) as isize - ctx.pad as isize;
+    let ncol = (P - 1) * SX + (K - 1) * D + 1;
+    let (j_lo, j_hi) = if CLIP {
+        let lo = (-ix0).clamp(0, ncol as isize) as usize;
+        let hi = (ctx.in_w as isize - ix0).clamp(0, ncol as isize) as usize;
+        (lo, hi.max(lo))
+    } else {
+        (0, ncol)
+    };
+    let mut cv = t0;
+    // SAFETY: forwarded contract; `cv < t1` and full vectors only where `LANES` values remain.
+    unsafe {
+        while cv + S::LANES <= t1 {
+            kernel::<S, SUMS, K, SX, D, P, CLIP, false>(ctx, ix0, ox, cv, S::LANES, j_lo, j_hi);
+            cv += S::LANES;
+        }
+        if cv < t1 {
+            kernel::<S, SUMS, K, SX, D, P, CLIP, true>(ctx, ix0, ox, cv, t1 - cv, j_lo, j_hi);
+        }
+    }
+}
+
+/// `P` output pixels starting at `ox` (input column `ix0`), channels `[cv, cv + n)` with
+/// `n == LANES` unless `TAIL`. Each accumulator receives its taps in the reference order
+/// (`ky`, then `kx`), so results match [`row_generic`] bit for bit.
+///
+/// # Safety
+/// As [`tile`]; input columns `ix0 + j` for `j` in `[j_lo, j_hi)` are inside the image (all
+/// `ncol` of them without `CLIP`).
+#[inline(always)]
+unsafe fn kernel<
+    S: Simd,
+    const SUMS: bool,
+    const K: usize,
+    const SX: usize,
+    const D: usize,
+    const P: usize,
+    const CLIP: bool,
+    const TAIL: bool,
+>(
+    ctx: &RowCtx,
+    ix0: isize,
+    ox: usize,
+    cv: usize,
+    n: usize,
+    j_lo: usize,
+    j_hi: usize,
+) {
+    let c = ctx.c as isize;
+    // SAFETY: see the contract; weights and bias are padded to a multiple of 16 channels, so
+    // full vectors load from them at any `cv < c`. Input pointers are formed with
+    // `wrapping_offset` and only dereferenced for columns and rows inside the image.
+    unsafe {
+        let mut acc = [S::load(ctx.bias.add(cv)); P];
+        let mut in_row = ctx.in_row.wrapping_offset(ix0 * c + cv as isize);
+        let mut w_row = ctx.w.add(ctx.ky_lo * K * ctx.cp + cv);
+        for _ in ctx.ky_lo..ctx.ky_hi {
+            let wv: [S::V; K] = std::array::from_fn(|kx| S::load(w_row.add(kx * ctx.cp)));
+            for j in 0..(P - 1) * SX + (K - 1) * D + 1 {
+                if CLIP && (j < j_lo || j >= j_hi) {
+                    continue;
+                }
+                let p = in_row.wrapping_offset(j as isize * c);
+                let x = if TAIL { S::load_part(p, n) } else { S::load(p) };
+                for kx in 0..K {
+                    if j >= kx * D && (j - kx * D).is_multiple_of(SX) && (j - kx * D) / SX < P {
+                        let i = (j - kx * D) / SX;
+                        acc[i] = S::fma(x, wv[kx], acc[i]);
+                    }
+                }
+            }
+            in_row = in_row.wrapping_offset(ctx.tap_row_stride);
+            w_row = w_row.add(K * ctx.cp);
+        }
+        let mut sum = S::splat(0.0);
+        for (i, &a) in acc.iter().enumerate() {
+            let y = simd::activate::<S>(a, ctx.act, false);
+            let o = ctx.out_row.add((ox + i) * ctx.c + cv);
+            if TAIL {
+                S::store_part(o, y, n);
+            } else {
+                S::store(o, y);
+            }
+            if SUMS {
+                sum = S::add(sum, y);
+            }
+        }
+        if SUMS {
+            let s = ctx.row_sums.add(cv - ctx.c0);
+            S::store(s, S::add(S::load(s), sum));
+        }
+    }
+}
+
+/// [`row`] for any filter: one or four pixels at a time, the tap loop unrolled for 3 and 5.
+///
+/// # Safety
+/// As [`row`].
+#[inline(always)]
+unsafe fn row_generic<S: Simd, const SUMS: bool>(
     geo: &Geometry,
     input: *const f32,
     weights: &DepthwiseWeights,
