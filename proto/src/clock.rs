@@ -1,0 +1,35 @@
+//! The one clock of the contract.
+
+use iceoryx2_bb_posix::clock::{ClockType, Time};
+
+/// Nanoseconds since an arbitrary fixed point of Linux `CLOCK_MONOTONIC`, the clock of every
+/// timestamp in the contract.
+///
+/// `CLOCK_MONOTONIC` is system-wide: two processes on one host (in one time namespace) read the
+/// same clock, so a planner subtracts a header's `capture_timestamp_ns` from its own
+/// `monotonic_now_ns()` to get capture→now latency. It does not count time suspended and is not
+/// comparable across hosts or reboots.
+///
+/// # Panics
+/// If `clock_gettime(CLOCK_MONOTONIC)` fails, which POSIX rules out for a valid clock id.
+pub fn monotonic_now_ns() -> u64 {
+    let now = Time::now_with_clock(ClockType::Monotonic)
+        .expect("clock_gettime(CLOCK_MONOTONIC) cannot fail");
+    now.seconds() * 1_000_000_000 + u64::from(now.nanoseconds())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn monotonic_clock_never_goes_back_and_matches_std_instant() {
+        let before = std::time::Instant::now();
+        let first = monotonic_now_ns();
+        std::thread::sleep(std::time::Duration::from_millis(2));
+        let second = monotonic_now_ns();
+        let elapsed_std = before.elapsed().as_nanos() as u64;
+        assert!(second >= first + 2_000_000);
+        assert!(second - first <= elapsed_std);
+    }
+}
