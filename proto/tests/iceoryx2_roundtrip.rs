@@ -1,9 +1,10 @@
 //! The contract types travel through real iceoryx2 services configured as `README.md` says.
 
+use iceoryx2::port::event_id::EventId;
 use iceoryx2::prelude::*;
 use semshare_proto::{
-    CameraFrame, CameraId, FRAMES_SERVICE, FramePairHeader, PixelFormat, RigLimits, RigName,
-    frames_service_name,
+    CameraFrame, CameraId, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, PixelFormat, RigLimits,
+    RigName, WakeEvent, frames_event_service_name, frames_service_name,
 };
 
 /// A prefix for the shared-memory files of `test` that no other test or process uses.
@@ -110,5 +111,56 @@ fn a_frame_pair_travels_through_an_exactly_sized_service() {
     );
 
     drop((sample, subscriber, publisher, service, node));
+    remove_leftovers(&prefix);
+}
+
+#[test]
+fn a_frame_pair_notification_wakes_a_waitset() {
+    let prefix = isolated_prefix("event");
+    let config = isolated_config(&prefix);
+    {
+        let node = NodeBuilder::new()
+            .config(&config)
+            .create::<ipc::Service>()
+            .unwrap();
+        let rig = RigName::new("proto-test").unwrap();
+        let settings = FRAMES_EVENT;
+        let event = node
+            .service_builder(&ServiceName::new(&frames_event_service_name(&rig)).unwrap())
+            .event()
+            .max_notifiers(settings.max_notifiers)
+            .max_listeners(settings.max_listeners)
+            .max_nodes(settings.max_nodes)
+            .event_id_max_value(settings.event_id_max_value)
+            .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
+            .create()
+            .unwrap();
+        let listener = event.listener_builder().create().unwrap();
+        let notifier = event
+            .notifier_builder()
+            .default_event_id(EventId::new(WakeEvent::FramePairPublished.id()))
+            .create()
+            .unwrap();
+
+        let waitset = WaitSetBuilder::new().create::<ipc::Service>().unwrap();
+        let guard = waitset.attach_notification(&listener).unwrap();
+        notifier.notify().unwrap();
+
+        let mut woken_by = Vec::new();
+        waitset
+            .wait_and_process_once_with_timeout(
+                |attachment| {
+                    if attachment.has_event_from(&guard) {
+                        listener
+                            .try_wait(|activation| woken_by.push(activation.id.as_value()))
+                            .unwrap();
+                    }
+                    CallbackProgression::Continue
+                },
+                core::time::Duration::from_secs(5),
+            )
+            .unwrap();
+        assert_eq!(woken_by, [WakeEvent::FramePairPublished.id()]);
+    }
     remove_leftovers(&prefix);
 }
