@@ -477,34 +477,38 @@ mod avx512 {
 
     /// Applies `activation` to 16 lanes (Hardswish/Hardsigmoid divide by 6 as a multiply by
     /// `1/6`, within one rounding of the formula). Sigmoid never reaches the micro-kernels.
-    #[inline]
-    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
-    fn activate(x: __m512, activation: Activation) -> __m512 {
-        let zero = _mm512_setzero_ps();
-        match activation {
-            Activation::None => x,
-            Activation::Relu => _mm512_max_ps(x, zero),
-            Activation::Hardswish => {
-                let gate = _mm512_min_ps(
-                    _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), zero),
-                    _mm512_set1_ps(6.0),
-                );
-                _mm512_mul_ps(_mm512_mul_ps(x, gate), _mm512_set1_ps(1.0 / 6.0))
+    // A macro rather than a function: an out-of-line call (SIMD arguments go by reference)
+    // would force the accumulators into memory inside the reduction loop.
+    macro_rules! activate {
+        ($x:expr, $activation:expr) => {{
+            let x = $x;
+            let activation = $activation;
+            let zero = _mm512_setzero_ps();
+            match activation {
+                Activation::None => x,
+                Activation::Relu => _mm512_max_ps(x, zero),
+                Activation::Hardswish => {
+                    let gate = _mm512_min_ps(
+                        _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), zero),
+                        _mm512_set1_ps(6.0),
+                    );
+                    _mm512_mul_ps(_mm512_mul_ps(x, gate), _mm512_set1_ps(1.0 / 6.0))
+                }
+                Activation::Hardsigmoid => {
+                    let gate = _mm512_min_ps(
+                        _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), zero),
+                        _mm512_set1_ps(6.0),
+                    );
+                    _mm512_mul_ps(gate, _mm512_set1_ps(1.0 / 6.0))
+                }
+                Activation::LeakyRelu(slope) => {
+                    let non_negative = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
+                    _mm512_mask_blend_ps(non_negative, _mm512_mul_ps(x, _mm512_set1_ps(slope)), x)
+                }
+                // Applied after the store by `compute_row_block`.
+                Activation::Sigmoid => x,
             }
-            Activation::Hardsigmoid => {
-                let gate = _mm512_min_ps(
-                    _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), zero),
-                    _mm512_set1_ps(6.0),
-                );
-                _mm512_mul_ps(gate, _mm512_set1_ps(1.0 / 6.0))
-            }
-            Activation::LeakyRelu(slope) => {
-                let non_negative = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
-                _mm512_mask_blend_ps(non_negative, _mm512_mul_ps(x, _mm512_set1_ps(slope)), x)
-            }
-            // Applied after the store by `compute_row_block`.
-            Activation::Sigmoid => x,
-        }
+        }};
     }
 
     /// One `MR × (NV·16)` tile at output row `row0` (`rows ≤ MR` of them stored).
@@ -512,7 +516,7 @@ mod avx512 {
     /// # Safety
     /// As [`row_block`]; rows `row0..row0 + rows` are within the job; every one of the `NV`
     /// panels from `panel` holds at least one of the `cols` columns.
-    #[inline]
+    #[inline(never)]
     #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
     unsafe fn tile<const MR: usize, const NV: usize, const PARTIAL: bool>(
         b: &PackedB,
@@ -580,7 +584,8 @@ mod avx512 {
                 }
                 let c_row = job.c.add((row0 + r) * job.ldc + col0);
                 for v in 0..NV {
-                    let mut x = activate(acc[r][v], job.activation);
+                    let sum = acc[r][v];
+                    let mut x = activate!(sum, job.activation);
                     if !job.residual.is_null() {
                         let res = job.residual.add((row0 + r) * job.ld_residual + col0);
                         x = _mm512_add_ps(
@@ -621,41 +626,45 @@ mod avx2 {
     }
 
     /// Applies `activation` to 8 lanes (see the AVX-512 version for the rounding).
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn activate(x: __m256, activation: Activation) -> __m256 {
-        let zero = _mm256_setzero_ps();
-        match activation {
-            Activation::None => x,
-            Activation::Relu => _mm256_max_ps(x, zero),
-            Activation::Hardswish => {
-                let gate = _mm256_min_ps(
-                    _mm256_max_ps(_mm256_add_ps(x, _mm256_set1_ps(3.0)), zero),
-                    _mm256_set1_ps(6.0),
-                );
-                _mm256_mul_ps(_mm256_mul_ps(x, gate), _mm256_set1_ps(1.0 / 6.0))
+    // A macro rather than a function: an out-of-line call (SIMD arguments go by reference)
+    // would force the accumulators into memory inside the reduction loop.
+    macro_rules! activate {
+        ($x:expr, $activation:expr) => {{
+            let x = $x;
+            let activation = $activation;
+            let zero = _mm256_setzero_ps();
+            match activation {
+                Activation::None => x,
+                Activation::Relu => _mm256_max_ps(x, zero),
+                Activation::Hardswish => {
+                    let gate = _mm256_min_ps(
+                        _mm256_max_ps(_mm256_add_ps(x, _mm256_set1_ps(3.0)), zero),
+                        _mm256_set1_ps(6.0),
+                    );
+                    _mm256_mul_ps(_mm256_mul_ps(x, gate), _mm256_set1_ps(1.0 / 6.0))
+                }
+                Activation::Hardsigmoid => {
+                    let gate = _mm256_min_ps(
+                        _mm256_max_ps(_mm256_add_ps(x, _mm256_set1_ps(3.0)), zero),
+                        _mm256_set1_ps(6.0),
+                    );
+                    _mm256_mul_ps(gate, _mm256_set1_ps(1.0 / 6.0))
+                }
+                Activation::LeakyRelu(slope) => {
+                    let non_negative = _mm256_cmp_ps::<_CMP_GE_OQ>(x, zero);
+                    _mm256_blendv_ps(_mm256_mul_ps(x, _mm256_set1_ps(slope)), x, non_negative)
+                }
+                // Applied after the store by `compute_row_block`.
+                Activation::Sigmoid => x,
             }
-            Activation::Hardsigmoid => {
-                let gate = _mm256_min_ps(
-                    _mm256_max_ps(_mm256_add_ps(x, _mm256_set1_ps(3.0)), zero),
-                    _mm256_set1_ps(6.0),
-                );
-                _mm256_mul_ps(gate, _mm256_set1_ps(1.0 / 6.0))
-            }
-            Activation::LeakyRelu(slope) => {
-                let non_negative = _mm256_cmp_ps::<_CMP_GE_OQ>(x, zero);
-                _mm256_blendv_ps(_mm256_mul_ps(x, _mm256_set1_ps(slope)), x, non_negative)
-            }
-            // Applied after the store by `compute_row_block`.
-            Activation::Sigmoid => x,
-        }
+        }};
     }
 
     /// One `MR × (NV·16)` tile, two ymm per panel; see the AVX-512 version.
     ///
     /// # Safety
     /// As the AVX-512 `tile`.
-    #[inline]
+    #[inline(never)]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tile<const MR: usize, const NV: usize, const PARTIAL: bool>(
         b: &PackedB,
@@ -731,7 +740,8 @@ mod avx2 {
                             continue;
                         }
                         let offset = v * PANEL_WIDTH + h * 8;
-                        let mut x = activate(acc[r][v][h], job.activation);
+                        let sum = acc[r][v][h];
+                        let mut x = activate!(sum, job.activation);
                         if !job.residual.is_null() {
                             let res = job
                                 .residual
