@@ -1,0 +1,3 @@
+//! `semshare`: publish frames, watch label maps, benchmark the daemon.
+
+fn main() {}

@@ -1,0 +1,30 @@
+//! Clients of the semshare daemon over iceoryx2 shared memory.
+//!
+//! - [`SensorClient`]: a sensor driver publishes synchronized CAM-120 + CAM-60 frame pairs,
+//!   written in place into loaned shared memory.
+//! - [`PlannerClient`]: a planner receives the per-camera label maps zero-copy, one camera at a
+//!   time or as pairs matched by sequence number; every header is validated first.
+//! - [`StatusClient`]: a monitor reads the daemon's heartbeats and rejected-frame reports.
+//!
+//! Every service is opened (or created, whoever comes first) with the settings of
+//! `semshare-proto`, so a client and the daemon always agree on sizes and overflow behaviour.
+//! [`stats`] holds the latency statistics the `semshare` CLI reports.
+
+mod ipc;
+mod planner;
+mod sensor;
+pub mod stats;
+mod status;
+
+pub use ipc::{DEFAULT_PREFIX, IpcSetupError};
+pub use planner::{
+    LabelMap, LabelMapWaitError, LabelPair, LabelPairWaitError, PlannerClient,
+    PlannerClientCreateError,
+};
+pub use sensor::{
+    FramePairPublishError, FramePairWriter, ImageGeometry, ImageWriteError, ImageWriter,
+    PublishedPair, SensorClient, SensorClientCreateError, SensorGeometry, SensorGeometryError,
+};
+pub use status::{StatusClient, StatusClientCreateError, StatusReceiveError};
+
+pub use semshare_proto as proto;

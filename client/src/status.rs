@@ -1,0 +1,228 @@
+//! The monitor side: the daemon's heartbeats and rejected-frame reports.
+
+use core::time::Duration;
+use std::time::Instant;
+
+use iceoryx2::port::ReceiveError;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use semshare_proto::{
+    HEARTBEAT_SERVICE, REJECTED_FRAME_MAGIC, REJECTED_FRAME_VERSION, REJECTED_FRAMES_SERVICE,
+    RejectedFrameEvent, RigName, STATUS_EVENT, STATUS_HEARTBEAT_MAGIC, STATUS_HEARTBEAT_VERSION,
+    StatusHeartbeat, WakeEvent, rejected_frames_service_name, status_event_service_name,
+    status_service_name,
+};
+
+use crate::ipc::{IpcSetupError, create_node, service_name};
+
+/// The longest a wait sleeps between polls when no event arrives.
+const POLL_FALLBACK: Duration = Duration::from_millis(100);
+
+/// Creating a [`StatusClient`] failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StatusClientCreateError {
+    /// Opening the status services failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcSetupError),
+}
+
+/// Receiving a heartbeat or a rejection report failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StatusReceiveError {
+    /// iceoryx2 could not receive.
+    #[error("receiving from {service} failed: {source:?}")]
+    Receive {
+        /// `heartbeat` or `rejected`.
+        service: &'static str,
+        /// iceoryx2's reason.
+        source: ReceiveError,
+    },
+    /// Waiting on the status event failed.
+    #[error("waiting on the status event failed: {0:?}")]
+    Wait(ListenerWaitError),
+    /// A heartbeat has a wrong magic or version; it was dropped.
+    #[error("a heartbeat has magic {magic:#010x} and version {version}")]
+    BadHeartbeat {
+        /// The magic found.
+        magic: u32,
+        /// The version found.
+        version: u32,
+    },
+    /// A rejection report has a wrong magic or version; it was dropped.
+    #[error("a rejected-frame report has magic {magic:#010x} and version {version}")]
+    BadRejection {
+        /// The magic found.
+        magic: u32,
+        /// The version found.
+        version: u32,
+    },
+}
+
+/// A monitor's connection to `semshare/<rig>/status`, `…/status/rejected` and their event.
+/// Heartbeats and reports are small and copied out of shared memory.
+#[derive(Debug)]
+pub struct StatusClient {
+    heartbeats: Subscriber<ipc::Service, StatusHeartbeat, ()>,
+    rejections: Subscriber<ipc::Service, RejectedFrameEvent, ()>,
+    listener: Listener<ipc::Service>,
+    _node: Node<ipc::Service>,
+}
+
+impl StatusClient {
+    /// Opens (or creates) the status services with the contract's settings under `prefix`.
+    pub fn new(prefix: &str, rig: &RigName) -> Result<StatusClient, StatusClientCreateError> {
+        let node = create_node(prefix, "semshare-status")?;
+
+        let name = status_service_name(rig);
+        let settings = HEARTBEAT_SERVICE;
+        let heartbeats = node
+            .service_builder(&service_name(&name)?)
+            .publish_subscribe::<StatusHeartbeat>()
+            .max_publishers(settings.max_publishers)
+            .max_subscribers(settings.max_subscribers)
+            .max_nodes(settings.max_nodes)
+            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
+            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
+            .history_size(settings.history_size)
+            .enable_safe_overflow(settings.enable_safe_overflow)
+            .open_or_create()
+            .map_err(|source| IpcSetupError::PublishSubscribe {
+                service: name.clone(),
+                source,
+            })?
+            .subscriber_builder()
+            .buffer_size(settings.subscriber_max_buffer_size)
+            .create()
+            .map_err(|source| IpcSetupError::Subscriber {
+                service: name.clone(),
+                source,
+            })?;
+
+        let name = rejected_frames_service_name(rig);
+        let settings = REJECTED_FRAMES_SERVICE;
+        let rejections = node
+            .service_builder(&service_name(&name)?)
+            .publish_subscribe::<RejectedFrameEvent>()
+            .max_publishers(settings.max_publishers)
+            .max_subscribers(settings.max_subscribers)
+            .max_nodes(settings.max_nodes)
+            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
+            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
+            .history_size(settings.history_size)
+            .enable_safe_overflow(settings.enable_safe_overflow)
+            .open_or_create()
+            .map_err(|source| IpcSetupError::PublishSubscribe {
+                service: name.clone(),
+                source,
+            })?
+            .subscriber_builder()
+            .buffer_size(settings.subscriber_max_buffer_size)
+            .create()
+            .map_err(|source| IpcSetupError::Subscriber {
+                service: name.clone(),
+                source,
+            })?;
+
+        let name = status_event_service_name(rig);
+        let settings = STATUS_EVENT;
+        let listener = node
+            .service_builder(&service_name(&name)?)
+            .event()
+            .max_notifiers(settings.max_notifiers)
+            .max_listeners(settings.max_listeners)
+            .max_nodes(settings.max_nodes)
+            .event_id_max_value(settings.event_id_max_value)
+            .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
+            .open_or_create()
+            .map_err(|source| IpcSetupError::Event {
+                service: name.clone(),
+                source,
+            })?
+            .listener_builder()
+            .create()
+            .map_err(|source| IpcSetupError::Listener {
+                service: name.clone(),
+                source,
+            })?;
+        Ok(StatusClient {
+            heartbeats,
+            rejections,
+            listener,
+            _node: node,
+        })
+    }
+
+    /// The newest unreceived heartbeat, without waiting (a new client gets the latest one the
+    /// daemon sent: the service keeps a history of 1).
+    pub fn try_heartbeat(&self) -> Result<Option<StatusHeartbeat>, StatusReceiveError> {
+        let Some(sample) =
+            self.heartbeats
+                .receive()
+                .map_err(|source| StatusReceiveError::Receive {
+                    service: "heartbeat",
+                    source,
+                })?
+        else {
+            return Ok(None);
+        };
+        let heartbeat = *sample.payload();
+        if heartbeat.magic != STATUS_HEARTBEAT_MAGIC
+            || heartbeat.version != STATUS_HEARTBEAT_VERSION
+        {
+            return Err(StatusReceiveError::BadHeartbeat {
+                magic: heartbeat.magic,
+                version: heartbeat.version,
+            });
+        }
+        Ok(Some(heartbeat))
+    }
+
+    /// The oldest unreceived rejection report (up to 16 are buffered), without waiting.
+    pub fn try_rejected(&self) -> Result<Option<RejectedFrameEvent>, StatusReceiveError> {
+        let Some(sample) =
+            self.rejections
+                .receive()
+                .map_err(|source| StatusReceiveError::Receive {
+                    service: "rejected",
+                    source,
+                })?
+        else {
+            return Ok(None);
+        };
+        let report = *sample.payload();
+        if report.magic != REJECTED_FRAME_MAGIC || report.version != REJECTED_FRAME_VERSION {
+            return Err(StatusReceiveError::BadRejection {
+                magic: report.magic,
+                version: report.version,
+            });
+        }
+        Ok(Some(report))
+    }
+
+    /// Waits up to `timeout` for a heartbeat; `None` when the time ran out.
+    pub fn wait_heartbeat(
+        &self,
+        timeout: Duration,
+    ) -> Result<Option<StatusHeartbeat>, StatusReceiveError> {
+        let deadline = Instant::now().checked_add(timeout);
+        loop {
+            if let Some(heartbeat) = self.try_heartbeat()? {
+                return Ok(Some(heartbeat));
+            }
+            let wait = match deadline {
+                Some(deadline) => {
+                    let now = Instant::now();
+                    if now >= deadline {
+                        return Ok(None);
+                    }
+                    (deadline - now).min(POLL_FALLBACK)
+                }
+                None => POLL_FALLBACK,
+            };
+            self.listener
+                .timed_wait(|_| {}, wait)
+                .map_err(StatusReceiveError::Wait)?;
+        }
+    }
+}
