@@ -9,6 +9,7 @@ use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::waitset::{WaitSetAttachmentError, WaitSetRunError};
 use semshare_proto::{
     CameraId, InferenceMode, LABELS_EVENT, LABELS_SERVICE, LabelFlags, LabelMapHeader,
     LabelMapValidationError, RigName, WakeEvent, labels_event_service_name, labels_service_name,
@@ -47,6 +48,20 @@ pub enum LabelMapWaitError {
         camera: CameraId,
         /// iceoryx2's reason.
         source: ListenerWaitError,
+    },
+    /// A labels listener could not be attached to the client's WaitSet.
+    #[error("attaching the {camera} labels event to a WaitSet failed: {source:?}")]
+    Attach {
+        /// The camera.
+        camera: CameraId,
+        /// iceoryx2's reason.
+        source: WaitSetAttachmentError,
+    },
+    /// Waiting on the WaitSet failed.
+    #[error("waiting on the labels events failed: {source:?}")]
+    WaitSet {
+        /// iceoryx2's reason.
+        source: WaitSetRunError,
     },
     /// The map's header failed [`LabelMapHeader::validate`]; the map was dropped unread.
     #[error("a {camera} label map (sequence {sequence}) is malformed: {error}")]
@@ -185,6 +200,7 @@ impl LabelPair<'_> {
 pub struct PlannerClient {
     subscribers: [Subscriber<ipc::Service, [u8], LabelMapHeader>; 2],
     listeners: [Listener<ipc::Service>; 2],
+    waitset: WaitSet<ipc::Service>,
     node: Node<ipc::Service>,
 }
 
@@ -243,9 +259,13 @@ impl PlannerClient {
         };
         let subscribers = [subscriber(CameraId::Cam120)?, subscriber(CameraId::Cam60)?];
         let listeners = [listener(CameraId::Cam120)?, listener(CameraId::Cam60)?];
+        let waitset = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(IpcSetupError::WaitSet)?;
         Ok(PlannerClient {
             subscribers,
             listeners,
+            waitset,
             node,
         })
     }
@@ -277,6 +297,60 @@ impl PlannerClient {
             }
             if !self.wait_for_event(camera, deadline)? {
                 return Ok(None);
+            }
+        }
+    }
+
+    /// Waits up to `timeout` for a map of either camera (CAM-120 first when both are there);
+    /// `None` when the time ran out. For monitors that take every map as it comes.
+    pub fn wait_any(
+        &mut self,
+        timeout: Duration,
+    ) -> Result<Option<LabelMap<'_>>, LabelMapWaitError> {
+        let deadline = Instant::now().checked_add(timeout);
+        loop {
+            for camera in CameraId::ALL {
+                if let Some(received) = self.receive(camera)? {
+                    return Ok(Some(LabelMap::new(received)));
+                }
+            }
+            let wait = match deadline {
+                Some(deadline) => {
+                    let now = Instant::now();
+                    if now >= deadline {
+                        return Ok(None);
+                    }
+                    (deadline - now).min(POLL_FALLBACK)
+                }
+                None => POLL_FALLBACK,
+            };
+            let attach = |camera: CameraId| {
+                self.waitset
+                    .attach_notification(&self.listeners[camera.index()])
+                    .map_err(|source| LabelMapWaitError::Attach { camera, source })
+            };
+            let guards = [attach(CameraId::Cam120)?, attach(CameraId::Cam60)?];
+            let mut failure = None;
+            self.waitset
+                .wait_and_process_once_with_timeout(
+                    |attachment| {
+                        for camera in CameraId::ALL {
+                            if attachment.has_event_from(&guards[camera.index()]) {
+                                // Consume the ids so the WaitSet does not fire again for them.
+                                if let Err(source) = self.listeners[camera.index()].try_wait(|_| {})
+                                {
+                                    failure = Some(LabelMapWaitError::Wait { camera, source });
+                                }
+                            }
+                        }
+                        CallbackProgression::Continue
+                    },
+                    wait,
+                )
+                .map_err(|source| LabelMapWaitError::WaitSet { source })?;
+            drop(guards);
+            if let Some(failure) = failure {
+                return Err(failure);
             }
         }
     }

@@ -4,169 +4,16 @@
 
 use core::time::Duration;
 
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::*;
 use semshare_client::proto::{
-    CLASS_TABLE_ID, CameraId, FRAMES_SERVICE, FramePairHeader, InferenceMode, LABEL_MAP_MAGIC,
-    LABEL_MAP_VERSION, LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, LabelMapValidationError,
-    PixelFormat, RigLimits, RigName, WakeEvent, frames_service_name, labels_event_service_name,
-    labels_service_name, monotonic_now_ns,
+    CameraId, LabelMapValidationError, PixelFormat, RigLimits, monotonic_now_ns,
 };
 use semshare_client::{
     FramePairPublishError, ImageGeometry, LabelMapWaitError, LabelPairWaitError, PlannerClient,
     SensorClient, SensorGeometry,
 };
 
-/// A shared-memory prefix no other test or process uses.
-fn isolated_prefix(test: &str) -> String {
-    format!("semshare_client_{test}_{}_", std::process::id())
-}
-
-/// Removes the per-prefix files iceoryx2 leaves once every node of the prefix is gone.
-fn remove_leftovers(prefix: &str) {
-    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-        return;
-    };
-    for entry in entries.flatten() {
-        if entry.file_name().to_string_lossy().starts_with(prefix) {
-            let _ = std::fs::remove_file(entry.path());
-        }
-    }
-}
-
-fn rig() -> RigName {
-    RigName::new("client-test").unwrap()
-}
-
-/// The daemon's side, reduced to what the tests need.
-struct Echo {
-    frames: Subscriber<ipc::Service, [u8], FramePairHeader>,
-    labels: [Publisher<ipc::Service, [u8], LabelMapHeader>; 2],
-    notifiers: [iceoryx2::port::notifier::Notifier<ipc::Service>; 2],
-    _node: Node<ipc::Service>,
-}
-
-impl Echo {
-    fn new(prefix: &str, max_label_len: usize) -> Echo {
-        let mut config = Config::default();
-        config.global.prefix = FileName::new(prefix.as_bytes()).unwrap();
-        let node = NodeBuilder::new()
-            .config(&config)
-            .create::<ipc::Service>()
-            .unwrap();
-        let settings = FRAMES_SERVICE;
-        let frames = node
-            .service_builder(&ServiceName::new(&frames_service_name(&rig())).unwrap())
-            .publish_subscribe::<[u8]>()
-            .user_header::<FramePairHeader>()
-            .max_publishers(settings.max_publishers)
-            .max_subscribers(settings.max_subscribers)
-            .max_nodes(settings.max_nodes)
-            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-            .history_size(settings.history_size)
-            .enable_safe_overflow(settings.enable_safe_overflow)
-            .open_or_create()
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(1)
-            .create()
-            .unwrap();
-        let publisher = |camera: CameraId| {
-            let settings = LABELS_SERVICE;
-            node.service_builder(&ServiceName::new(&labels_service_name(&rig(), camera)).unwrap())
-                .publish_subscribe::<[u8]>()
-                .user_header::<LabelMapHeader>()
-                .max_publishers(settings.max_publishers)
-                .max_subscribers(settings.max_subscribers)
-                .max_nodes(settings.max_nodes)
-                .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-                .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-                .history_size(settings.history_size)
-                .enable_safe_overflow(settings.enable_safe_overflow)
-                .open_or_create()
-                .unwrap()
-                .publisher_builder()
-                .initial_max_slice_len(max_label_len)
-                .allocation_strategy(AllocationStrategy::Static)
-                .max_loaned_samples(1)
-                .create()
-                .unwrap()
-        };
-        let notifier = |camera: CameraId| {
-            let settings = LABELS_EVENT;
-            node.service_builder(
-                &ServiceName::new(&labels_event_service_name(&rig(), camera)).unwrap(),
-            )
-            .event()
-            .max_notifiers(settings.max_notifiers)
-            .max_listeners(settings.max_listeners)
-            .max_nodes(settings.max_nodes)
-            .event_id_max_value(settings.event_id_max_value)
-            .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-            .open_or_create()
-            .unwrap()
-            .notifier_builder()
-            .default_event_id(EventId::new(WakeEvent::LabelMapPublished.id()))
-            .create()
-            .unwrap()
-        };
-        Echo {
-            frames,
-            labels: [publisher(CameraId::Cam120), publisher(CameraId::Cam60)],
-            notifiers: [notifier(CameraId::Cam120), notifier(CameraId::Cam60)],
-            _node: node,
-        }
-    }
-
-    /// Receives one frame pair and checks it against `rig`.
-    fn receive(&self, rig: &RigLimits) -> Option<(FramePairHeader, Vec<Vec<u8>>)> {
-        let sample = self.frames.receive().unwrap()?;
-        let header = *sample.user_header();
-        let pair = header.validate(sample.payload().len(), rig).unwrap();
-        let images = CameraId::ALL
-            .map(|camera| pair.image(camera).bytes(sample.payload()).to_vec())
-            .to_vec();
-        Some((header, images))
-    }
-
-    /// Publishes a label map of `camera` for frame `sequence`: every pixel `fill`, with the header
-    /// passed through `edit` before sending.
-    fn publish(
-        &self,
-        camera: CameraId,
-        sequence: u64,
-        (width, height): (u32, u32),
-        fill: u8,
-        edit: impl FnOnce(&mut LabelMapHeader),
-    ) {
-        let now = monotonic_now_ns();
-        let mut header = LabelMapHeader {
-            magic: LABEL_MAP_MAGIC,
-            version: LABEL_MAP_VERSION,
-            sequence,
-            capture_timestamp_ns: now,
-            receive_timestamp_ns: now,
-            inference_start_timestamp_ns: now,
-            publish_timestamp_ns: now,
-            model_id: 0,
-            camera_id: camera.code(),
-            width,
-            height,
-            class_table_id: CLASS_TABLE_ID,
-            mode: InferenceMode::Baseline.code(),
-            flags: 0,
-        };
-        edit(&mut header);
-        let mut sample = self.labels[camera.index()]
-            .loan_slice_uninit((width * height) as usize)
-            .unwrap();
-        *sample.user_header_mut() = header;
-        sample.write_from_fn(|_| fill).send().unwrap();
-        self.notifiers[camera.index()].notify().unwrap();
-    }
-}
+mod common;
+use common::{Echo, isolated_prefix, remove_leftovers, rig};
 
 #[test]
 fn published_pairs_arrive_with_their_header_and_pixels() {
@@ -409,5 +256,28 @@ fn a_sensor_refuses_geometry_the_daemon_would_reject() {
     );
     assert!(SensorClient::new(&prefix, &rig(), odd_nv12).is_err());
     assert!(SensorClient::new("bad/prefix", &rig(), SensorGeometry::rgb((4, 4), (4, 4))).is_err());
+    remove_leftovers(&prefix);
+}
+
+#[test]
+fn wait_any_takes_maps_of_either_camera_as_they_come() {
+    let prefix = isolated_prefix("any");
+    {
+        let echo = Echo::new(&prefix, 64);
+        let mut planner = PlannerClient::new(&prefix, &rig()).unwrap();
+        assert!(
+            planner
+                .wait_any(Duration::from_millis(20))
+                .unwrap()
+                .is_none()
+        );
+        echo.publish(CameraId::Cam60, 3, (2, 1), 1, |_| {});
+        let map = planner.wait_any(Duration::from_secs(5)).unwrap().unwrap();
+        assert_eq!((map.camera(), map.sequence()), (CameraId::Cam60, 3));
+        drop(map);
+        echo.publish(CameraId::Cam120, 4, (2, 1), 1, |_| {});
+        let map = planner.wait_any(Duration::from_secs(5)).unwrap().unwrap();
+        assert_eq!((map.camera(), map.sequence()), (CameraId::Cam120, 4));
+    }
     remove_leftovers(&prefix);
 }

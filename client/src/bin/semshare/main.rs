@@ -1,3 +1,170 @@
-//! `semshare`: publish frames, watch label maps, benchmark the daemon.
+//! `semshare`: publish frame pairs, watch label maps, benchmark the daemon's latency.
 
-fn main() {}
+mod bench;
+mod images;
+mod progress;
+mod publish;
+mod source;
+mod watch;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+use semshare_client::DEFAULT_PREFIX;
+use semshare_client::proto::RigName;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "semshare",
+    version,
+    about = "Talk to the semshare daemon over shared memory"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Options every command takes.
+#[derive(Debug, Args)]
+struct Common {
+    /// iceoryx2 shared-memory prefix; must equal the daemon's.
+    #[arg(long, default_value = DEFAULT_PREFIX)]
+    prefix: String,
+    /// Rig name: the root of the service names (`semshare/<rig>/...`).
+    #[arg(long, value_parser = parse_rig)]
+    rig: RigName,
+}
+
+/// Where frame pairs come from.
+#[derive(Debug, Args)]
+#[group(required = true, multiple = false)]
+struct SourceArgs {
+    /// A folder of `NNNN_120.png` / `NNNN_60.png` pairs (8-bit RGB or RGBA), sent in name order.
+    #[arg(long)]
+    images: Option<PathBuf>,
+    /// A generated moving test pattern of WIDTHxHEIGHT for both cameras.
+    #[arg(long, value_parser = images::parse_size)]
+    pattern: Option<(u32, u32)>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Publish frame pairs at a rate, looping over the folder.
+    Publish {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        source: SourceArgs,
+        /// CAM-60's size when it differs from --pattern's.
+        #[arg(long, value_parser = images::parse_size, requires = "pattern")]
+        pattern60: Option<(u32, u32)>,
+        /// Frame pairs per second.
+        #[arg(long, default_value_t = 10.0, value_parser = parse_rate)]
+        rate: f64,
+        /// Pairs to send; 0 = until interrupted.
+        #[arg(long, default_value_t = 0)]
+        count: u64,
+    },
+    /// Receive label maps: rate, capture→received latency, drops; optional overlays.
+    Watch {
+        #[command(flatten)]
+        common: Common,
+        /// Write an overlay PNG for every frame pair whose sequence is a multiple of N.
+        #[arg(long, requires = "overlay_dir", value_parser = clap::value_parser!(u64).range(1..))]
+        overlay_every: Option<u64>,
+        /// Folder for overlays (created if missing).
+        #[arg(long, requires = "overlay_every")]
+        overlay_dir: Option<PathBuf>,
+        /// Stop after this many seconds (default: until interrupted).
+        #[arg(long)]
+        duration: Option<f64>,
+    },
+    /// Latency harness: publish N pairs, collect their label maps, report percentiles.
+    Bench {
+        #[command(flatten)]
+        common: Common,
+        /// Frame pairs to publish.
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        count: u64,
+        /// Pairs per second; without it, closed loop (the next pair when the last one's labels
+        /// arrived).
+        #[arg(long, value_parser = parse_rate)]
+        rate: Option<f64>,
+        /// A folder of PNG pairs instead of the pattern.
+        #[arg(long, conflicts_with = "pattern")]
+        images: Option<PathBuf>,
+        /// Test pattern size for both cameras.
+        #[arg(long, value_parser = images::parse_size, default_value = "960x604")]
+        pattern: (u32, u32),
+        /// Seconds to wait for a pair's labels before counting it dropped.
+        #[arg(long, default_value_t = 5.0)]
+        timeout: f64,
+        /// Write the report as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write the latency histogram as SVG.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
+}
+
+fn parse_rig(text: &str) -> Result<RigName, String> {
+    RigName::new(text).map_err(|error| error.to_string())
+}
+
+fn parse_rate(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(rate) if rate.is_finite() && rate > 0.0 => Ok(rate),
+        _ => Err(format!("{text:?} is not a positive rate in Hz")),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Publish {
+            common,
+            source,
+            pattern60,
+            rate,
+            count,
+        } => source::FrameSource::new(source.images.as_deref(), source.pattern, pattern60)
+            .and_then(|frames| publish::run(&common, &frames, rate, count)),
+        Command::Watch {
+            common,
+            overlay_every,
+            overlay_dir,
+            duration,
+        } => watch::run(&common, overlay_every.zip(overlay_dir), duration),
+        Command::Bench {
+            common,
+            count,
+            rate,
+            images,
+            pattern,
+            timeout,
+            json,
+            plot,
+        } => source::FrameSource::new(images.as_deref(), Some(pattern), None).and_then(|frames| {
+            bench::run(
+                &common,
+                &frames,
+                bench::Options {
+                    count,
+                    rate,
+                    timeout: std::time::Duration::from_secs_f64(timeout.max(0.001)),
+                    json,
+                    plot,
+                },
+            )
+        }),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("semshare: error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,188 @@
+//! `semshare bench`: publish N frame pairs, collect both label maps of each, report latency.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use semshare_client::proto::{CameraId, LabelMapHeader};
+use semshare_client::stats::{BenchReport, Histogram, Percentiles};
+use semshare_client::{PlannerClient, SensorClient};
+
+use crate::Common;
+use crate::source::FrameSource;
+
+#[derive(Debug)]
+pub struct Options {
+    pub count: u64,
+    pub rate: Option<f64>,
+    pub timeout: Duration,
+    pub json: Option<PathBuf>,
+    pub plot: Option<PathBuf>,
+}
+
+/// A pair sent whose maps are not all in yet.
+#[derive(Debug)]
+struct Pending {
+    sent_at: Instant,
+    received_ns: [Option<u64>; 2],
+}
+
+fn us(later_ns: u64, earlier_ns: u64) -> f64 {
+    later_ns.saturating_sub(earlier_ns) as f64 / 1000.0
+}
+
+pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()> {
+    // The planner first, so no map of the first pair can be missed.
+    let mut planner = PlannerClient::new(&common.prefix, &common.rig)
+        .context("cannot open the labels services")?;
+    let mut sensor = SensorClient::new(&common.prefix, &common.rig, frames.geometry())
+        .context("cannot open the frames service")?;
+    let mut report = BenchReport {
+        rate_hz: options.rate,
+        resolution: frames.describe(),
+        ..BenchReport::default()
+    };
+    let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
+    let period = options.rate.map(|rate| Duration::from_secs_f64(1.0 / rate));
+    eprintln!(
+        "bench: {} pairs of {} {}",
+        options.count,
+        report.resolution,
+        period.map_or(String::from("closed loop"), |_| format!(
+            "at {} Hz",
+            options.rate.unwrap_or(0.0)
+        ))
+    );
+    let start = Instant::now();
+    let mut last_received = start;
+    loop {
+        let now = Instant::now();
+        // Pairs whose labels did not come in time count as dropped.
+        pending.retain(|_, p| now.duration_since(p.sent_at) < options.timeout);
+        let all_sent = report.frames_sent >= options.count;
+        if all_sent && pending.is_empty() {
+            break;
+        }
+        let due = match period {
+            _ if all_sent => None,
+            Some(period) => Some(start + period.mul_f64(report.frames_sent as f64)),
+            None if pending.is_empty() => Some(now),
+            None => None,
+        };
+        if let Some(due) = due
+            && due <= now
+        {
+            let sent = frames.publish(&mut sensor, report.frames_sent)?;
+            if report.frames_sent == 0 && sent.delivered_to == 0 {
+                bail!(
+                    "no daemon is subscribed to semshare/{}/frames under prefix {:?}",
+                    common.rig,
+                    common.prefix
+                );
+            }
+            report.frames_sent += 1;
+            pending.insert(
+                sent.sequence,
+                Pending {
+                    sent_at: Instant::now(),
+                    received_ns: [None, None],
+                },
+            );
+            continue;
+        }
+        if planner.node().wait(Duration::ZERO).is_err() {
+            eprintln!("interrupted");
+            break;
+        }
+        let wait = match due {
+            Some(due) => due.saturating_duration_since(now),
+            None => Duration::from_millis(100),
+        };
+        let Some(map) = planner.wait_any(wait)? else {
+            continue;
+        };
+        let header: LabelMapHeader = *map.header();
+        let received_ns = map.received_timestamp_ns();
+        let camera = map.camera();
+        drop(map);
+        let Some(pair) = pending.get_mut(&header.sequence) else {
+            continue;
+        };
+        let latency = us(received_ns, header.capture_timestamp_ns);
+        match camera {
+            CameraId::Cam120 => report.latency_cam120_us.push(latency),
+            CameraId::Cam60 => report.latency_cam60_us.push(latency),
+        }
+        report
+            .ipc_in_us
+            .push(us(header.receive_timestamp_ns, header.capture_timestamp_ns));
+        report.queue_us.push(us(
+            header.inference_start_timestamp_ns,
+            header.receive_timestamp_ns,
+        ));
+        report.inference_us.push(us(
+            header.publish_timestamp_ns,
+            header.inference_start_timestamp_ns,
+        ));
+        report
+            .ipc_out_us
+            .push(us(received_ns, header.publish_timestamp_ns));
+        pair.received_ns[camera.index()] = Some(received_ns);
+        if let [Some(a), Some(b)] = pair.received_ns {
+            report
+                .latency_us
+                .push(us(a.max(b), header.capture_timestamp_ns));
+            report.frames_received += 1;
+            pending.remove(&header.sequence);
+            last_received = Instant::now();
+        }
+    }
+    report.elapsed_s = last_received.duration_since(start).as_secs_f64();
+    print_report(&report);
+    if let Some(path) = &options.json {
+        let text = serde_json::to_string_pretty(&report.to_json())?;
+        std::fs::write(path, text + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let (Some(path), Some(histogram)) = (&options.plot, Histogram::of(&report.latency_us)) {
+        let p = Percentiles::of(&report.latency_us);
+        let marks: Vec<(&str, f64)> =
+            p.map_or(Vec::new(), |p| vec![("p50", p.p50), ("p99", p.p99)]);
+        let title = format!(
+            "capture → labels latency, {} ({} pairs)",
+            report.resolution, report.frames_received
+        );
+        std::fs::write(path, histogram.to_svg(&title, "µs", &marks))
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn print_report(report: &BenchReport) {
+    let line = |name: &str, samples: &[f64]| match Percentiles::of(samples) {
+        Some(p) => println!(
+            "{name:<22} p50 {:>9.1}  p90 {:>9.1}  p99 {:>9.1}  max {:>9.1} µs",
+            p.p50, p.p90, p.p99, p.max
+        ),
+        None => println!("{name:<22} no samples"),
+    };
+    line("capture→labels (pair)", &report.latency_us);
+    line("capture→labels cam120", &report.latency_cam120_us);
+    line("capture→labels cam60", &report.latency_cam60_us);
+    line("ipc in", &report.ipc_in_us);
+    line("queue", &report.queue_us);
+    line("inference", &report.inference_us);
+    line("ipc out", &report.ipc_out_us);
+    println!(
+        "sent {}  received {}  dropped {}  throughput {:.2} pairs/s",
+        report.frames_sent,
+        report.frames_received,
+        report.dropped(),
+        report.throughput_fps()
+    );
+    if let Some(histogram) = Histogram::of(&report.latency_us) {
+        println!("capture→labels latency histogram:");
+        print!("{}", histogram.to_text("µs", 50));
+    }
+}

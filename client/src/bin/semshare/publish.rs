@@ -1,0 +1,71 @@
+//! `semshare publish`: send frame pairs at a rate.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use semshare_client::{SensorClient, StatusClient};
+
+use crate::Common;
+use crate::progress::StatusLine;
+use crate::source::FrameSource;
+
+pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Result<()> {
+    let mut sensor = SensorClient::new(&common.prefix, &common.rig, frames.geometry())
+        .context("cannot open the frames service")?;
+    let status = StatusClient::new(&common.prefix, &common.rig).ok();
+    let period = Duration::from_secs_f64(1.0 / rate);
+    let mut line = StatusLine::new();
+    let start = Instant::now();
+    let (mut sent, mut undelivered) = (0u64, 0u64);
+    let mut daemon = None;
+    eprintln!(
+        "publishing {} pairs to semshare/{}/frames at {rate} Hz{}",
+        frames.describe(),
+        common.rig,
+        if count == 0 {
+            String::new()
+        } else {
+            format!(", {count} pairs")
+        }
+    );
+    while count == 0 || sent < count {
+        let due = start + period.mul_f64(sent as f64);
+        let wait = due.saturating_duration_since(Instant::now());
+        // Returns an error on SIGINT/SIGTERM: stop cleanly.
+        if sensor.node().wait(wait).is_err() {
+            break;
+        }
+        let published = frames.publish(&mut sensor, sent)?;
+        sent += 1;
+        if published.delivered_to == 0 {
+            undelivered += 1;
+        }
+        if let Some(status) = &status {
+            while let Ok(Some(heartbeat)) = status.try_heartbeat() {
+                daemon = Some(heartbeat);
+            }
+        }
+        let elapsed = start.elapsed().as_secs_f64();
+        let measured_rate = if sent > 1 && elapsed > 0.0 {
+            (sent - 1) as f64 / elapsed
+        } else {
+            0.0
+        };
+        let daemon_text = daemon.map_or(String::from("daemon: no heartbeat"), |h| {
+            format!(
+                "daemon: processed {} dropped {} rejected {}",
+                h.frames_processed, h.frames_dropped_stale, h.frames_rejected
+            )
+        });
+        line.show(
+            &format!(
+                "sent {sent} (seq {})  rate {:.1} Hz  undelivered {undelivered}  {daemon_text}",
+                published.sequence, measured_rate
+            ),
+            count != 0 && sent == count,
+        );
+    }
+    line.finish();
+    eprintln!("sent {sent} frame pairs, {undelivered} reached no subscriber");
+    Ok(())
+}

@@ -1,0 +1,226 @@
+//! `semshare watch`: per-second rate, capture→received latency percentiles and drops per
+//! camera; optional colour overlays.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use semshare_client::PlannerClient;
+use semshare_client::proto::{
+    CameraId, Class, FRAMES_SERVICE, FramePairHeader, PixelFormat, RigLimits, frames_service_name,
+};
+use semshare_client::stats::Percentiles;
+
+use crate::Common;
+use crate::images::write_rgb_png;
+
+/// Per camera, what arrived in the current one-second window.
+#[derive(Debug, Default)]
+struct Window {
+    maps: u64,
+    latencies_ms: Vec<f64>,
+    dropped: u64,
+    last_sequence: Option<u64>,
+    total_maps: u64,
+    total_dropped: u64,
+}
+
+pub fn run(common: &Common, overlays: Option<(u64, PathBuf)>, duration: Option<f64>) -> Result<()> {
+    let mut planner = PlannerClient::new(&common.prefix, &common.rig)
+        .context("cannot open the labels services")?;
+    let tap = match &overlays {
+        Some((_, dir)) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+            let tap = FrameTap::new(common);
+            if tap.is_none() {
+                eprintln!("no frames subscriber slot: overlays show the label maps only");
+            }
+            tap
+        }
+        None => None,
+    };
+    let mut sources: BTreeMap<u64, [Option<Vec<u8>>; 2]> = BTreeMap::new();
+    let mut windows: [Window; 2] = Default::default();
+    let start = Instant::now();
+    let mut window_start = Instant::now();
+    eprintln!("watching semshare/{}/labels/{{cam120,cam60}}", common.rig);
+    loop {
+        if duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d) {
+            break;
+        }
+        if planner.node().wait(Duration::ZERO).is_err() {
+            break;
+        }
+        if let (Some(tap), Some((every, _))) = (&tap, &overlays) {
+            tap.collect(*every, &mut sources);
+        }
+        if let Some(map) = planner.wait_any(Duration::from_millis(100))? {
+            let window = &mut windows[map.camera().index()];
+            window.maps += 1;
+            window.total_maps += 1;
+            let latency_ns = map
+                .received_timestamp_ns()
+                .saturating_sub(map.header().capture_timestamp_ns);
+            window.latencies_ms.push(latency_ns as f64 / 1e6);
+            if let Some(last) = window.last_sequence
+                && map.sequence() > last + 1
+            {
+                window.dropped += map.sequence() - last - 1;
+                window.total_dropped += map.sequence() - last - 1;
+            }
+            window.last_sequence = Some(map.sequence());
+            if let Some((every, dir)) = &overlays
+                && map.sequence() % every == 0
+            {
+                let source = sources
+                    .get_mut(&map.sequence())
+                    .and_then(|images| images[map.camera().index()].take());
+                write_overlay(dir, &map, source.as_deref())?;
+            }
+        }
+        if window_start.elapsed() >= Duration::from_secs(1) {
+            let seconds = window_start.elapsed().as_secs_f64();
+            let text: Vec<String> = CameraId::ALL
+                .iter()
+                .map(|&camera| {
+                    let window = &mut windows[camera.index()];
+                    let latency = Percentiles::of(&window.latencies_ms).map_or(
+                        String::from("latency -"),
+                        |p| {
+                            format!(
+                                "latency p50 {:.1} p90 {:.1} p99 {:.1} ms",
+                                p.p50, p.p90, p.p99
+                            )
+                        },
+                    );
+                    let line = format!(
+                        "{camera}: {:.1} Hz {latency} dropped {} (total {} maps, {} dropped)",
+                        window.maps as f64 / seconds,
+                        window.dropped,
+                        window.total_maps,
+                        window.total_dropped
+                    );
+                    window.maps = 0;
+                    window.dropped = 0;
+                    window.latencies_ms.clear();
+                    line
+                })
+                .collect();
+            println!("{}", text.join(" | "));
+            window_start = Instant::now();
+        }
+    }
+    Ok(())
+}
+
+/// `DIR/<sequence>_<camera>.png`: the label colours blended over the camera image, or the
+/// colourised label map alone when the image is not available.
+fn write_overlay(
+    dir: &Path,
+    map: &semshare_client::LabelMap<'_>,
+    source: Option<&[u8]>,
+) -> Result<()> {
+    let colour = |label: u8| Class::from_index(label).map_or([0, 0, 0], Class::color);
+    let mut pixels = Vec::with_capacity(map.labels().len() * 3);
+    match source {
+        Some(rgb) if rgb.len() == map.labels().len() * 3 => {
+            for (&label, pixel) in map.labels().iter().zip(rgb.chunks_exact(3)) {
+                let c = colour(label);
+                for channel in 0..3 {
+                    pixels.push(((u16::from(pixel[channel]) + u16::from(c[channel])) / 2) as u8);
+                }
+            }
+        }
+        _ => {
+            for &label in map.labels() {
+                pixels.extend_from_slice(&colour(label));
+            }
+        }
+    }
+    let path = dir.join(format!("{:08}_{}.png", map.sequence(), map.camera()));
+    write_rgb_png(&path, map.width() as u32, map.height() as u32, &pixels)
+}
+
+/// A frames subscriber (the contract's spare slot) that copies the images of pairs whose
+/// sequence is a multiple of the overlay interval.
+struct FrameTap {
+    subscriber: Subscriber<ipc::Service, [u8], FramePairHeader>,
+    _node: Node<ipc::Service>,
+}
+
+impl FrameTap {
+    fn new(common: &Common) -> Option<FrameTap> {
+        let mut config = Config::default();
+        config.global.prefix = FileName::new(common.prefix.as_bytes()).ok()?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            .create::<ipc::Service>()
+            .ok()?;
+        let settings = FRAMES_SERVICE;
+        let subscriber = node
+            .service_builder(&ServiceName::new(&frames_service_name(&common.rig)).ok()?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FramePairHeader>()
+            .max_publishers(settings.max_publishers)
+            .max_subscribers(settings.max_subscribers)
+            .max_nodes(settings.max_nodes)
+            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
+            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
+            .history_size(settings.history_size)
+            .enable_safe_overflow(settings.enable_safe_overflow)
+            .open_or_create()
+            .ok()?
+            .subscriber_builder()
+            .buffer_size(settings.subscriber_max_buffer_size)
+            .create()
+            .ok()?;
+        Some(FrameTap {
+            subscriber,
+            _node: node,
+        })
+    }
+
+    /// Copies the RGB images of waiting pairs with `sequence % every == 0` into `sources`
+    /// (keeping the newest 8); BGR is swapped, NV12 is skipped.
+    fn collect(&self, every: u64, sources: &mut BTreeMap<u64, [Option<Vec<u8>>; 2]>) {
+        while let Ok(Some(sample)) = self.subscriber.receive() {
+            let header = *sample.user_header();
+            if header.sequence % every != 0 {
+                continue;
+            }
+            let dims = |c: CameraId| (header.camera(c).width, header.camera(c).height);
+            let rig = RigLimits::new(dims(CameraId::Cam120), dims(CameraId::Cam60));
+            let Ok(pair) = header.validate(sample.payload().len(), &rig) else {
+                continue;
+            };
+            let images = CameraId::ALL.map(|camera| {
+                let image = pair.image(camera);
+                let bgr = match image.format() {
+                    PixelFormat::Rgb8 => false,
+                    PixelFormat::Bgr8 => true,
+                    PixelFormat::Nv12 => return None,
+                };
+                let bytes = image.bytes(sample.payload());
+                let mut rgb = Vec::with_capacity(image.width() * image.height() * 3);
+                for row in bytes.chunks(image.row_stride()).take(image.height()) {
+                    for pixel in row[..image.width() * 3].chunks_exact(3) {
+                        if bgr {
+                            rgb.extend_from_slice(&[pixel[2], pixel[1], pixel[0]]);
+                        } else {
+                            rgb.extend_from_slice(pixel);
+                        }
+                    }
+                }
+                Some(rgb)
+            });
+            sources.insert(header.sequence, images);
+            while sources.len() > 8 {
+                sources.pop_first();
+            }
+        }
+    }
+}
