@@ -213,17 +213,30 @@ fn benches(c: &mut Criterion) {
     summary(isa, &pools);
 }
 
-/// GB/s and GFLOP/s table (own timing, median of 30 calls).
+/// GB/s and GFLOP/s table (own timing, median of `DW_REPS` calls, default 30), over the cases
+/// whose name contains `DW_FILTER` (all when unset) and, if set, only `DW_THREADS` threads.
 fn summary(isa: Isa, pools: &[(usize, rayon::ThreadPool)]) {
-    println!("\nsummary ({:?}), median of 30 calls:", isa.level());
+    let filter = std::env::var("DW_FILTER").unwrap_or_default();
+    let reps: usize = std::env::var("DW_REPS")
+        .ok()
+        .and_then(|r| r.parse().ok())
+        .unwrap_or(30);
+    let only_threads: Option<usize> = std::env::var("DW_THREADS")
+        .ok()
+        .and_then(|t| t.parse().ok());
+    let pools: Vec<_> = pools
+        .iter()
+        .filter(|(t, _)| only_threads.is_none_or(|o| o == *t))
+        .collect();
+    println!("\nsummary ({:?}), median of {reps} calls:", isa.level());
     println!(
         "{:<24} {:>7} {:>10} {:>8} {:>9}",
         "depthwise", "threads", "ms", "GB/s", "GFLOP/s"
     );
-    for case in cases() {
+    for case in cases().into_iter().filter(|c| c.name.contains(&filter)) {
         let mut bufs = DwBuffers::new(&case);
-        for (threads, pool) in pools {
-            let t = pool.install(|| median_secs(|| bufs.run(isa, &case), 30));
+        for (threads, pool) in &pools {
+            let t = pool.install(|| median_secs(|| bufs.run(isa, &case), reps));
             println!(
                 "{:<24} {:>7} {:>10.3} {:>8.1} {:>9.1}",
                 case.name,
@@ -238,10 +251,13 @@ fn summary(isa: Isa, pools: &[(usize, rayon::ThreadPool)]) {
         "{:<24} {:>7} {:>10} {:>8} {:>9}",
         "upsample_argmax", "threads", "ms", "GB/s", "Gpix/s"
     );
-    for case in argmax_cases() {
+    for case in argmax_cases()
+        .into_iter()
+        .filter(|c| c.name.contains(&filter))
+    {
         let logits = values(case.input.len());
         let mut labels = vec![0u8; case.out_h * case.out_w];
-        for (threads, pool) in pools {
+        for (threads, pool) in &pools {
             let t = pool.install(|| {
                 median_secs(
                     || {
@@ -256,7 +272,7 @@ fn summary(isa: Isa, pools: &[(usize, rayon::ThreadPool)]) {
                             case.out_w,
                         )
                     },
-                    30,
+                    reps,
                 )
             });
             println!(

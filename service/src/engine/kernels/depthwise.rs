@@ -23,7 +23,7 @@ const CHANNEL_PAD: usize = 16;
 /// Channels handled per pass over a row band (bounds the stack buffers of the fused sums).
 const CHANNEL_BLOCK: usize = 1024;
 
-/// Channels computed together along a row (a multiple of 16).
+/// Channels computed together along a row by [`row_generic`] (a multiple of 16).
 const CHANNEL_TILE: usize = 64;
 
 /// Geometry of a depthwise convolution.
@@ -246,6 +246,16 @@ pub fn depthwise_conv(
                 sums.as_ref(),
             );
         });
+}
+
+/// Expands `$body` once per listed value of `$i` (a `usize` constant in each copy).
+macro_rules! unroll {
+    ($i:ident in [$($n:literal),*] $body:block) => {
+        $({
+            let $i: usize = $n;
+            $body
+        })*
+    };
 }
 
 /// Everything the row loops need about the convolution.
@@ -503,9 +513,10 @@ struct RowCtx {
 
 /// [`row`] for a `K × K` filter with stride `SX` and dilation `D`: output pixels in blocks of
 /// 8 (or 4, 1) along the row, each input column loaded once per block and fed to every output
-/// of the block that uses it, accumulators in registers. Channels go in tiles of
-/// [`CHANNEL_TILE`] so a block's input window stays in L1 across the tile. Border blocks take
-/// the same code with out-of-image columns skipped (zero padding).
+/// of the block that uses it, accumulators in registers; within a block the channel vectors
+/// are walked in order, so each input pixel is read as one contiguous run (measured faster
+/// than channel tiles, whose short strided runs the hardware prefetchers do not follow).
+/// Border blocks take the same code with out-of-image columns skipped (zero padding).
 ///
 /// # Safety
 /// As [`row`].
@@ -540,52 +551,44 @@ unsafe fn row_blocked<
         act,
     };
     let out_w = geo.out_w;
-    let mut t0 = c0;
-    while t0 < c1 {
-        let mut t1 = (t0 + CHANNEL_TILE).min(c1);
-        if c1 - t1 < CHANNEL_TILE / 2 {
-            // A short last tile would sweep the row again for little work: merge it.
-            t1 = c1;
-        }
-        // SAFETY: blocks stay inside `[0, out_w)`; clipped blocks skip columns outside the
-        // image and unclipped ones lie in `[x_lo, x_hi)`, whose filters are inside it; rows
-        // are clipped by `Geometry::taps`.
-        unsafe {
-            let mut ox = 0;
-            while ox < x_lo {
-                if x_lo - ox >= 4 {
-                    tile::<S, SUMS, K, SX, D, 4, true>(&ctx, ox, t0, t1);
-                    ox += 4;
-                } else {
-                    tile::<S, SUMS, K, SX, D, 1, true>(&ctx, ox, t0, t1);
-                    ox += 1;
-                }
-            }
-            if S::LANES >= 16 {
-                while ox + 8 <= x_hi {
-                    tile::<S, SUMS, K, SX, D, 8, false>(&ctx, ox, t0, t1);
-                    ox += 8;
-                }
-            }
-            while ox + 4 <= x_hi {
-                tile::<S, SUMS, K, SX, D, 4, false>(&ctx, ox, t0, t1);
+    let (t0, t1) = (c0, c1);
+    // SAFETY: blocks stay inside `[0, out_w)`; clipped blocks skip columns outside the
+    // image and unclipped ones lie in `[x_lo, x_hi)`, whose filters are inside it; rows
+    // are clipped by `Geometry::taps`.
+    unsafe {
+        let mut ox = 0;
+        while ox < x_lo {
+            if x_lo - ox >= 4 {
+                tile::<S, SUMS, K, SX, D, 4, true>(&ctx, ox, t0, t1);
                 ox += 4;
-            }
-            while ox < x_hi {
-                tile::<S, SUMS, K, SX, D, 1, false>(&ctx, ox, t0, t1);
+            } else {
+                tile::<S, SUMS, K, SX, D, 1, true>(&ctx, ox, t0, t1);
                 ox += 1;
             }
-            while ox < out_w {
-                if out_w - ox >= 4 {
-                    tile::<S, SUMS, K, SX, D, 4, true>(&ctx, ox, t0, t1);
-                    ox += 4;
-                } else {
-                    tile::<S, SUMS, K, SX, D, 1, true>(&ctx, ox, t0, t1);
-                    ox += 1;
-                }
+        }
+        if S::LANES >= 16 {
+            while ox + 8 <= x_hi {
+                tile::<S, SUMS, K, SX, D, 8, false>(&ctx, ox, t0, t1);
+                ox += 8;
             }
         }
-        t0 = t1;
+        while ox + 4 <= x_hi {
+            tile::<S, SUMS, K, SX, D, 4, false>(&ctx, ox, t0, t1);
+            ox += 4;
+        }
+        while ox < x_hi {
+            tile::<S, SUMS, K, SX, D, 1, false>(&ctx, ox, t0, t1);
+            ox += 1;
+        }
+        while ox < out_w {
+            if out_w - ox >= 4 {
+                tile::<S, SUMS, K, SX, D, 4, true>(&ctx, ox, t0, t1);
+                ox += 4;
+            } else {
+                tile::<S, SUMS, K, SX, D, 1, true>(&ctx, ox, t0, t1);
+                ox += 1;
+            }
+        }
     }
 }
 
@@ -657,6 +660,8 @@ unsafe fn kernel<
     j_lo: usize,
     j_hi: usize,
 ) {
+    let ncol = (P - 1) * SX + (K - 1) * D + 1;
+    const { assert!((P - 1) * SX + (K - 1) * D < 20 && K <= 5) };
     let c = ctx.c as isize;
     // SAFETY: see the contract; weights and bias are padded to a multiple of 16 channels, so
     // full vectors load from them at any `cv < c`. Input pointers are formed with
@@ -667,19 +672,24 @@ unsafe fn kernel<
         let mut w_row = ctx.w.add(ctx.ky_lo * K * ctx.cp + cv);
         for _ in ctx.ky_lo..ctx.ky_hi {
             let wv: [S::V; K] = std::array::from_fn(|kx| S::load(w_row.add(kx * ctx.cp)));
-            for j in 0..(P - 1) * SX + (K - 1) * D + 1 {
-                if CLIP && (j < j_lo || j >= j_hi) {
-                    continue;
+            // Unrolled by the macro (LLVM leaves long loops rolled, with the accumulators on
+            // the stack); the conditions are compile-time constants.
+            unroll!(j in [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19] {
+                if j < ncol && (!CLIP || (j >= j_lo && j < j_hi)) {
+                    let p = in_row.wrapping_offset(j as isize * c);
+                    let x = if TAIL { S::load_part(p, n) } else { S::load(p) };
+                    unroll!(kx in [0, 1, 2, 3, 4] {
+                        if kx < K
+                            && j >= kx * D
+                            && (j - kx * D).is_multiple_of(SX)
+                            && (j - kx * D) / SX < P
+                        {
+                            let i = (j - kx * D) / SX;
+                            acc[i] = S::fma(x, wv[kx], acc[i]);
+                        }
+                    });
                 }
-                let p = in_row.wrapping_offset(j as isize * c);
-                let x = if TAIL { S::load_part(p, n) } else { S::load(p) };
-                for kx in 0..K {
-                    if j >= kx * D && (j - kx * D).is_multiple_of(SX) && (j - kx * D) / SX < P {
-                        let i = (j - kx * D) / SX;
-                        acc[i] = S::fma(x, wv[kx], acc[i]);
-                    }
-                }
-            }
+            });
             in_row = in_row.wrapping_offset(ctx.tap_row_stride);
             w_row = w_row.add(K * ctx.cp);
         }
@@ -1170,6 +1180,59 @@ mod tests {
             true,
             9,
         );
+    }
+
+    /// Every register-blocked filter shape, with channel counts whose last vector is masked
+    /// (8, 24, 72, 184, 200) or full (16, 32), widths below, at and above the 8-pixel block
+    /// (so 8-, 4- and 1-pixel blocks, clipped and not, all run), with and without sums.
+    #[test]
+    fn blocked_paths_tails_and_narrow_widths() {
+        let shapes = [(3, 1, 1), (3, 2, 1), (5, 1, 1), (5, 2, 1), (5, 1, 2)];
+        let mut seed = 200;
+        for (k, s, d) in shapes {
+            let params = DepthwiseParams {
+                kernel: k,
+                stride: s,
+                padding: d * (k - 1) / 2,
+                dilation: d,
+            };
+            for c in [8, 16, 24, 32, 72, 184, 200] {
+                for w in [1, 2, 5, 8, 13, 29] {
+                    let h = if c > 100 { 5 } else { 7 };
+                    check_all(
+                        Shape::new(h, w, c),
+                        params,
+                        Activation::Hardswish,
+                        true,
+                        seed,
+                    );
+                    seed += 1;
+                }
+            }
+        }
+    }
+
+    /// Blocked shapes without padding (no clipped blocks, interior starts at column 0) and
+    /// with more padding than the filter needs (whole blocks outside the image).
+    #[test]
+    fn blocked_paths_unusual_padding() {
+        for (k, s, d) in [(3, 1, 1), (3, 2, 1), (5, 1, 1), (5, 2, 1), (5, 1, 2)] {
+            for padding in [0, 5] {
+                let params = DepthwiseParams {
+                    kernel: k,
+                    stride: s,
+                    padding,
+                    dilation: d,
+                };
+                check_all(
+                    Shape::new(11, 23, 40),
+                    params,
+                    Activation::Relu,
+                    true,
+                    300 + padding as u64,
+                );
+            }
+        }
     }
 
     #[test]
