@@ -4,7 +4,13 @@
 //! - [`engine`]: tensors, CPU kernels with runtime dispatch, safetensors weight loading.
 //! - [`model`]: torchvision's LR-ASPP MobileNetV3-large, loaded from its own state dict.
 //! - [`image`]: PNG input/output for the offline tools.
+//! - [`config`]: the daemon's TOML configuration.
+//! - [`ipc`]: the daemon's iceoryx2 node, ports and IPC thread (the only iceoryx2 code).
+//! - [`pipeline`]: `semshared serve`: startup, branch threads, join stage, shutdown.
 
+pub mod config;
 pub mod engine;
 pub mod image;
+pub mod ipc;
 pub mod model;
+pub mod pipeline;

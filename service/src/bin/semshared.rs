@@ -6,10 +6,13 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use semshare_service::config::{ConfigOverrides, ServeConfig};
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Shape, Tensor};
 use semshare_service::image::{read_rgb_png, write_label_png, write_overlay_png};
 use semshare_service::model::LrasppMobileNetV3;
+use semshare_service::pipeline::{self, DaemonExitCode, Shutdown};
+use signal_hook::consts::{SIGINT, SIGTERM};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -26,6 +29,24 @@ struct Cli {
 enum Command {
     /// Run the segmentation network on one PNG and write its logits, labels and overlay.
     Infer(InferArgs),
+    /// Serve the rig: frame pairs in, label maps out, over iceoryx2 shared memory.
+    Serve(ServeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    /// Segmentation weights (safetensors); overrides the config's `model.weights`.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// A TOML config laid over the shipped defaults (`models/default.toml`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// iceoryx2 prefix of every shared-memory file; overrides `ipc.prefix`.
+    #[arg(long)]
+    prefix: Option<String>,
+    /// Rig name, root of the service names; overrides `rig.name`.
+    #[arg(long)]
+    rig: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -66,12 +87,51 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Infer(args) => infer(&args),
+        Command::Serve(args) => return serve(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             eprintln!("error: {err:#}");
             ExitCode::FAILURE
+        }
+    }
+}
+
+fn serve(args: &ServeArgs) -> ExitCode {
+    let overrides = ConfigOverrides {
+        weights: args.weights.clone(),
+        prefix: args.prefix.clone(),
+        rig: args.rig.clone(),
+    };
+    let config = match ServeConfig::load(args.config.as_deref(), &overrides) {
+        Ok(config) => config,
+        Err(err) => {
+            tracing::error!("{err}");
+            eprintln!("error: {err}");
+            return ExitCode::from(DaemonExitCode::Config.code());
+        }
+    };
+    let shutdown = Shutdown::new();
+    // First SIGINT/SIGTERM: set the flag, the daemon drains and exits 0. Second: exit at once.
+    for signal in [SIGINT, SIGTERM] {
+        let registered = signal_hook::flag::register_conditional_shutdown(
+            signal,
+            i32::from(DaemonExitCode::ForcedStop.code()),
+            shutdown.flag(),
+        )
+        .and_then(|_| signal_hook::flag::register(signal, shutdown.flag()));
+        if let Err(err) = registered {
+            eprintln!("error: cannot install the signal handlers: {err}");
+            return ExitCode::from(DaemonExitCode::Startup.code());
+        }
+    }
+    match pipeline::run(&config, &shutdown) {
+        Ok(()) => ExitCode::from(DaemonExitCode::Success.code()),
+        Err(err) => {
+            tracing::error!("{err}");
+            eprintln!("error: {err}");
+            ExitCode::from(err.exit_code().code())
         }
     }
 }

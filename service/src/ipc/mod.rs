@@ -1,0 +1,335 @@
+//! The only place that talks to iceoryx2: the daemon's node, every port of every service sized
+//! exactly as `semshare-proto` says, the `/dev/shm` capacity check, and the `Send` handles that
+//! let branch threads read a frame sample and write a label sample the IPC thread keeps alive.
+//!
+//! Ports and samples of `ipc::Service` are not `Send`: everything in [`DaemonPorts`] lives and
+//! dies on the thread that created the node.
+
+mod borrow;
+mod serve;
+mod shm;
+
+use std::mem::MaybeUninit;
+
+use iceoryx2::port::event_id::EventId;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
+use semshare_proto::{
+    CameraId, EventSettings, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, HEARTBEAT_SERVICE,
+    LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, PubSubSettings, REJECTED_FRAMES_SERVICE,
+    RejectedFrameEvent, STATUS_EVENT, StatusHeartbeat, WakeEvent, frames_event_service_name,
+    frames_service_name, labels_event_service_name, labels_service_name,
+    rejected_frames_service_name, status_event_service_name, status_service_name,
+};
+
+pub use borrow::{FrameBytes, LabelBuffer};
+pub use serve::{ServeContext, serve};
+pub use shm::{ShmCheckError, check_shm_capacity, shm_bytes_needed};
+
+use crate::config::ServeConfig;
+
+/// The daemon's kind of iceoryx2 service: inter-process, ports bound to their thread.
+pub type Ipc = ipc::Service;
+/// A frame pair sample as received from the sensor.
+pub type FrameSample = Sample<Ipc, [u8], FramePairHeader>;
+/// A loaned, not yet written label-map sample.
+pub type LabelLoan = SampleMutUninit<Ipc, [MaybeUninit<u8>], LabelMapHeader>;
+
+/// Creating the node or a service or port failed.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcSetupError {
+    /// The iceoryx2 prefix is not a valid file name.
+    #[error("iceoryx2 prefix {0:?} is not a valid file name")]
+    BadPrefix(String),
+    /// A service name derived from the rig is invalid.
+    #[error("service name {0:?} is invalid")]
+    BadServiceName(String),
+    /// iceoryx2 refused to create the node.
+    #[error("cannot create the iceoryx2 node: {0}")]
+    Node(String),
+    /// iceoryx2 refused to open or create a service (e.g. one created with smaller limits or
+    /// other types by another party).
+    #[error("cannot open or create service {service}: {reason}")]
+    Service {
+        /// The service name.
+        service: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// iceoryx2 refused to create a port.
+    #[error("cannot create a {port} port on {service}: {reason}")]
+    Port {
+        /// Which kind of port.
+        port: &'static str,
+        /// The service name.
+        service: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+}
+
+/// The iceoryx2 configuration of prefix `prefix`.
+pub fn iceoryx2_config(prefix: &str) -> Result<Config, IpcSetupError> {
+    let mut config = Config::default();
+    config.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|_| IpcSetupError::BadPrefix(prefix.into()))?;
+    Ok(config)
+}
+
+/// Removes the resources of nodes of `config` whose processes died; returns how many.
+pub fn remove_dead_nodes(config: &Config) -> usize {
+    let mut removed = 0;
+    let listed = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            match view.try_remove_stale_resources() {
+                Ok(()) => removed += 1,
+                Err(err) => tracing::warn!(?err, "cannot remove a dead node's resources"),
+            }
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(err) = listed {
+        tracing::warn!(?err, "cannot list iceoryx2 nodes");
+    }
+    removed
+}
+
+/// The daemon's node. Its own signal handling is off: shutdown is injected by the caller.
+pub fn create_node(config: &Config) -> Result<Node<Ipc>, IpcSetupError> {
+    NodeBuilder::new()
+        .name(&NodeName::new("semshared").expect("a valid node name"))
+        .config(config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|err| IpcSetupError::Node(format!("{err:?}")))
+}
+
+/// The ports of one camera's labels service.
+#[derive(Debug)]
+pub struct LabelPorts {
+    /// Publishes the maps; `initial_max_slice_len` = width·height.
+    pub publisher: Publisher<Ipc, [u8], LabelMapHeader>,
+    /// Notifies [`WakeEvent::LabelMapPublished`].
+    pub notifier: Notifier<Ipc>,
+}
+
+/// Every port the daemon holds.
+#[derive(Debug)]
+pub struct DaemonPorts {
+    /// The frames subscriber (latest frame wins).
+    pub frames: Subscriber<Ipc, [u8], FramePairHeader>,
+    /// Woken by the sensor's [`WakeEvent::FramePairPublished`].
+    pub frames_listener: Listener<Ipc>,
+    /// Per camera, in [`CameraId`] order.
+    pub labels: [LabelPorts; 2],
+    /// The heartbeat publisher.
+    pub status: Publisher<Ipc, StatusHeartbeat, ()>,
+    /// One event per rejected frame pair.
+    pub rejected: Publisher<Ipc, RejectedFrameEvent, ()>,
+    /// Notifies [`WakeEvent::HeartbeatPublished`] and [`WakeEvent::FrameRejected`].
+    pub status_notifier: Notifier<Ipc>,
+}
+
+fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
+    ServiceName::new(name).map_err(|_| IpcSetupError::BadServiceName(name.into()))
+}
+
+fn service_error(service: &str, err: impl std::fmt::Debug) -> IpcSetupError {
+    IpcSetupError::Service {
+        service: service.into(),
+        reason: format!("{err:?}"),
+    }
+}
+
+fn port_error(port: &'static str, service: &str, err: impl std::fmt::Debug) -> IpcSetupError {
+    IpcSetupError::Port {
+        port,
+        service: service.into(),
+        reason: format!("{err:?}"),
+    }
+}
+
+/// Opens or creates the event service `name` with `settings`.
+fn event_service(
+    node: &Node<Ipc>,
+    name: &str,
+    settings: EventSettings,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, IpcSetupError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(settings.max_notifiers)
+        .max_listeners(settings.max_listeners)
+        .max_nodes(settings.max_nodes)
+        .event_id_max_value(settings.event_id_max_value)
+        .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
+        .open_or_create()
+        .map_err(|err| service_error(name, err))
+}
+
+/// Applies `settings` to a publish-subscribe service builder and opens or creates it.
+macro_rules! pub_sub_service {
+    ($builder:expr, $settings:expr, $name:expr) => {{
+        let settings: PubSubSettings = $settings;
+        $builder
+            .max_publishers(settings.max_publishers)
+            .max_subscribers(settings.max_subscribers)
+            .max_nodes(settings.max_nodes)
+            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
+            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
+            .history_size(settings.history_size)
+            .enable_safe_overflow(settings.enable_safe_overflow)
+            .open_or_create()
+            .map_err(|err| service_error($name, err))?
+    }};
+}
+
+impl DaemonPorts {
+    /// Opens or creates every service of `config`'s rig and creates the daemon's ports.
+    pub fn open(node: &Node<Ipc>, config: &ServeConfig) -> Result<DaemonPorts, IpcSetupError> {
+        let rig = &config.rig;
+
+        let name = frames_service_name(rig);
+        let frames_service = pub_sub_service!(
+            node.service_builder(&service_name(&name)?)
+                .publish_subscribe::<[u8]>()
+                .user_header::<FramePairHeader>(),
+            FRAMES_SERVICE,
+            &name
+        );
+        let frames = frames_service
+            .subscriber_builder()
+            .buffer_size(FRAMES_SERVICE.subscriber_max_buffer_size)
+            .create()
+            .map_err(|err| port_error("subscriber", &name, err))?;
+        let name = frames_event_service_name(rig);
+        let frames_listener = event_service(node, &name, FRAMES_EVENT)?
+            .listener_builder()
+            .create()
+            .map_err(|err| port_error("listener", &name, err))?;
+
+        let labels = [
+            Self::label_ports(node, config, CameraId::Cam120)?,
+            Self::label_ports(node, config, CameraId::Cam60)?,
+        ];
+
+        let name = status_service_name(rig);
+        let status = pub_sub_service!(
+            node.service_builder(&service_name(&name)?)
+                .publish_subscribe::<StatusHeartbeat>(),
+            HEARTBEAT_SERVICE,
+            &name
+        )
+        .publisher_builder()
+        .max_loaned_samples(HEARTBEAT_SERVICE.publisher_max_loaned_samples)
+        .create()
+        .map_err(|err| port_error("publisher", &name, err))?;
+        let name = rejected_frames_service_name(rig);
+        let rejected = pub_sub_service!(
+            node.service_builder(&service_name(&name)?)
+                .publish_subscribe::<RejectedFrameEvent>(),
+            REJECTED_FRAMES_SERVICE,
+            &name
+        )
+        .publisher_builder()
+        .max_loaned_samples(REJECTED_FRAMES_SERVICE.publisher_max_loaned_samples)
+        .create()
+        .map_err(|err| port_error("publisher", &name, err))?;
+        let name = status_event_service_name(rig);
+        let status_notifier = event_service(node, &name, STATUS_EVENT)?
+            .notifier_builder()
+            .default_event_id(EventId::new(WakeEvent::HeartbeatPublished.id()))
+            .create()
+            .map_err(|err| port_error("notifier", &name, err))?;
+
+        Ok(DaemonPorts {
+            frames,
+            frames_listener,
+            labels,
+            status,
+            rejected,
+            status_notifier,
+        })
+    }
+
+    fn label_ports(
+        node: &Node<Ipc>,
+        config: &ServeConfig,
+        camera: CameraId,
+    ) -> Result<LabelPorts, IpcSetupError> {
+        let (width, height) = config.camera_size(camera);
+        let name = labels_service_name(&config.rig, camera);
+        let publisher = pub_sub_service!(
+            node.service_builder(&service_name(&name)?)
+                .publish_subscribe::<[u8]>()
+                .user_header::<LabelMapHeader>(),
+            LABELS_SERVICE,
+            &name
+        )
+        .publisher_builder()
+        .initial_max_slice_len(width as usize * height as usize)
+        .allocation_strategy(AllocationStrategy::Static)
+        .max_loaned_samples(LABELS_SERVICE.publisher_max_loaned_samples)
+        .create()
+        .map_err(|err| port_error("publisher", &name, err))?;
+        let name = labels_event_service_name(&config.rig, camera);
+        let notifier = event_service(node, &name, LABELS_EVENT)?
+            .notifier_builder()
+            .default_event_id(EventId::new(WakeEvent::LabelMapPublished.id()))
+            .create()
+            .map_err(|err| port_error("notifier", &name, err))?;
+        Ok(LabelPorts {
+            publisher,
+            notifier,
+        })
+    }
+
+    /// Touches every page of the label samples so the first published maps pay no page faults.
+    /// The loans are dropped unsent: planners see nothing.
+    pub fn warm_up_label_pages(&self) {
+        for ports in &self.labels {
+            for _ in 0..LABELS_SERVICE.preallocated_samples() {
+                match ports
+                    .publisher
+                    .loan_slice_uninit(ports.publisher.initial_max_slice_len())
+                {
+                    Ok(mut loan) => {
+                        for byte in loan.payload_mut() {
+                            byte.write(0);
+                        }
+                    }
+                    Err(err) => tracing::debug!(?err, "label page warm-up stopped"),
+                }
+            }
+        }
+    }
+
+    /// Sends `event` on the status service and notifies [`WakeEvent::FrameRejected`].
+    pub fn publish_rejection(&self, event: RejectedFrameEvent) {
+        if let Err(err) = self.rejected.send_copy(event) {
+            tracing::warn!(?err, "cannot publish a rejected-frame event");
+        }
+        self.notify_status(WakeEvent::FrameRejected);
+    }
+
+    /// Sends `heartbeat` and notifies [`WakeEvent::HeartbeatPublished`].
+    pub fn publish_heartbeat(&self, heartbeat: StatusHeartbeat) {
+        if let Err(err) = self.status.send_copy(heartbeat) {
+            tracing::warn!(?err, "cannot publish a heartbeat");
+        }
+        self.notify_status(WakeEvent::HeartbeatPublished);
+    }
+
+    fn notify_status(&self, event: WakeEvent) {
+        if let Err(err) = self
+            .status_notifier
+            .notify_with_custom_event_id(EventId::new(event.id()))
+        {
+            tracing::warn!(?err, "cannot notify the status event");
+        }
+    }
+}

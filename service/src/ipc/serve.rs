@@ -1,0 +1,428 @@
+//! The IPC thread's loop: wait, take frame pairs, validate, dispatch handles to the branches,
+//! publish the label maps the pipeline finished, heartbeat, reject.
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use crossbeam_channel::{Receiver, Sender};
+use iceoryx2::prelude::*;
+use iceoryx2_bb_posix::socket_pair::StreamingSocket;
+use semshare_proto::{
+    CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, LABEL_MAP_MAGIC, LABEL_MAP_VERSION,
+    LabelMapHeader, RejectedFrameEvent, StatusHeartbeat, ValidatedFramePair, WakeEvent,
+    monotonic_now_ns,
+};
+
+use super::{DaemonPorts, FrameBytes, FrameSample, Ipc, LabelBuffer, LabelLoan};
+use crate::config::ServeConfig;
+use crate::pipeline::{
+    BranchFailure, BranchJob, ImagePlacement, PAIRS_IN_FLIGHT, PairDone, ServeError, Shutdown,
+};
+
+/// How often the loop looks at the shutdown flag when nothing else wakes it.
+const SHUTDOWN_POLL: Duration = Duration::from_millis(100);
+
+/// Everything the IPC thread serves with.
+#[derive(Debug)]
+pub struct ServeContext<'a> {
+    /// The configuration.
+    pub config: &'a ServeConfig,
+    /// The node's iceoryx2 configuration (for dead-node cleanup).
+    pub iceoryx2_config: &'a Config,
+    /// The daemon's ports (this thread's).
+    pub ports: &'a DaemonPorts,
+    /// `model_id` of every label map.
+    pub model_id: u64,
+    /// Stop request.
+    pub shutdown: &'a Shutdown,
+    /// Readable when the join stage finished a pair.
+    pub waker: StreamingSocket,
+    /// Jobs for the CAM-120 and CAM-60 branches.
+    pub jobs: [Sender<BranchJob>; 2],
+    /// Pairs the join stage finished.
+    pub done: Receiver<PairDone>,
+}
+
+/// A pair in the pipeline: the IPC thread keeps its frame sample (and, while the branches write
+/// them, its label loans) here until the join stage reports it done.
+struct InFlight {
+    sample: FrameSample,
+    pair: ValidatedFramePair,
+    receive_ns: u64,
+    labels: Option<[LabelLoan; 2]>,
+}
+
+struct Daemon<'a> {
+    ctx: &'a ServeContext<'a>,
+    slots: [Option<InFlight>; PAIRS_IN_FLIGHT],
+    /// Slots forwarded to the branches that wait for label loans (each publisher loans one
+    /// sample at a time, so only one pair holds loans).
+    awaiting_labels: VecDeque<usize>,
+    labels_holder: Option<usize>,
+    heartbeat: StatusHeartbeat,
+    last_valid_sequence: Option<u64>,
+}
+
+/// Serves until the shutdown is requested and the pipeline is drained.
+pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServeError> {
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|err| ServeError::WaitSet(format!("{err:?}")))?;
+    let attach_error = |err| ServeError::WaitSet(format!("{err:?}"));
+    let frames_guard = waitset
+        .attach_deadline(&ctx.ports.frames_listener, ctx.config.sensor_timeout)
+        .map_err(attach_error)?;
+    let waker_guard = waitset
+        .attach_notification(&ctx.waker)
+        .map_err(attach_error)?;
+    let heartbeat_guard = waitset
+        .attach_interval(Duration::from_nanos(HEARTBEAT_INTERVAL_NS))
+        .map_err(attach_error)?;
+    let _shutdown_guard = waitset
+        .attach_interval(SHUTDOWN_POLL)
+        .map_err(attach_error)?;
+
+    let start_ns = monotonic_now_ns();
+    let mut daemon = Daemon {
+        heartbeat: StatusHeartbeat::new(start_ns, ctx.config.mode.code()),
+        ctx: &ctx,
+        slots: Default::default(),
+        awaiting_labels: VecDeque::with_capacity(PAIRS_IN_FLIGHT),
+        labels_holder: None,
+        last_valid_sequence: None,
+    };
+    daemon.publish_heartbeat();
+    tracing::info!(
+        rig = %daemon.ctx.config.rig,
+        prefix = %daemon.ctx.config.prefix,
+        mode = daemon.ctx.config.mode.name(),
+        "ready"
+    );
+
+    let mut draining = false;
+    loop {
+        let (mut frames_event, mut sensor_silent, mut pair_done, mut heartbeat_due) =
+            (false, false, false, false);
+        let run = waitset.wait_and_process_once(|id| {
+            if id.has_event_from(&frames_guard) {
+                frames_event = true;
+            }
+            if id.has_missed_deadline(&frames_guard) {
+                sensor_silent = true;
+            }
+            if id.has_event_from(&waker_guard) {
+                pair_done = true;
+            }
+            if id.has_event_from(&heartbeat_guard) {
+                heartbeat_due = true;
+            }
+            CallbackProgression::Continue
+        });
+        match run {
+            Ok(_) => {}
+            Err(err) => return Err(ServeError::WaitSet(format!("{err:?}"))),
+        }
+        if frames_event {
+            daemon.drain_frames_listener();
+        }
+        if sensor_silent && daemon.heartbeat.sensor_silent == 0 {
+            daemon.heartbeat.sensor_silent = 1;
+            tracing::warn!(
+                timeout_ms = daemon.ctx.config.sensor_timeout.as_millis() as u64,
+                "sensor silent: no frame pair within the sensor timeout"
+            );
+        }
+        if pair_done {
+            daemon.drain_waker();
+        }
+        // Finished pairs are collected on every wake-up: a byte on the waker may be read before
+        // its pair was received from the channel, never after.
+        daemon.publish_finished()?;
+        if heartbeat_due {
+            daemon.publish_heartbeat();
+        }
+        if !draining && daemon.ctx.shutdown.is_requested() {
+            draining = true;
+            tracing::info!(
+                in_flight = daemon.in_flight(),
+                "shutdown requested: draining the pairs in flight"
+            );
+        }
+        if draining {
+            if daemon.in_flight() == 0 {
+                daemon.publish_heartbeat();
+                tracing::info!("drained; stopping");
+                return Ok(());
+            }
+        } else {
+            daemon.take_frames();
+        }
+    }
+}
+
+impl Daemon<'_> {
+    fn in_flight(&self) -> usize {
+        self.slots.iter().filter(|slot| slot.is_some()).count()
+    }
+
+    fn drain_frames_listener(&mut self) {
+        let mut notifier_died = false;
+        let result = self.ctx.ports.frames_listener.try_wait(|activation| {
+            if activation.id.as_value() == WakeEvent::NotifierDied.id() {
+                notifier_died = true;
+            }
+        });
+        if let Err(err) = result {
+            tracing::warn!(?err, "cannot read the frames event");
+        }
+        if notifier_died {
+            tracing::warn!("the sensor's notifier died; removing dead nodes");
+            super::remove_dead_nodes(self.ctx.iceoryx2_config);
+        }
+    }
+
+    fn drain_waker(&mut self) {
+        let mut bytes = [0u8; 64];
+        loop {
+            match self.ctx.waker.try_receive(&mut bytes) {
+                Ok(n) if n == bytes.len() => continue,
+                Ok(_) => break,
+                Err(err) => {
+                    tracing::warn!(?err, "cannot read the pipeline's waker");
+                    break;
+                }
+            }
+        }
+    }
+
+    /// Takes frame pairs while a slot is free: the subscriber holds only the newest pair, so
+    /// pairs superseded meanwhile are dropped by iceoryx2 and counted here by sequence gaps.
+    fn take_frames(&mut self) {
+        while let Some(slot) = self.slots.iter().position(Option::is_none) {
+            let sample = match self.ctx.ports.frames.receive() {
+                Ok(Some(sample)) => sample,
+                Ok(None) => return,
+                Err(err) => {
+                    tracing::warn!(?err, "cannot receive a frame pair");
+                    return;
+                }
+            };
+            self.accept(slot, sample);
+        }
+    }
+
+    fn accept(&mut self, slot: usize, sample: FrameSample) {
+        let receive_ns = monotonic_now_ns();
+        let header = *sample.user_header();
+        let heartbeat = &mut self.heartbeat;
+        heartbeat.frames_received = heartbeat.frames_received.saturating_add(1);
+        heartbeat.last_sequence = header.sequence;
+        if heartbeat.sensor_silent != 0 {
+            heartbeat.sensor_silent = 0;
+            tracing::info!("sensor back: frame pairs arrive again");
+        }
+        let payload = sample.payload();
+        let pair = match header.validate(payload.len(), &self.ctx.config.rig_limits()) {
+            Ok(pair) => pair,
+            Err(error) => {
+                let reason = error.reason();
+                self.heartbeat.count_rejection(reason);
+                tracing::warn!(
+                    sequence = header.sequence,
+                    reason = reason.name(),
+                    "frame pair rejected: {error}"
+                );
+                if reason == semshare_proto::RejectReason::PixelFormatNotAccepted {
+                    tracing::warn!(
+                        "the engine reads RGB3 only; BGR3 and NV12 are not supported yet"
+                    );
+                }
+                self.ctx.ports.publish_rejection(RejectedFrameEvent::new(
+                    header.sequence,
+                    monotonic_now_ns(),
+                    &error,
+                ));
+                return;
+            }
+        };
+        if let Some(last) = self.last_valid_sequence
+            && pair.sequence() > last.saturating_add(1)
+        {
+            let skipped = pair.sequence() - last - 1;
+            self.heartbeat.frames_dropped_stale =
+                self.heartbeat.frames_dropped_stale.saturating_add(skipped);
+            tracing::debug!(skipped, "superseded frame pairs dropped");
+        }
+        self.last_valid_sequence = Some(pair.sequence());
+
+        // SAFETY: the sample is stored in `self.slots[slot]` below and stays there, unmodified,
+        // until the join stage's `PairDone` for `slot` arrives, after both branches (the only
+        // holders of the handle) finished with it.
+        let frame = unsafe { FrameBytes::new(payload) };
+        for camera in CameraId::ALL {
+            let image = ImagePlacement::from(pair.image(camera));
+            self.send_job(camera, BranchJob::Forward { slot, frame, image });
+        }
+        self.slots[slot] = Some(InFlight {
+            sample,
+            pair,
+            receive_ns,
+            labels: None,
+        });
+        if self.labels_holder.is_none() {
+            self.hand_out_labels(slot);
+        } else {
+            self.awaiting_labels.push_back(slot);
+        }
+    }
+
+    fn send_job(&self, camera: CameraId, job: BranchJob) {
+        // Never blocks: per branch at most `Forward` + labels of one pair and `Forward` of the
+        // next are queued, within the channel's capacity.
+        if self.ctx.jobs[camera.index()].send(job).is_err() {
+            tracing::error!(%camera, "branch thread is gone");
+        }
+    }
+
+    /// Loans both label samples of `slot` and hands their buffers to the branches.
+    fn hand_out_labels(&mut self, slot: usize) {
+        let loan = |camera: CameraId| {
+            let publisher = &self.ctx.ports.labels[camera.index()].publisher;
+            let (width, height) = self.ctx.config.camera_size(camera);
+            publisher
+                .loan_slice_uninit(width as usize * height as usize)
+                .map_err(|err| {
+                    tracing::error!(%camera, ?err, "cannot loan a label sample; pair dropped");
+                })
+                .ok()
+        };
+        let (Some(cam120), Some(cam60)) = (loan(CameraId::Cam120), loan(CameraId::Cam60)) else {
+            for camera in CameraId::ALL {
+                self.send_job(camera, BranchJob::Discard { slot });
+            }
+            return;
+        };
+        let mut loans = [cam120, cam60];
+        for camera in CameraId::ALL {
+            // SAFETY: the loan is stored in `self.slots[slot]` below and neither read nor
+            // written by this thread until the pair's `PairDone` shows the branch dropped the
+            // buffer; the loan's payload lives in shared memory that does not move.
+            let labels = unsafe { LabelBuffer::new(loans[camera.index()].payload_mut()) };
+            self.send_job(camera, BranchJob::WriteLabels { slot, labels });
+        }
+        if let Some(in_flight) = &mut self.slots[slot] {
+            in_flight.labels = Some(loans);
+        }
+        self.labels_holder = Some(slot);
+    }
+
+    fn publish_finished(&mut self) -> Result<(), ServeError> {
+        loop {
+            let done = match self.ctx.done.try_recv() {
+                Ok(done) => done,
+                Err(crossbeam_channel::TryRecvError::Empty) => return Ok(()),
+                Err(crossbeam_channel::TryRecvError::Disconnected) => {
+                    return Err(ServeError::PipelineStopped("join"));
+                }
+            };
+            self.publish_pair(done);
+        }
+    }
+
+    fn publish_pair(&mut self, done: PairDone) {
+        let Some(in_flight) = self.slots[done.slot].take() else {
+            tracing::error!(slot = done.slot, "the join stage finished an empty slot");
+            return;
+        };
+        let InFlight {
+            sample,
+            pair,
+            receive_ns,
+            labels,
+        } = in_flight;
+        if self.labels_holder == Some(done.slot) {
+            self.labels_holder = None;
+        }
+        let mut published = 0;
+        if let Some(loans) = labels {
+            for (loan, report) in loans.into_iter().zip(done.reports) {
+                let camera = report.camera;
+                match report.result {
+                    Ok(()) => {
+                        if self.publish_labels(
+                            loan,
+                            &pair,
+                            camera,
+                            receive_ns,
+                            report.inference_start_ns,
+                        ) {
+                            published += 1;
+                        }
+                    }
+                    Err(failure) => {
+                        let reason = match failure {
+                            BranchFailure::Image(err) => err.to_string(),
+                            BranchFailure::Segment(err) => err.to_string(),
+                            BranchFailure::Discarded => "no label sample".into(),
+                        };
+                        tracing::error!(%camera, sequence = pair.sequence(), "no labels: {reason}");
+                    }
+                }
+            }
+        }
+        if published == CameraId::ALL.len() {
+            self.heartbeat.frames_processed = self.heartbeat.frames_processed.saturating_add(1);
+        }
+        // The branches and the join are done with the frame: release it to the sensor.
+        drop(sample);
+        if let Some(next) = self.awaiting_labels.pop_front() {
+            self.hand_out_labels(next);
+        }
+    }
+
+    fn publish_labels(
+        &self,
+        mut loan: LabelLoan,
+        pair: &ValidatedFramePair,
+        camera: CameraId,
+        receive_ns: u64,
+        inference_start_ns: u64,
+    ) -> bool {
+        let image = pair.image(camera);
+        *loan.user_header_mut() = LabelMapHeader {
+            magic: LABEL_MAP_MAGIC,
+            version: LABEL_MAP_VERSION,
+            sequence: pair.sequence(),
+            capture_timestamp_ns: image.capture_timestamp_ns(),
+            receive_timestamp_ns: receive_ns,
+            inference_start_timestamp_ns: inference_start_ns.max(receive_ns),
+            publish_timestamp_ns: monotonic_now_ns().max(inference_start_ns),
+            model_id: self.ctx.model_id,
+            camera_id: camera.code(),
+            width: image.width() as u32,
+            height: image.height() as u32,
+            class_table_id: CLASS_TABLE_ID,
+            mode: self.ctx.config.mode.code(),
+            flags: 0,
+        };
+        // SAFETY: the branch wrote every byte of the payload (`write_labels` covers
+        // `width·height` bytes at row stride `width`, exactly the loaned length) before its
+        // report reached this thread through the join stage.
+        let sample = unsafe { loan.assume_init() };
+        let ports = &self.ctx.ports.labels[camera.index()];
+        if let Err(err) = sample.send() {
+            tracing::error!(%camera, ?err, "cannot send a label map");
+            return false;
+        }
+        if let Err(err) = ports.notifier.notify() {
+            tracing::warn!(%camera, ?err, "cannot notify the labels event");
+        }
+        true
+    }
+
+    fn publish_heartbeat(&mut self) {
+        self.heartbeat.stamp(monotonic_now_ns());
+        self.ctx.ports.publish_heartbeat(self.heartbeat);
+    }
+}

@@ -1,0 +1,399 @@
+//! Test helpers for `semshared serve`: a daemon child process that is always reaped, and a
+//! sensor, planner and monitor talking iceoryx2 directly, configured as `proto/README.md` says.
+
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::event_id::EventId;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use semshare_proto::{
+    CameraFrame, CameraId, EventSettings, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader,
+    HEARTBEAT_SERVICE, LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, PixelFormat, PubSubSettings,
+    REJECTED_FRAMES_SERVICE, RejectedFrameEvent, RigName, STATUS_EVENT, StatusHeartbeat, WakeEvent,
+    frames_event_service_name, frames_service_name, labels_event_service_name, labels_service_name,
+    rejected_frames_service_name, status_event_service_name, status_service_name,
+};
+
+/// How long a helper waits for something the daemon must do before failing the test (a hang
+/// guard, not a timing claim).
+pub const PATIENCE: Duration = Duration::from_secs(60);
+
+/// A prefix for the shared-memory files of `test` that no other test or process uses.
+pub fn unique_prefix(test: &str) -> String {
+    format!("sst_{test}_{}_", std::process::id())
+}
+
+/// Removes every `/dev/shm` file of `prefix`.
+pub fn remove_shm(prefix: &str) {
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    for entry in entries.flatten() {
+        if entry.file_name().to_string_lossy().starts_with(prefix) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// A small rig: CAM-120 64×48, CAM-60 48×32 (distinct sizes catch swapped cameras).
+pub const CAM120: (u32, u32) = (64, 48);
+pub const CAM60: (u32, u32) = (48, 32);
+
+pub fn fixture_weights() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp/weights.safetensors")
+}
+
+/// A config file for `rig` with the small camera sizes and a sensor timeout of `timeout_ms`.
+pub fn write_config(prefix: &str, rig: &str, timeout_ms: u64) -> PathBuf {
+    let path = std::env::temp_dir().join(format!("{prefix}config.toml"));
+    let text = format!(
+        "[rig]\nname = \"{rig}\"\n[rig.cam120]\nwidth = {}\nheight = {}\n\
+         [rig.cam60]\nwidth = {}\nheight = {}\n[ipc]\nprefix = \"{prefix}\"\n\
+         sensor_timeout_ms = {timeout_ms}\n",
+        CAM120.0, CAM120.1, CAM60.0, CAM60.1
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A `semshared serve` child process, killed and reaped on drop; its shared memory removed.
+pub struct DaemonProcess {
+    child: Option<Child>,
+    prefix: String,
+    config: PathBuf,
+    pub lines: mpsc::Receiver<String>,
+}
+
+impl DaemonProcess {
+    /// Starts the daemon on a fresh prefix and waits for its "ready" line.
+    pub fn start(prefix: &str, rig: &str, timeout_ms: u64) -> DaemonProcess {
+        remove_shm(prefix);
+        let config = write_config(prefix, rig, timeout_ms);
+        let mut child = Command::new(env!("CARGO_BIN_EXE_semshared"))
+            .arg("serve")
+            .arg("--config")
+            .arg(&config)
+            .env("RUST_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("semshared starts");
+        let stderr = child.stderr.take().unwrap();
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                eprintln!("[semshared] {line}");
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let daemon = DaemonProcess {
+            child: Some(child),
+            prefix: prefix.to_owned(),
+            config,
+            lines,
+        };
+        daemon.wait_for_line(" ready");
+        daemon
+    }
+
+    /// Waits for a log line containing `needle`; panics if the daemon exits first.
+    pub fn wait_for_line(&self, needle: &str) -> String {
+        let deadline = Instant::now() + PATIENCE;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(line) if line.contains(needle) => return line,
+                Ok(_) => {}
+                Err(err) => panic!("no log line with {needle:?} from semshared: {err}"),
+            }
+        }
+    }
+
+    pub fn pid(&self) -> i32 {
+        self.child.as_ref().unwrap().id() as i32
+    }
+
+    /// Waits for the child to exit and returns its status.
+    pub fn wait(&mut self) -> std::process::ExitStatus {
+        let mut child = self.child.take().unwrap();
+        let deadline = Instant::now() + PATIENCE;
+        loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                return status;
+            }
+            if Instant::now() > deadline {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("semshared did not exit");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for DaemonProcess {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.child.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+        let _ = std::fs::remove_file(&self.config);
+        remove_shm(&self.prefix);
+    }
+}
+
+pub fn node(prefix: &str) -> Node<ipc::Service> {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix.as_bytes()).unwrap();
+    NodeBuilder::new()
+        .config(&config)
+        .create::<ipc::Service>()
+        .unwrap()
+}
+
+fn event_service(
+    node: &Node<ipc::Service>,
+    name: &str,
+    settings: EventSettings,
+) -> iceoryx2::service::port_factory::event::PortFactory<ipc::Service> {
+    node.service_builder(&ServiceName::new(name).unwrap())
+        .event()
+        .max_notifiers(settings.max_notifiers)
+        .max_listeners(settings.max_listeners)
+        .max_nodes(settings.max_nodes)
+        .event_id_max_value(settings.event_id_max_value)
+        .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
+        .open_or_create()
+        .unwrap()
+}
+
+macro_rules! pub_sub {
+    ($builder:expr, $settings:expr) => {{
+        let settings: PubSubSettings = $settings;
+        $builder
+            .max_publishers(settings.max_publishers)
+            .max_subscribers(settings.max_subscribers)
+            .max_nodes(settings.max_nodes)
+            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
+            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
+            .history_size(settings.history_size)
+            .enable_safe_overflow(settings.enable_safe_overflow)
+            .open_or_create()
+            .unwrap()
+    }};
+}
+
+/// A sensor driver: publishes frame pairs and notifies the frames event.
+pub struct Sensor {
+    publisher: Publisher<ipc::Service, [u8], FramePairHeader>,
+    notifier: Notifier<ipc::Service>,
+    pub max_len: usize,
+}
+
+impl Sensor {
+    pub fn new(node: &Node<ipc::Service>, rig: &RigName, max_len: usize) -> Sensor {
+        let service = pub_sub!(
+            node.service_builder(&ServiceName::new(&frames_service_name(rig)).unwrap())
+                .publish_subscribe::<[u8]>()
+                .user_header::<FramePairHeader>(),
+            FRAMES_SERVICE
+        );
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_len)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(FRAMES_SERVICE.publisher_max_loaned_samples)
+            .create()
+            .unwrap();
+        let notifier = event_service(node, &frames_event_service_name(rig), FRAMES_EVENT)
+            .notifier_builder()
+            .default_event_id(EventId::new(WakeEvent::FramePairPublished.id()))
+            .create()
+            .unwrap();
+        Sensor {
+            publisher,
+            notifier,
+            max_len,
+        }
+    }
+
+    /// Publishes `header` with `payload` and notifies.
+    pub fn publish(&self, header: FramePairHeader, payload: &[u8]) {
+        let mut sample = self.publisher.loan_slice_uninit(payload.len()).unwrap();
+        *sample.user_header_mut() = header;
+        let sample = sample.write_from_slice(payload);
+        sample.send().unwrap();
+        self.notifier.notify().unwrap();
+    }
+}
+
+/// Deterministic pseudo-random bytes (xorshift).
+pub struct Rng(pub u64);
+
+impl Rng {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+
+    pub fn bytes(&mut self, len: usize) -> Vec<u8> {
+        (0..len).map(|_| self.next_u64() as u8).collect()
+    }
+}
+
+/// A valid packed RGB8 pair: CAM-120 image at 0, CAM-60 image right after (64-byte aligned).
+pub fn valid_pair(sequence: u64, rng: &mut Rng) -> (FramePairHeader, Vec<u8>) {
+    let len120 = (CAM120.0 * CAM120.1 * 3) as usize;
+    let offset60 = len120.div_ceil(64) * 64;
+    let len60 = (CAM60.0 * CAM60.1 * 3) as usize;
+    let payload = rng.bytes(offset60 + len60);
+    let frame = |(width, height): (u32, u32), offset: usize| CameraFrame {
+        capture_timestamp_ns: semshare_proto::monotonic_now_ns(),
+        image_offset: offset as u64,
+        width,
+        height,
+        row_stride: 3 * width,
+        pixel_format: PixelFormat::Rgb8.code(),
+    };
+    let header = FramePairHeader::new(sequence, 0, [frame(CAM120, 0), frame(CAM60, offset60)]);
+    (header, payload)
+}
+
+/// A planner: subscribes to both label services.
+pub struct Planner {
+    subscribers: [Subscriber<ipc::Service, [u8], LabelMapHeader>; 2],
+    listeners: [Listener<ipc::Service>; 2],
+}
+
+impl Planner {
+    pub fn new(node: &Node<ipc::Service>, rig: &RigName) -> Planner {
+        let subscriber = |camera| {
+            pub_sub!(
+                node.service_builder(&ServiceName::new(&labels_service_name(rig, camera)).unwrap())
+                    .publish_subscribe::<[u8]>()
+                    .user_header::<LabelMapHeader>(),
+                LABELS_SERVICE
+            )
+            .subscriber_builder()
+            .buffer_size(LABELS_SERVICE.subscriber_max_buffer_size)
+            .create()
+            .unwrap()
+        };
+        let listener = |camera| {
+            event_service(node, &labels_event_service_name(rig, camera), LABELS_EVENT)
+                .listener_builder()
+                .create()
+                .unwrap()
+        };
+        Planner {
+            subscribers: [subscriber(CameraId::Cam120), subscriber(CameraId::Cam60)],
+            listeners: [listener(CameraId::Cam120), listener(CameraId::Cam60)],
+        }
+    }
+
+    /// Waits for the label map of `camera` with sequence `sequence` (older ones are skipped).
+    pub fn receive(&self, camera: CameraId, sequence: u64) -> (LabelMapHeader, Vec<u8>) {
+        let deadline = Instant::now() + PATIENCE;
+        let index = camera.index();
+        loop {
+            while let Some(sample) = self.subscribers[index].receive().unwrap() {
+                let header = *sample.user_header();
+                if header.sequence == sequence {
+                    return (header, sample.payload().to_vec());
+                }
+            }
+            assert!(
+                Instant::now() < deadline,
+                "no {camera} labels for sequence {sequence}"
+            );
+            self.listeners[index]
+                .timed_wait(|_| {}, Duration::from_millis(50))
+                .unwrap();
+        }
+    }
+}
+
+/// A monitor: heartbeats and rejections.
+pub struct Monitor {
+    status: Subscriber<ipc::Service, StatusHeartbeat, ()>,
+    rejected: Subscriber<ipc::Service, RejectedFrameEvent, ()>,
+    listener: Listener<ipc::Service>,
+}
+
+impl Monitor {
+    pub fn new(node: &Node<ipc::Service>, rig: &RigName) -> Monitor {
+        let status = pub_sub!(
+            node.service_builder(&ServiceName::new(&status_service_name(rig)).unwrap())
+                .publish_subscribe::<StatusHeartbeat>(),
+            HEARTBEAT_SERVICE
+        )
+        .subscriber_builder()
+        .buffer_size(HEARTBEAT_SERVICE.subscriber_max_buffer_size)
+        .create()
+        .unwrap();
+        let rejected = pub_sub!(
+            node.service_builder(&ServiceName::new(&rejected_frames_service_name(rig)).unwrap())
+                .publish_subscribe::<RejectedFrameEvent>(),
+            REJECTED_FRAMES_SERVICE
+        )
+        .subscriber_builder()
+        .buffer_size(REJECTED_FRAMES_SERVICE.subscriber_max_buffer_size)
+        .create()
+        .unwrap();
+        let listener = event_service(node, &status_event_service_name(rig), STATUS_EVENT)
+            .listener_builder()
+            .create()
+            .unwrap();
+        Monitor {
+            status,
+            rejected,
+            listener,
+        }
+    }
+
+    /// Waits for the next rejection event.
+    pub fn next_rejection(&self) -> RejectedFrameEvent {
+        let deadline = Instant::now() + PATIENCE;
+        loop {
+            if let Some(sample) = self.rejected.receive().unwrap() {
+                return *sample.payload();
+            }
+            assert!(Instant::now() < deadline, "no rejection event");
+            self.listener
+                .timed_wait(|_| {}, Duration::from_millis(50))
+                .unwrap();
+        }
+    }
+
+    /// Waits for a heartbeat that satisfies `accept`.
+    pub fn heartbeat_where(&self, accept: impl Fn(&StatusHeartbeat) -> bool) -> StatusHeartbeat {
+        let deadline = Instant::now() + PATIENCE;
+        loop {
+            while let Some(sample) = self.status.receive().unwrap() {
+                let heartbeat = *sample.payload();
+                if accept(&heartbeat) {
+                    return heartbeat;
+                }
+            }
+            assert!(Instant::now() < deadline, "no matching heartbeat");
+            self.listener
+                .timed_wait(|_| {}, Duration::from_millis(50))
+                .unwrap();
+        }
+    }
+}
