@@ -1,0 +1,118 @@
+//! Zero-copy is proven, not claimed: the daemon, run in-process, makes no allocation as large as
+//! a label map (let alone a frame) while it serves frame pairs after warm-up. A counting global
+//! allocator counts every thread except the test's own (the sensor and planner).
+
+mod serve_support;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use semshare_proto::{CameraId, RigName};
+use semshare_service::config::ServeConfig;
+use semshare_service::pipeline::{self, Shutdown};
+use serve_support::*;
+
+struct CountingAllocator;
+
+/// Allocations of at least `LARGE` bytes by daemon threads.
+static LARGE_ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+/// All allocations by daemon threads.
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+/// The smallest label map of the test rig (48×32 B); every image is larger.
+const LARGE: usize = (CAM60.0 * CAM60.1) as usize;
+
+thread_local! {
+    static IS_TEST_THREAD: Cell<bool> = const { Cell::new(false) };
+}
+
+fn count(size: usize) {
+    if !IS_TEST_THREAD.with(Cell::get) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        if size >= LARGE {
+            LARGE_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+// SAFETY: forwards every call to the system allocator unchanged; only counts.
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count(layout.size());
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count(new_size);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+#[test]
+fn serving_frame_pairs_allocates_no_frame_or_label_sized_buffer() {
+    IS_TEST_THREAD.with(|flag| flag.set(true));
+    let prefix = unique_prefix("noalloc");
+    remove_shm(&prefix);
+    let rig_name = "noalloc";
+    let toml = format!(
+        "[rig]\nname = \"{rig_name}\"\n[rig.cam120]\nwidth = {}\nheight = {}\n\
+         [rig.cam60]\nwidth = {}\nheight = {}\n[ipc]\nprefix = \"{prefix}\"\n",
+        CAM120.0, CAM120.1, CAM60.0, CAM60.1
+    );
+    let config = ServeConfig::from_toml_str(&toml, None).unwrap();
+    let shutdown = Shutdown::new();
+    let daemon = {
+        let shutdown = shutdown.clone();
+        std::thread::spawn(move || pipeline::run(&config, &shutdown))
+    };
+
+    let rig = RigName::new(rig_name).unwrap();
+    let node = node(&prefix);
+    let monitor = Monitor::new(&node, &rig);
+    monitor.heartbeat_where(|_| true);
+    let planner = Planner::new(&node, &rig);
+    let mut rng = Rng(0xdead_beef);
+    let (_, probe) = valid_pair(0, &mut rng);
+    let sensor = Sensor::new(&node, &rig, probe.len());
+    let serve = |sequence: u64, rng: &mut Rng| {
+        let (header, payload) = valid_pair(sequence, rng);
+        sensor.publish(header, &payload);
+        for camera in CameraId::ALL {
+            planner.receive(camera, sequence);
+        }
+    };
+
+    for sequence in 1..=5 {
+        serve(sequence, &mut rng);
+    }
+    let (large_before, all_before) = (
+        LARGE_ALLOCATIONS.load(Ordering::SeqCst),
+        ALLOCATIONS.load(Ordering::SeqCst),
+    );
+    let pairs = 100;
+    for sequence in 6..6 + pairs {
+        serve(sequence, &mut rng);
+    }
+    let large = LARGE_ALLOCATIONS.load(Ordering::SeqCst) - large_before;
+    let all = ALLOCATIONS.load(Ordering::SeqCst) - all_before;
+    eprintln!("daemon threads: {all} allocation(s) in {pairs} pairs, {large} of ≥ {LARGE} B");
+
+    shutdown.request();
+    daemon.join().unwrap().unwrap();
+    drop((sensor, planner, monitor, node));
+    remove_shm(&prefix);
+    assert_eq!(
+        large, 0,
+        "{large} allocation(s) of ≥ {LARGE} B on the daemon's threads in {pairs} pairs"
+    );
+}
