@@ -134,18 +134,6 @@ impl Tensor {
     pub fn view_mut(&mut self) -> ArrayViewMut3<'_, f32> {
         self.data.view_mut()
     }
-
-    /// Reshapes in place to `shape`, reusing the allocation when it is large enough.
-    /// Contents are unspecified afterwards.
-    pub fn resize(&mut self, shape: Shape) {
-        if self.shape() == shape {
-            return;
-        }
-        let mut data = std::mem::take(&mut self.data).into_raw_vec_and_offset().0;
-        data.resize(shape.len(), 0.0);
-        self.data =
-            Array3::from_shape_vec((shape.h, shape.w, shape.c), data).expect("length set above");
-    }
 }
 
 #[cfg(test)]
