@@ -8,8 +8,10 @@ use iceoryx2::port::publisher::PublisherCreateError;
 use iceoryx2::port::subscriber::SubscriberCreateError;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::waitset::WaitSetCreateError;
+use semshare_proto::PubSubSettings;
 
 /// iceoryx2's default prefix of shared-memory files: the prefix of a daemon started without one.
 pub const DEFAULT_PREFIX: &str = "iox2_";
@@ -106,4 +108,24 @@ pub(crate) fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
     ServiceName::new(name).map_err(|_| IpcSetupError::InvalidServiceName {
         name: name.to_owned(),
     })
+}
+
+/// Applies the contract's publish-subscribe settings to a service builder, so that every port
+/// of this crate opens its service with exactly the limits `proto/README.md` specifies.
+pub(crate) fn with_pubsub_settings<Payload, UserHeader>(
+    builder: publish_subscribe::Builder<Payload, UserHeader, ipc::Service>,
+    settings: &PubSubSettings,
+) -> publish_subscribe::Builder<Payload, UserHeader, ipc::Service>
+where
+    Payload: std::fmt::Debug + IceoryxSend + ?Sized,
+    UserHeader: std::fmt::Debug + ZeroCopySend,
+{
+    builder
+        .max_publishers(settings.max_publishers)
+        .max_subscribers(settings.max_subscribers)
+        .max_nodes(settings.max_nodes)
+        .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
+        .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
+        .history_size(settings.history_size)
+        .enable_safe_overflow(settings.enable_safe_overflow)
 }

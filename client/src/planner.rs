@@ -16,7 +16,7 @@ use semshare_proto::{
     monotonic_now_ns,
 };
 
-use crate::ipc::{IpcSetupError, create_node, service_name};
+use crate::ipc::{IpcSetupError, create_node, service_name, with_pubsub_settings};
 
 /// The longest a wait sleeps between polls of the subscriber: a daemon that sends without
 /// notifying is still seen, with this much extra latency.
@@ -212,28 +212,24 @@ impl PlannerClient {
         let subscriber = |camera: CameraId| -> Result<_, IpcSetupError> {
             let name = labels_service_name(rig, camera);
             let settings = LABELS_SERVICE;
-            node.service_builder(&service_name(&name)?)
-                .publish_subscribe::<[u8]>()
-                .user_header::<LabelMapHeader>()
-                .max_publishers(settings.max_publishers)
-                .max_subscribers(settings.max_subscribers)
-                .max_nodes(settings.max_nodes)
-                .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-                .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-                .history_size(settings.history_size)
-                .enable_safe_overflow(settings.enable_safe_overflow)
-                .open_or_create()
-                .map_err(|source| IpcSetupError::PublishSubscribe {
-                    service: name.clone(),
-                    source,
-                })?
-                .subscriber_builder()
-                .buffer_size(settings.subscriber_max_buffer_size)
-                .create()
-                .map_err(|source| IpcSetupError::Subscriber {
-                    service: name.clone(),
-                    source,
-                })
+            with_pubsub_settings(
+                node.service_builder(&service_name(&name)?)
+                    .publish_subscribe::<[u8]>()
+                    .user_header::<LabelMapHeader>(),
+                &settings,
+            )
+            .open_or_create()
+            .map_err(|source| IpcSetupError::PublishSubscribe {
+                service: name.clone(),
+                source,
+            })?
+            .subscriber_builder()
+            .buffer_size(settings.subscriber_max_buffer_size)
+            .create()
+            .map_err(|source| IpcSetupError::Subscriber {
+                service: name.clone(),
+                source,
+            })
         };
         let listener = |camera: CameraId| -> Result<_, IpcSetupError> {
             let name = labels_event_service_name(rig, camera);

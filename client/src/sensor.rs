@@ -13,7 +13,7 @@ use semshare_proto::{
     monotonic_now_ns,
 };
 
-use crate::ipc::{IpcSetupError, create_node, service_name};
+use crate::ipc::{IpcSetupError, create_node, service_name, with_pubsub_settings};
 
 /// Images start at multiples of this many bytes in the payload (the contract's recommendation).
 const IMAGE_ALIGNMENT: usize = 64;
@@ -460,22 +460,17 @@ impl SensorClient {
         let node = create_node(prefix, "semshare-sensor")?;
         let frames_name = frames_service_name(rig);
         let settings = FRAMES_SERVICE;
-        let frames = node
-            .service_builder(&service_name(&frames_name)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FramePairHeader>()
-            .max_publishers(settings.max_publishers)
-            .max_subscribers(settings.max_subscribers)
-            .max_nodes(settings.max_nodes)
-            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-            .history_size(settings.history_size)
-            .enable_safe_overflow(settings.enable_safe_overflow)
-            .open_or_create()
-            .map_err(|source| IpcSetupError::PublishSubscribe {
-                service: frames_name.clone(),
-                source,
-            })?;
+        let frames = with_pubsub_settings(
+            node.service_builder(&service_name(&frames_name)?)
+                .publish_subscribe::<[u8]>()
+                .user_header::<FramePairHeader>(),
+            &settings,
+        )
+        .open_or_create()
+        .map_err(|source| IpcSetupError::PublishSubscribe {
+            service: frames_name.clone(),
+            source,
+        })?;
         let publisher = frames
             .publisher_builder()
             .initial_max_slice_len(layout.payload_len)

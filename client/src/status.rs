@@ -14,7 +14,7 @@ use semshare_proto::{
     status_service_name,
 };
 
-use crate::ipc::{IpcSetupError, create_node, service_name};
+use crate::ipc::{IpcSetupError, create_node, service_name, with_pubsub_settings};
 
 /// The longest a wait sleeps between polls when no event arrives.
 const POLL_FALLBACK: Duration = Duration::from_millis(100);
@@ -76,53 +76,43 @@ impl StatusClient {
 
         let name = status_service_name(rig);
         let settings = HEARTBEAT_SERVICE;
-        let heartbeats = node
-            .service_builder(&service_name(&name)?)
-            .publish_subscribe::<StatusHeartbeat>()
-            .max_publishers(settings.max_publishers)
-            .max_subscribers(settings.max_subscribers)
-            .max_nodes(settings.max_nodes)
-            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-            .history_size(settings.history_size)
-            .enable_safe_overflow(settings.enable_safe_overflow)
-            .open_or_create()
-            .map_err(|source| IpcSetupError::PublishSubscribe {
-                service: name.clone(),
-                source,
-            })?
-            .subscriber_builder()
-            .buffer_size(settings.subscriber_max_buffer_size)
-            .create()
-            .map_err(|source| IpcSetupError::Subscriber {
-                service: name.clone(),
-                source,
-            })?;
+        let heartbeats = with_pubsub_settings(
+            node.service_builder(&service_name(&name)?)
+                .publish_subscribe::<StatusHeartbeat>(),
+            &settings,
+        )
+        .open_or_create()
+        .map_err(|source| IpcSetupError::PublishSubscribe {
+            service: name.clone(),
+            source,
+        })?
+        .subscriber_builder()
+        .buffer_size(settings.subscriber_max_buffer_size)
+        .create()
+        .map_err(|source| IpcSetupError::Subscriber {
+            service: name.clone(),
+            source,
+        })?;
 
         let name = rejected_frames_service_name(rig);
         let settings = REJECTED_FRAMES_SERVICE;
-        let rejections = node
-            .service_builder(&service_name(&name)?)
-            .publish_subscribe::<RejectedFrameEvent>()
-            .max_publishers(settings.max_publishers)
-            .max_subscribers(settings.max_subscribers)
-            .max_nodes(settings.max_nodes)
-            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-            .history_size(settings.history_size)
-            .enable_safe_overflow(settings.enable_safe_overflow)
-            .open_or_create()
-            .map_err(|source| IpcSetupError::PublishSubscribe {
-                service: name.clone(),
-                source,
-            })?
-            .subscriber_builder()
-            .buffer_size(settings.subscriber_max_buffer_size)
-            .create()
-            .map_err(|source| IpcSetupError::Subscriber {
-                service: name.clone(),
-                source,
-            })?;
+        let rejections = with_pubsub_settings(
+            node.service_builder(&service_name(&name)?)
+                .publish_subscribe::<RejectedFrameEvent>(),
+            &settings,
+        )
+        .open_or_create()
+        .map_err(|source| IpcSetupError::PublishSubscribe {
+            service: name.clone(),
+            source,
+        })?
+        .subscriber_builder()
+        .buffer_size(settings.subscriber_max_buffer_size)
+        .create()
+        .map_err(|source| IpcSetupError::Subscriber {
+            service: name.clone(),
+            source,
+        })?;
 
         let name = status_event_service_name(rig);
         let settings = STATUS_EVENT;
