@@ -237,5 +237,21 @@ class ValidationTest(unittest.TestCase):
                 proto.check_rig_name(bad)
 
 
+class SensorLayoutTest(unittest.TestCase):
+    """The sensor tiles a pair as the Rust ``SensorClient`` does."""
+
+    def test_cam60_starts_at_the_next_64_byte_boundary(self) -> None:
+        from semshare_client.sensor import _Layout
+
+        layout = _Layout.of((5, 3), (4, 2))
+        self.assertEqual(layout.lengths, (45, 24))
+        self.assertEqual(layout.offsets, (0, 64))
+        self.assertEqual(layout.payload_len, 88)
+        self.assertEqual(_Layout.of((64, 1), (1, 1)).offsets, (0, 192))
+        for bad in [(0, 3), (5, 0), (8193, 1)]:
+            with self.assertRaises(ValueError):
+                _Layout.of(bad, (4, 2))
+
+
 if __name__ == "__main__":
     unittest.main()
