@@ -223,22 +223,96 @@ pub fn conv2d(
         "conv2d: output length does not match {out_shape:?}"
     );
     assert!(scratch.len() >= conv2d_scratch_len(params, in_shape, out_shape));
-    if out.is_empty() {
+    // SAFETY: `input` and `out` are distinct slices holding exactly `in_shape` and `out_shape`
+    // (asserted), which the full-width windows describe; the shapes match the params.
+    unsafe {
+        conv2d_windows(
+            isa,
+            input.as_ptr(),
+            in_shape,
+            ChannelWindow::whole(in_shape.c),
+            weights,
+            params,
+            out.as_mut_ptr(),
+            out_shape,
+            ChannelWindow::whole(out_shape.c),
+            activation,
+        )
+    };
+}
+
+/// A channel range of an NHWC buffer whose pixels hold `stride` values: channels
+/// `offset .. offset + n` for the `n` channels a convolution reads or writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct ChannelWindow {
+    stride: usize,
+    offset: usize,
+}
+
+impl ChannelWindow {
+    const fn whole(channels: usize) -> ChannelWindow {
+        ChannelWindow {
+            stride: channels,
+            offset: 0,
+        }
+    }
+}
+
+/// A pointer that rayon tasks may share: each task writes only its own output rows.
+#[derive(Clone, Copy)]
+struct SharedPtr(*mut f32);
+// SAFETY: the tasks of `conv2d_windows` write disjoint output rows and only read the input.
+unsafe impl Send for SharedPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SharedPtr {}
+
+impl SharedPtr {
+    /// The pointer (a method, so closures capture the `Sync` wrapper, not its field).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// The convolution driver: `in_shape.c` channels read through `in_window`, `out_shape.c`
+/// channels written through `out_window`; parallel over output rows.
+///
+/// # Safety
+/// `input` must hold `in_shape.h × in_shape.w` pixels of `in_window.stride` values with
+/// `in_window.offset + in_shape.c ≤ stride`, likewise `out` for `out_shape`/`out_window`;
+/// `out_shape` must be `params.output_shape(in_shape, weights.out_channels)` and the weights
+/// must match `params` and `in_shape.c`; no value written may be read by the convolution
+/// (the windows may share a buffer only if their channel ranges are disjoint), and nothing
+/// else may access the written values while this runs.
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv2d_windows(
+    isa: Isa,
+    input: *const f32,
+    in_shape: Shape,
+    in_window: ChannelWindow,
+    weights: &Conv2dWeights,
+    params: &Conv2dParams,
+    out: *mut f32,
+    out_shape: Shape,
+    out_window: ChannelWindow,
+    activation: Activation,
+) {
+    if out_shape.is_empty() {
         return;
     }
     let groups = weights.per_group.len();
     let (cin_g, cout_g) = (in_shape.c / groups, out_shape.c / groups);
-    let row_len = out_shape.w * out_shape.c;
-    let run_rows = |oy0: usize, out_rows: &mut [f32]| {
-        for (i, out_row) in out_rows.chunks_exact_mut(row_len).enumerate() {
-            let oy = oy0 + i;
+    let row_len = out_shape.w * out_window.stride;
+    let out = SharedPtr(out);
+    let input = SharedPtr(input.cast_mut());
+    let run_rows = |oy0: usize, rows: usize| {
+        for oy in oy0..oy0 + rows {
             for (g, packed) in weights.per_group.iter().enumerate() {
                 let row = ConvRow {
-                    input: input.as_ptr(),
+                    input: input.get().cast_const(),
                     in_h: in_shape.h,
                     in_w: in_shape.w,
-                    pixel_stride: in_shape.c,
-                    channel_offset: g * cin_g,
+                    pixel_stride: in_window.stride,
+                    channel_offset: in_window.offset + g * cin_g,
                     cin: cin_g,
                     kernel_h: params.kernel_h,
                     kernel_w: params.kernel_w,
@@ -255,23 +329,104 @@ pub fn conv2d(
                         .map_or(std::ptr::null(), |b| b[g * cout_g..].as_ptr()),
                     activation,
                 };
-                // SAFETY: `input` holds exactly `in_shape` (asserted), which `ConvRow` describes;
-                // the packed matrix has `kernel_h·kernel_w·cin_g` rows (checked params); the
-                // output row holds `out_w` pixels of `out_shape.c ≥ (g+1)·cout_g` channels and
-                // belongs to this task alone; the bias, when present, holds `cout` values.
-                unsafe { conv_row(isa, &row, out_row[g * cout_g..].as_mut_ptr(), out_shape.c) };
+                // SAFETY: the input holds `in_shape` pixels of `in_window.stride` values, which
+                // `ConvRow` describes (contract); the packed matrix has `kernel_h·kernel_w·cin_g`
+                // rows (checked params); output row `oy` holds `out_w` pixels of
+                // `out_window.stride ≥ offset + (g+1)·cout_g` values and belongs to this task
+                // alone; the bias, when present, holds `cout` values.
+                unsafe {
+                    let c = out.get().add(oy * row_len + out_window.offset + g * cout_g);
+                    conv_row(isa, &row, c, out_window.stride)
+                };
             }
         }
     };
     let flops_per_row = 2 * out_shape.w * out_shape.c * cin_g * params.kernel_h * params.kernel_w;
     let rows_per_task = rows_per_task(out_shape.h, flops_per_row, 1);
     if rows_per_task >= out_shape.h {
-        run_rows(0, out);
+        run_rows(0, out_shape.h);
     } else {
-        out.par_chunks_mut(rows_per_task * row_len)
-            .enumerate()
-            .for_each(|(task, rows)| run_rows(task * rows_per_task, rows));
+        (0..out_shape.h.div_ceil(rows_per_task))
+            .into_par_iter()
+            .for_each(|task| {
+                let oy0 = task * rows_per_task;
+                run_rows(oy0, rows_per_task.min(out_shape.h - oy0));
+            });
     }
+}
+
+/// A densely connected layer in place (PWC-Net's `x = cat(conv(x), x)`): convolves channels
+/// `input_channels` of `buffer` (NHWC, `shape.c` values per pixel) and writes the
+/// `weights.out_channels()` outputs into channels `output_offset ..` of the same pixels, so
+/// the concatenation is the buffer itself. The convolution must keep the spatial size
+/// (e.g. 3×3, stride 1, padding = dilation). Same arithmetic as [`conv2d`].
+///
+/// # Panics
+/// If the channel ranges overlap or exceed `shape.c`, the input range is not the weights'
+/// input channel count, the params change the spatial size, or `buffer` is not `shape`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_concat(
+    isa: Isa,
+    buffer: &mut [f32],
+    shape: Shape,
+    input_channels: std::ops::Range<usize>,
+    output_offset: usize,
+    weights: &Conv2dWeights,
+    params: &Conv2dParams,
+    activation: Activation,
+) {
+    weights.check_params(params);
+    let cout = weights.out_channels;
+    let output_channels = output_offset..output_offset + cout;
+    assert_eq!(
+        buffer.len(),
+        shape.len(),
+        "conv2d_concat: buffer length does not match {shape:?}"
+    );
+    assert!(
+        input_channels.end <= shape.c && output_channels.end <= shape.c,
+        "conv2d_concat: channels {input_channels:?} / {output_channels:?} exceed {}",
+        shape.c
+    );
+    assert!(
+        input_channels.end <= output_channels.start || output_channels.end <= input_channels.start,
+        "conv2d_concat: input channels {input_channels:?} overlap output channels {output_channels:?}"
+    );
+    let in_shape = Shape::new(shape.h, shape.w, input_channels.len());
+    assert_eq!(
+        in_shape.c, weights.in_channels,
+        "conv2d_concat: input channels differ from the weights'"
+    );
+    let out_shape = Shape::new(shape.h, shape.w, cout);
+    assert_eq!(
+        params.output_shape(in_shape, cout),
+        Some(out_shape),
+        "conv2d_concat: the convolution must keep the spatial size"
+    );
+    let base = buffer.as_mut_ptr();
+    // SAFETY: both windows describe `buffer` (its length is `shape`, both ranges fit
+    // `shape.c`); the ranges are disjoint, so nothing written is read; `buffer` is borrowed
+    // mutably for the whole call, so nothing else accesses it.
+    unsafe {
+        conv2d_windows(
+            isa,
+            base.cast_const(),
+            in_shape,
+            ChannelWindow {
+                stride: shape.c,
+                offset: input_channels.start,
+            },
+            weights,
+            params,
+            base,
+            out_shape,
+            ChannelWindow {
+                stride: shape.c,
+                offset: output_offset,
+            },
+            activation,
+        )
+    };
 }
 
 /// One output row of a convolution over an NHWC input: the shared driver of [`conv2d`],
@@ -832,6 +987,132 @@ mod tests {
                 seed: i as u64,
             });
         }
+    }
+
+    /// `conv2d_concat` reads `input` channels of a wide buffer and writes `cout` channels at
+    /// `out_at`; every other channel must stay as it was.
+    fn check_concat(
+        h: usize,
+        w: usize,
+        total: usize,
+        input: std::ops::Range<usize>,
+        out_at: usize,
+        cout: usize,
+        dilation: usize,
+        seed: u64,
+    ) {
+        let shape = Shape::new(h, w, total);
+        let params = Conv2dParams::square(3, 1, dilation, dilation);
+        let buffer = random_values(seed, shape.len());
+        let cin = input.len();
+        let in_shape = Shape::new(h, w, cin);
+        let out_shape = Shape::new(h, w, cout);
+        let gathered: Vec<f32> = buffer
+            .chunks_exact(total)
+            .flat_map(|px| px[input.clone()].to_vec())
+            .collect();
+        let weight = random_values(seed ^ 1, cout * cin * 9);
+        let bias = random_values(seed ^ 2, cout);
+        let activation = Activation::LeakyRelu(0.1);
+        let mut expected = vec![0.0; out_shape.len()];
+        reference::conv2d(
+            &gathered,
+            in_shape,
+            &weight,
+            Some(&bias),
+            &params,
+            &mut expected,
+            out_shape,
+            activation,
+        );
+        let mut magnitude = vec![0.0; out_shape.len()];
+        reference::conv2d(
+            &abs_all(&gathered),
+            in_shape,
+            &abs_all(&weight),
+            Some(&abs_all(&bias)),
+            &params,
+            &mut magnitude,
+            out_shape,
+            Activation::None,
+        );
+        let weights = Conv2dWeights::from_pytorch(cout, cin, &params, &weight, Some(&bias));
+        for isa in Isa::all_supported() {
+            let mut out = buffer.clone();
+            conv2d_concat(
+                isa,
+                &mut out,
+                shape,
+                input.clone(),
+                out_at,
+                &weights,
+                &params,
+                activation,
+            );
+            let what = format!(
+                "concat {shape:?} {input:?} → {out_at}+{cout} on {}",
+                isa.level()
+            );
+            let written: Vec<f32> = out
+                .chunks_exact(total)
+                .flat_map(|px| px[out_at..out_at + cout].to_vec())
+                .collect();
+            assert_close(&written, &expected, &magnitude, &what);
+            for (p, (px, orig)) in out
+                .chunks_exact(total)
+                .zip(buffer.chunks_exact(total))
+                .enumerate()
+            {
+                for ch in (0..total).filter(|ch| !(out_at..out_at + cout).contains(ch)) {
+                    assert_eq!(px[ch], orig[ch], "{what}: pixel {p} channel {ch} changed");
+                }
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 32, ..ProptestConfig::default() })]
+        #[test]
+        fn concat_matches_reference_on_the_slice(
+            h in odd_size(20),
+            w in odd_size(20),
+            cin in 1usize..40,
+            cout in 1usize..20,
+            gap in 0usize..5,
+            tail in 0usize..5,
+            dilation in 1usize..=3,
+            seed in any::<u64>(),
+        ) {
+            // The PWC-Net layout: new features in front of the ones they read.
+            let total = cout + gap + cin + tail;
+            check_concat(h, w, total, cout + gap..cout + gap + cin, 0, cout, dilation, seed);
+        }
+    }
+
+    #[test]
+    fn concat_pwc_net_layouts_and_output_after_input() {
+        check_concat(6, 9, 81 + 448, 448..529, 320, 128, 1, 1);
+        check_concat(5, 7, 115 + 448, 32..563, 0, 32, 1, 2);
+        check_concat(9, 4, 20, 0..8, 12, 5, 2, 3);
+    }
+
+    #[test]
+    #[should_panic(expected = "overlap")]
+    fn concat_rejects_overlapping_ranges() {
+        let params = Conv2dParams::square(3, 1, 1, 1);
+        let weights = Conv2dWeights::from_pytorch(4, 8, &params, &[0.0; 4 * 8 * 9], None);
+        let shape = Shape::new(3, 3, 10);
+        let mut buffer = vec![0.0; shape.len()];
+        conv2d_concat(
+            Isa::portable(),
+            &mut buffer,
+            shape,
+            2..10,
+            0,
+            &weights,
+            &params,
+            Activation::None,
+        );
     }
 
     #[test]

@@ -13,6 +13,7 @@
 
 pub mod activation;
 pub mod conv;
+pub mod correlation;
 pub mod deconv;
 pub mod depthwise;
 pub mod elementwise;
@@ -20,5 +21,6 @@ pub mod gemm;
 pub mod pool;
 pub mod resize;
 pub(crate) mod simd;
+pub mod warp;
 
 pub use activation::Activation;
