@@ -3,13 +3,16 @@
 //! - [`layers`]: convolution + folded batch norm + activation, squeeze-excitation.
 //! - [`mobilenet_v3`]: torchvision's dilated MobileNetV3-large feature extractor.
 //! - [`lraspp`]: the LR-ASPP segmentation head and the whole `lraspp_mobilenet_v3_large`.
+//! - [`pwcnet`]: PWC-Net optical flow with NVlabs' weight names.
 
 pub mod layers;
 pub mod lraspp;
 pub mod mobilenet_v3;
+pub mod pwcnet;
 
 pub use lraspp::{LrasppMobileNetV3, SegmentationWorkspace};
 pub use mobilenet_v3::{BackboneStage, MobileNetV3Large};
+pub use pwcnet::{PwcConfig, PwcNet};
 
 use crate::engine::weights::WeightLoadError;
 
