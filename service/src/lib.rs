@@ -2,14 +2,16 @@
 //! `semshared` daemon built on them.
 //!
 //! - [`engine`]: tensors, CPU kernels with runtime dispatch, safetensors weight loading.
-//! - [`model`]: torchvision's LR-ASPP MobileNetV3-large, loaded from its own state dict.
+//! - [`model`]: torchvision's LR-ASPP MobileNetV3-large and PWC-Net, loaded from their own state dicts.
 //! - [`image`]: PNG input/output for the offline tools.
+//! - [`flo`]: Middlebury `.flo` optical flow files.
 //! - [`config`]: the daemon's TOML configuration.
 //! - [`ipc`]: the daemon's iceoryx2 node, ports and IPC thread (the only iceoryx2 code).
 //! - [`pipeline`]: `semshared serve`: startup, branch threads, join stage, shutdown.
 
 pub mod config;
 pub mod engine;
+pub mod flo;
 pub mod image;
 pub mod ipc;
 pub mod model;

@@ -9,8 +9,10 @@ use clap::{Parser, Subcommand};
 use semshare_service::config::{ConfigOverrides, ServeConfig};
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Shape, Tensor};
+use semshare_service::flo::write_flo;
 use semshare_service::image::{read_rgb_png, write_label_png, write_overlay_png};
 use semshare_service::model::LrasppMobileNetV3;
+use semshare_service::model::pwcnet::{self, PwcNet};
 use semshare_service::pipeline::{self, DaemonExitCode, Shutdown};
 use signal_hook::consts::{SIGINT, SIGTERM};
 
@@ -27,7 +29,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run the segmentation network on one PNG and write its logits, labels and overlay.
+    /// Run a network offline: segmentation of one PNG (`--model lraspp`: logits, labels,
+    /// overlay) or optical flow between two PNGs (`--model pwcnet`: a `.flo` file).
     Infer(InferArgs),
     /// Serve the rig: frame pairs in, label maps out, over iceoryx2 shared memory.
     Serve(ServeArgs),
@@ -49,14 +52,34 @@ struct ServeArgs {
     rig: Option<String>,
 }
 
+/// The networks `semshared infer` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum InferModel {
+    /// torchvision's `lraspp_mobilenet_v3_large`: segmentation of `--image`.
+    Lraspp,
+    /// PWC-Net with NVlabs' names (e.g. ptlflow's `pwcnet` state dict): flow of `--pair`.
+    Pwcnet,
+}
+
 #[derive(Debug, clap::Args)]
 struct InferArgs {
-    /// Weights of torchvision's `lraspp_mobilenet_v3_large` (state-dict names) as safetensors.
+    /// Which network the weights are.
+    #[arg(long, value_enum, default_value_t = InferModel::Lraspp)]
+    model: InferModel,
+    /// Weights as safetensors with the PyTorch state-dict names: torchvision's
+    /// `lraspp_mobilenet_v3_large`, or an NVlabs-layout PWC-Net (its configuration — dense
+    /// connections, context network, channels, finest level — is read from the tensor shapes).
     #[arg(long)]
     weights: PathBuf,
-    /// Input image: 8-bit RGB or RGBA PNG.
+    /// Input image (lraspp): 8-bit RGB or RGBA PNG.
     #[arg(long)]
-    image: PathBuf,
+    image: Option<PathBuf>,
+    /// Two images of the same size (pwcnet): the flow maps pixels of A to B.
+    #[arg(long, num_args = 2, value_names = ["A", "B"])]
+    pair: Option<Vec<PathBuf>>,
+    /// Write the flow (pwcnet) at the input resolution as a Middlebury `.flo` file.
+    #[arg(long)]
+    flow_out: Option<PathBuf>,
     /// Write the head's logits (tensor `logits`, NCHW f32, 1/8 resolution) as safetensors.
     #[arg(long)]
     logits_out: Option<PathBuf>,
@@ -139,24 +162,30 @@ fn serve(args: &ServeArgs) -> ExitCode {
 fn infer(args: &InferArgs) -> Result<()> {
     let isa = Isa::from_env()?;
     tracing::info!(kernels = %isa.level(), "kernel path selected");
-    let file = WeightFile::open(&args.weights)?;
-    let model = LrasppMobileNetV3::from_file(&file)?;
-    let image = read_rgb_png(&args.image)?;
-    let view = image
-        .view()
-        .with_context(|| format!("{}", args.image.display()))?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads as usize)
         .build()
         .context("cannot start the engine's threads")?;
+    match args.model {
+        InferModel::Lraspp => infer_segmentation(args, isa, &pool),
+        InferModel::Pwcnet => infer_flow(args, isa, &pool),
+    }
+}
 
-    let mut ws = model.workspace(image.height, image.width);
-    let mut labels = vec![0u8; image.width * image.height];
-    let mut run = || model.segment(isa, view, &mut ws, &mut labels, image.width);
+/// Runs `run` once, then `repeat` timed times, printing `forward_ms_median=` when timed.
+fn run_timed<E>(
+    pool: &rayon::ThreadPool,
+    repeat: usize,
+    threads: u16,
+    mut run: impl FnMut() -> std::result::Result<(), E> + Send,
+) -> std::result::Result<(), E>
+where
+    E: Send,
+{
     pool.install(&mut run)?;
-    if args.repeat > 0 {
-        let mut times = Vec::with_capacity(args.repeat);
-        for _ in 0..args.repeat {
+    if repeat > 0 {
+        let mut times = Vec::with_capacity(repeat);
+        for _ in 0..repeat {
             let start = Instant::now();
             pool.install(&mut run)?;
             times.push(start.elapsed().as_secs_f64() * 1e3);
@@ -171,11 +200,73 @@ fn infer(args: &InferArgs) -> Result<()> {
             runs = times.len(),
             min_ms = times[0],
             max_ms = times[times.len() - 1],
-            threads = args.threads,
+            threads,
             "timed forward passes"
         );
         println!("forward_ms_median={median:.3}");
     }
+    Ok(())
+}
+
+fn infer_flow(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> Result<()> {
+    let Some([path_a, path_b]) = args.pair.as_deref() else {
+        bail!("--model pwcnet needs --pair A.png B.png");
+    };
+    if args.image.is_some()
+        || args.logits_out.is_some()
+        || args.labels_out.is_some()
+        || args.overlay_out.is_some()
+    {
+        bail!("--image, --logits-out, --labels-out and --overlay-out are for --model lraspp");
+    }
+    let file = WeightFile::open(&args.weights)?;
+    let config = pwcnet::detect_config(&file)?;
+    tracing::info!(?config, "PWC-Net configuration read from the weights");
+    let model = PwcNet::from_file(&file, &config)?;
+    let a = read_rgb_png(path_a)?;
+    let b = read_rgb_png(path_b)?;
+    let view_a = a.view().with_context(|| format!("{}", path_a.display()))?;
+    let view_b = b.view().with_context(|| format!("{}", path_b.display()))?;
+    if (a.width, a.height) != (b.width, b.height) {
+        bail!(
+            "{} is {}×{} but {} is {}×{}",
+            path_a.display(),
+            a.width,
+            a.height,
+            path_b.display(),
+            b.width,
+            b.height
+        );
+    }
+    let mut ws = model.flow_workspace(a.height, a.width);
+    run_timed(pool, args.repeat, args.threads, || {
+        model.flow_rgb8(isa, view_a, view_b, &mut ws).map(|_| ())
+    })?;
+    if let Some(path) = &args.flow_out {
+        write_flo(path, ws.flow(), a.width, a.height)?;
+    }
+    Ok(())
+}
+
+fn infer_segmentation(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> Result<()> {
+    let Some(image_path) = &args.image else {
+        bail!("--model lraspp needs --image");
+    };
+    if args.pair.is_some() || args.flow_out.is_some() {
+        bail!("--pair and --flow-out are for --model pwcnet");
+    }
+    let file = WeightFile::open(&args.weights)?;
+    let model = LrasppMobileNetV3::from_file(&file)?;
+    let image = read_rgb_png(image_path)?;
+    let view = image
+        .view()
+        .with_context(|| format!("{}", image_path.display()))?;
+
+    let mut ws = model.workspace(image.height, image.width);
+    let mut labels = vec![0u8; image.width * image.height];
+    run_timed(pool, args.repeat, args.threads, || {
+        model.segment(isa, view, &mut ws, &mut labels, image.width)
+    })?;
 
     if let Some(path) = &args.logits_out {
         let (logits, shape) = ws.logits();
