@@ -76,13 +76,17 @@ def to_input(rgb: np.ndarray) -> Tensor:
 
 
 def randomise(model: nn.Module, gen: torch.Generator) -> None:
-    """Kaiming-normal weights (as ptlflow's init) and small random biases, then rounded to f16 so
-    the f16 file and the f32 models hold the same values."""
+    """Kaiming-normal weights (as ptlflow's init) and small random biases, the flow predictors
+    scaled by 0.1 so flows stay a few pixels (unscaled, random decoders predict up to ~90 px on
+    a 97×151 image and amplify float noise accordingly), then rounded to f16 so the f16 file
+    and the f32 models hold the same values."""
     with torch.no_grad():
-        for m in model.modules():
+        for name, m in model.named_modules():
             if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
                 fan_in = m.weight[0].numel() if isinstance(m, nn.Conv2d) else m.weight.shape[0] * 16
                 std = (2.0 / fan_in) ** 0.5
+                if name.startswith(("predict_flow", "dc_conv7")):
+                    std *= 0.1
                 m.weight.copy_(torch.randn(m.weight.shape, generator=gen) * std)
                 m.bias.copy_(torch.randn(m.bias.shape, generator=gen) * 0.05)
         for p in model.parameters():

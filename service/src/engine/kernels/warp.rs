@@ -214,13 +214,17 @@ mod tests {
     }
 
     #[test]
-    fn zero_flow_is_identity() {
+    fn zero_flow_is_identity_up_to_grid_rounding() {
+        // The normalise/unnormalise round trip of the grid is not exact in f32 (as in
+        // PyTorch), so a pixel may blend ~1e-7 of a neighbour; nothing is masked.
         let shape = Shape::new(5, 7, 3);
         let input = random_values(3, shape.len());
         let flow = vec![0.0; 5 * 7 * 2];
         let mut out = vec![0.0; shape.len()];
         backward_warp(Isa::best(), &input, shape, &flow, 1.0, &mut out);
-        assert_eq!(out, input);
+        for (i, (o, v)) in out.iter().zip(&input).enumerate() {
+            assert!((o - v).abs() <= 1e-5, "element {i}: {o} vs {v}");
+        }
     }
 
     #[test]
