@@ -6,6 +6,8 @@ use std::time::Duration;
 
 use semshare_proto::{CameraId, InferenceMode, PixelFormat, PixelFormatSet, RigLimits, RigName};
 
+use crate::model::rig::{Intrinsics, RigGeometry};
+
 /// The shipped defaults, embedded so the binary works from any folder.
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../models/default.toml");
 
@@ -20,12 +22,14 @@ pub const DEFAULT_WEIGHTS: &str = concat!(
 const MAX_THREADS: i64 = 256;
 
 /// Everything `semshared serve` runs with, checked.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct ServeConfig {
     /// The rig name, root of every service name.
     pub rig: RigName,
     /// Image width and height per camera, in [`CameraId`] order.
     pub cameras: [(u32, u32); 2],
+    /// The cameras' intrinsics and relative rotation (checked: finite, invertible, overlapping).
+    pub geometry: RigGeometry,
     /// The segmentation weights (safetensors).
     pub weights: PathBuf,
     /// The inference mode; only [`InferenceMode::Baseline`] exists so far.
@@ -230,6 +234,64 @@ impl<'a> Section<'a> {
         }
     }
 
+    /// A finite float (an integer is taken as a float).
+    fn required_float(&self, name: &str) -> Result<f64, ConfigLoadError> {
+        match self.table.get(name) {
+            None => Err(ConfigLoadError::Missing {
+                key: self.key(name),
+            }),
+            Some(toml::Value::Float(value)) if value.is_finite() => Ok(*value),
+            Some(toml::Value::Integer(value)) => Ok(*value as f64),
+            Some(_) => Err(ConfigLoadError::WrongType {
+                key: self.key(name),
+                expected: "a finite number",
+            }),
+        }
+    }
+
+    /// An array of three finite numbers.
+    fn required_vector3(&self, name: &str) -> Result<[f64; 3], ConfigLoadError> {
+        let wrong = || ConfigLoadError::WrongType {
+            key: self.key(name),
+            expected: "an array of three finite numbers",
+        };
+        match self.table.get(name) {
+            None => Err(ConfigLoadError::Missing {
+                key: self.key(name),
+            }),
+            Some(toml::Value::Array(items)) if items.len() == 3 => {
+                let mut out = [0.0; 3];
+                for (slot, item) in out.iter_mut().zip(items) {
+                    *slot = match item {
+                        toml::Value::Float(v) if v.is_finite() => *v,
+                        toml::Value::Integer(v) => *v as f64,
+                        _ => return Err(wrong()),
+                    };
+                }
+                Ok(out)
+            }
+            Some(_) => Err(wrong()),
+        }
+    }
+
+    /// A camera table: `width`, `height` and its `intrinsics` sub-table.
+    fn camera(&self) -> Result<((u32, u32), Intrinsics), ConfigLoadError> {
+        self.allow_only(&["width", "height", "intrinsics"])?;
+        let size = self.dimensions()?;
+        let k = self.required_table("intrinsics")?;
+        k.allow_only(&["fx", "fy", "cx", "cy", "width", "height"])?;
+        let (width, height) = k.dimensions()?;
+        let intrinsics = Intrinsics {
+            fx: k.required_float("fx")?,
+            fy: k.required_float("fy")?,
+            cx: k.required_float("cx")?,
+            cy: k.required_float("cy")?,
+            width,
+            height,
+        };
+        Ok((size, intrinsics))
+    }
+
     fn required_table(&self, name: &str) -> Result<Section<'a>, ConfigLoadError> {
         self.table(name)?.ok_or_else(|| ConfigLoadError::Missing {
             key: self.key(name),
@@ -273,6 +335,11 @@ impl<'a> Section<'a> {
 
     fn size(&self) -> Result<(u32, u32), ConfigLoadError> {
         self.allow_only(&["width", "height"])?;
+        self.dimensions()
+    }
+
+    /// `width` and `height`, whatever else the table holds.
+    fn dimensions(&self) -> Result<(u32, u32), ConfigLoadError> {
         let max = i64::from(semshare_proto::MAX_IMAGE_DIMENSION);
         Ok((
             self.required_integer("width", 1, max)? as u32,
@@ -310,24 +377,30 @@ fn from_table(
     root.allow_only(&["rig", "model", "inference", "ipc", "threads"])?;
 
     let rig = root.required_table("rig")?;
-    rig.allow_only(&["name", "cam120", "cam60", "calibration"])?;
+    rig.allow_only(&["name", "cam120", "cam60", "extrinsics"])?;
     let name = rig.required_string("name")?;
     let rig_name = RigName::new(name).map_err(|err| ConfigLoadError::Invalid {
         key: rig.key("name"),
         reason: err.to_string(),
     })?;
-    let cameras = [
-        rig.required_table("cam120")?.size()?,
-        rig.required_table("cam60")?.size()?,
-    ];
-    if let Some(calibration) = rig.table("calibration")?
-        && let Some(key) = calibration.table.keys().next()
-    {
-        return Err(ConfigLoadError::NotSupportedYet {
-            key: calibration.key(key),
-            what: "a rig calibration (used by the sharing module)".into(),
-        });
-    }
+    let (size120, cam120) = rig.required_table("cam120")?.camera()?;
+    let (size60, cam60) = rig.required_table("cam60")?.camera()?;
+    let cameras = [size120, size60];
+    let extrinsics = rig.required_table("extrinsics")?;
+    extrinsics.allow_only(&["euler_xyz_rad", "translation_m"])?;
+    let geometry = RigGeometry {
+        cam120,
+        cam60,
+        euler_xyz_rad: extrinsics.required_vector3("euler_xyz_rad")?,
+        translation_m: extrinsics.required_vector3("translation_m")?,
+    };
+    geometry
+        .validate()
+        .and_then(|_| geometry.homography_120_to_60(size120, size60))
+        .map_err(|err| ConfigLoadError::Invalid {
+            key: rig.key(&err.field),
+            reason: err.reason,
+        })?;
 
     let model = root.required_table("model")?;
     model.allow_only(&["weights"])?;
@@ -390,6 +463,7 @@ fn from_table(
     Ok(ServeConfig {
         rig: rig_name,
         cameras,
+        geometry,
         weights,
         mode,
         prefix,
@@ -443,7 +517,31 @@ mod tests {
         assert!(error("[ipc]\nprefix = \"a/b\"").contains("`ipc.prefix`"));
         assert!(error("[inference]\nmode = \"fast\"").contains("`inference.mode`"));
         assert!(error("[inference]\nmode = \"tightly\"").contains("not supported yet"));
-        assert!(error("[rig.calibration]\nk = 1").contains("`rig.calibration.k`"));
+        assert!(error("[rig.calibration]\nk = 1").contains("`rig.calibration` is unknown"));
+        assert!(error("[rig.cam60.intrinsics]\nfx = -3.0").contains("`rig.cam60.intrinsics.fx`"));
+        assert!(
+            error("[rig.cam120.intrinsics]\ncy = \"mid\"")
+                .contains("`rig.cam120.intrinsics.cy` must be a finite number")
+        );
+        assert!(
+            error("[rig.cam120.intrinsics]\nwidth = 0").contains("`rig.cam120.intrinsics.width`")
+        );
+        assert!(
+            error("[rig.extrinsics]\neuler_xyz_rad = [0.0, 0.1]")
+                .contains("`rig.extrinsics.euler_xyz_rad` must be an array of three")
+        );
+        let backwards = error("[rig.extrinsics]\neuler_xyz_rad = [0.0, 3.14159, 0.0]");
+        assert!(
+            backwards.contains("`rig.extrinsics.euler_xyz_rad`"),
+            "{backwards}"
+        );
+        assert!(backwards.contains("does not overlap"), "{backwards}");
+    }
+
+    #[test]
+    fn the_default_rig_is_the_authors_calibration() {
+        let config = ServeConfig::from_toml_str("", None).unwrap();
+        assert_eq!(config.geometry, RigGeometry::AUTHORS);
     }
 
     #[test]

@@ -294,6 +294,16 @@ impl<'a> Weights<'a> {
         self.file.contains(&self.key(name))
     }
 
+    /// The shape of tensor `name` under this prefix, if it exists (reading it still checks the
+    /// shape and marks it used).
+    pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
+        let tensors = self.file.tensors();
+        tensors
+            .tensor(&self.key(name))
+            .ok()
+            .map(|view| view.shape().to_vec())
+    }
+
     /// The file these weights come from.
     pub fn file(&self) -> &'a WeightFile {
         self.file

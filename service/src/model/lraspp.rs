@@ -175,6 +175,11 @@ impl LrasppMobileNetV3 {
         })
     }
 
+    /// The MobileNetV3-large backbone (`backbone.*`).
+    pub fn backbone(&self) -> &MobileNetV3Large {
+        &self.backbone
+    }
+
     /// Number of classes.
     pub fn num_classes(&self) -> usize {
         self.num_classes

@@ -296,73 +296,97 @@ impl MobileNetV3Large {
     /// # Panics
     /// If `ws` was planned for another image size (callers check it).
     pub fn forward(&self, isa: Isa, image: Rgb8Image<'_>, ws: &mut BackboneWorkspace) {
+        let _span = tracing::trace_span!("mobilenet_v3_large").entered();
+        self.forward_until(isa, image, ws, LAST_FEATURE);
+    }
+
+    /// Runs `features[0..=last]` on `image` (the light CNN of the loosely coupled model stops
+    /// at the 1/8 stage); [`BackboneWorkspace::feature`] holds each output.
+    ///
+    /// # Panics
+    /// If `ws` was planned for another image size, or `last` is past the last feature module.
+    pub fn forward_until(
+        &self,
+        isa: Isa,
+        image: Rgb8Image<'_>,
+        ws: &mut BackboneWorkspace,
+        last: usize,
+    ) {
         assert_eq!(
             (image.height(), image.width()),
             (ws.height, ws.width),
             "workspace planned for another input size"
         );
-        let _span = tracing::trace_span!("mobilenet_v3_large").entered();
+        assert!(last <= LAST_FEATURE, "features[{last}] does not exist");
         {
             let (stem_out, stem_shape) = &mut ws.features[0];
             let _span = tracing::trace_span!("features.0").entered();
             self.stem.forward(isa, image, stem_out, *stem_shape);
         }
-        for (i, block) in self.blocks.iter().enumerate() {
-            let _span = tracing::trace_span!("features", index = i + 1).entered();
-            let (done, rest) = ws.features.split_at_mut(i + 1);
-            let (input, in_shape) = (&done[i].0, done[i].1);
-            let (output, out_shape) = (&mut rest[0].0, rest[0].1);
-            let expanded_shape = in_shape.with_channels(block.depthwise_channels());
-            let dw_input: &[f32] = match &block.expand {
-                Some(expand) => {
-                    let buf = &mut ws.expanded[..expanded_shape.len()];
-                    expand.forward(isa, input, in_shape.pixels(), buf, None, None);
-                    buf
-                }
-                None => input,
-            };
-            let dw_shape = out_shape.with_channels(block.depthwise_channels());
-            let dw_out = &mut ws.depthwise[..dw_shape.len()];
-            let project_weights = match (&block.squeeze_excite, &mut ws.scaled_project[i]) {
-                (Some(se), Some(scaled)) => {
-                    let c = se.channels();
-                    let sums = &mut ws.sums[..c];
-                    block.depthwise.forward(
-                        isa,
-                        dw_input,
-                        expanded_shape,
-                        dw_out,
-                        dw_shape,
-                        Some(sums),
-                    );
-                    let inv = 1.0 / dw_shape.pixels() as f32;
-                    sums.iter_mut().for_each(|s| *s *= inv);
-                    se.scales(sums, &mut ws.hidden, &mut ws.scales[..c]);
-                    scaled.assign_scaled_rows(block.project.weights(), &ws.scales[..c]);
-                    Some(&*scaled)
-                }
-                _ => {
-                    block
-                        .depthwise
-                        .forward(isa, dw_input, expanded_shape, dw_out, dw_shape, None);
-                    None
-                }
-            };
-            let residual = block.residual.then_some(input.as_slice());
-            block.project.forward(
-                isa,
-                dw_out,
-                dw_shape.pixels(),
-                output,
-                residual,
-                project_weights,
-            );
+        for i in 0..self.blocks.len().min(last) {
+            self.block_forward(isa, i, ws);
         }
-        let (done, rest) = ws.features.split_at_mut(LAST_FEATURE);
-        let (input, in_shape) = (&done[LAST_FEATURE - 1].0, done[LAST_FEATURE - 1].1);
-        let _span = tracing::trace_span!("features", index = LAST_FEATURE).entered();
-        self.last
-            .forward(isa, input, in_shape.pixels(), &mut rest[0].0, None, None);
+        if last == LAST_FEATURE {
+            let (done, rest) = ws.features.split_at_mut(LAST_FEATURE);
+            let (input, in_shape) = (&done[LAST_FEATURE - 1].0, done[LAST_FEATURE - 1].1);
+            let _span = tracing::trace_span!("features", index = LAST_FEATURE).entered();
+            self.last
+                .forward(isa, input, in_shape.pixels(), &mut rest[0].0, None, None);
+        }
+    }
+
+    /// `features[i + 1]` = inverted residual block `i` applied to `features[i]`.
+    fn block_forward(&self, isa: Isa, i: usize, ws: &mut BackboneWorkspace) {
+        let block = &self.blocks[i];
+        let _span = tracing::trace_span!("features", index = i + 1).entered();
+        let (done, rest) = ws.features.split_at_mut(i + 1);
+        let (input, in_shape) = (&done[i].0, done[i].1);
+        let (output, out_shape) = (&mut rest[0].0, rest[0].1);
+        let expanded_shape = in_shape.with_channels(block.depthwise_channels());
+        let dw_input: &[f32] = match &block.expand {
+            Some(expand) => {
+                let buf = &mut ws.expanded[..expanded_shape.len()];
+                expand.forward(isa, input, in_shape.pixels(), buf, None, None);
+                buf
+            }
+            None => input,
+        };
+        let dw_shape = out_shape.with_channels(block.depthwise_channels());
+        let dw_out = &mut ws.depthwise[..dw_shape.len()];
+        let project_weights = match (&block.squeeze_excite, &mut ws.scaled_project[i]) {
+            (Some(se), Some(scaled)) => {
+                let c = se.channels();
+                let sums = &mut ws.sums[..c];
+                block.depthwise.forward(
+                    isa,
+                    dw_input,
+                    expanded_shape,
+                    dw_out,
+                    dw_shape,
+                    Some(sums),
+                );
+                let inv = 1.0 / dw_shape.pixels() as f32;
+                sums.iter_mut().for_each(|s| *s *= inv);
+                se.scales(sums, &mut ws.hidden, &mut ws.scales[..c]);
+                scaled.assign_scaled_rows(block.project.weights(), &ws.scales[..c]);
+                Some(&*scaled)
+            }
+            _ => {
+                block
+                    .depthwise
+                    .forward(isa, dw_input, expanded_shape, dw_out, dw_shape, None);
+                None
+            }
+        };
+        let residual = block.residual.then_some(input.as_slice());
+        block.project.forward(
+            isa,
+            dw_out,
+            dw_shape.pixels(),
+            output,
+            residual,
+            project_weights,
+        );
     }
 }
 

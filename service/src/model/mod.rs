@@ -3,10 +3,18 @@
 //! - [`layers`]: convolution + folded batch norm + activation, squeeze-excitation.
 //! - [`mobilenet_v3`]: torchvision's dilated MobileNetV3-large feature extractor.
 //! - [`lraspp`]: the LR-ASPP segmentation head and the whole `lraspp_mobilenet_v3_large`.
+//! - [`rig`]: camera intrinsics, the rotation between the cameras, stage I's homography.
+//! - [`sharing`]: the maps between the views (homography + flow) and the feature warp.
+//! - [`fusion`]: the three feature fusion modules.
+//! - [`dual`]: the dual-camera model that puts them together.
 
+pub mod dual;
+pub mod fusion;
 pub mod layers;
 pub mod lraspp;
 pub mod mobilenet_v3;
+pub mod rig;
+pub mod sharing;
 
 pub use lraspp::{LrasppMobileNetV3, SegmentationWorkspace};
 pub use mobilenet_v3::{BackboneStage, MobileNetV3Large};

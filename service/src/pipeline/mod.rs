@@ -221,6 +221,23 @@ pub fn model_id(weights: &[u8]) -> u64 {
     u64::from_le_bytes(digest[..8].try_into().expect("a SHA-256 has 32 bytes"))
 }
 
+/// Logs stage I at the camera resolutions (the config loader has already checked it).
+fn log_rig_geometry(config: &ServeConfig) {
+    let geometry = &config.geometry;
+    let sizes = (
+        config.camera_size(CameraId::Cam120),
+        config.camera_size(CameraId::Cam60),
+    );
+    if let Ok(stage_one) = geometry.homography_120_to_60(sizes.0, sizes.1) {
+        tracing::info!(
+            cam120_hfov_deg = format_args!("{:.1}", geometry.cam120.horizontal_fov_deg()),
+            cam60_hfov_deg = format_args!("{:.1}", geometry.cam60.horizontal_fov_deg()),
+            cam60_seen_by_cam120 = format_args!("{:.1}%", 100.0 * stage_one.overlap_fraction()),
+            "rig geometry: H(120→60) = K60·R·K120⁻¹ ready"
+        );
+    }
+}
+
 /// Runs the daemon until `shutdown` is requested, then drains the pairs in flight and returns.
 ///
 /// Startup: kernels, weights, dead-node cleanup, `/dev/shm` capacity check, node and ports,
@@ -228,6 +245,7 @@ pub fn model_id(weights: &[u8]) -> u64 {
 pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> {
     let isa = Isa::from_env()?;
     tracing::info!(kernels = %isa.level(), "kernel path selected");
+    log_rig_geometry(config);
     let file = WeightFile::open(&config.weights)?;
     let model = LrasppMobileNetV3::from_file(&file)?;
     let model_id = model_id(file.bytes());

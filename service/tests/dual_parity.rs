@@ -1,0 +1,216 @@
+//! The loosely coupled dual model (stage I sharing, each FFM type) against the PyTorch reference
+//! `train/semshare_train/dual.py`, on the fixtures of `train/semshare_train/dual_fixtures.py`.
+//!
+//! The dual-model file is assembled here from committed weights exactly as the fixture script
+//! assembles its PyTorch model: `seg.` = `fixtures/lraspp/weights.safetensors`, `ffm60.` /
+//! `ffm120.` = `fixtures/fusion/weights_<type>.safetensors`.
+//!
+//! Tolerances: logits max |Δ| ≤ 1e-3 (the segmentation network's own parity bound); labels
+//! identical except where PyTorch's top-two margin is within twice the largest logit error.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
+use semshare_service::engine::Isa;
+use semshare_service::engine::weights::WeightFile;
+use semshare_service::image::read_rgb_png;
+use semshare_service::model::dual::{DualMode, DualModel};
+use semshare_service::model::fusion::FfmKind;
+use semshare_service::model::rig::RigGeometry;
+
+const MAX_ABS: f32 = 1e-3;
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+/// A dual-model file: every tensor of `parts` under its prefix, plus `metadata`.
+fn assemble(parts: &[(&str, PathBuf, &str)], metadata: &[(&str, &str)]) -> Vec<u8> {
+    let files: Vec<(String, Vec<u8>, String)> = parts
+        .iter()
+        .map(|(prefix, path, only)| {
+            (
+                prefix.to_string(),
+                std::fs::read(path).unwrap(),
+                only.to_string(),
+            )
+        })
+        .collect();
+    let mut views = Vec::new();
+    for (prefix, bytes, only) in &files {
+        let tensors = SafeTensors::deserialize(bytes).unwrap();
+        for (name, view) in tensors.tensors() {
+            if !name.starts_with(only.as_str()) {
+                continue;
+            }
+            let name = format!("{prefix}{}", &name[only.len()..]);
+            let view = TensorView::new(view.dtype(), view.shape().to_vec(), view.data()).unwrap();
+            views.push((name, view));
+        }
+    }
+    let metadata: HashMap<String, String> = metadata
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    safetensors::serialize(views, Some(metadata)).unwrap()
+}
+
+fn dual_file(kind: FfmKind, metadata: &[(&str, &str)]) -> WeightFile {
+    let fusion = fixtures().join(format!("fusion/weights_{kind}.safetensors"));
+    let bytes = assemble(
+        &[
+            ("seg.", fixtures().join("lraspp/weights.safetensors"), ""),
+            ("ffm60.", fusion.clone(), "ffm60."),
+            ("ffm120.", fusion, "ffm120."),
+        ],
+        metadata,
+    );
+    WeightFile::from_bytes(format!("dual_loosely_{kind}.safetensors"), bytes).unwrap()
+}
+
+fn loosely_metadata(kind: FfmKind) -> Vec<(&'static str, &'static str)> {
+    vec![
+        ("semshare.mode", "loosely"),
+        ("semshare.flow", "none"),
+        ("semshare.classes", "6"),
+        ("semshare.ffm60", kind.name()),
+        ("semshare.ffm120", kind.name()),
+    ]
+}
+
+fn read(bytes: &[u8], name: &str) -> Vec<f32> {
+    let tensors = SafeTensors::deserialize(bytes).unwrap();
+    let view = tensors
+        .tensor(name)
+        .unwrap_or_else(|_| panic!("fixture lacks `{name}`"));
+    match view.dtype() {
+        Dtype::F32 => view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect(),
+        Dtype::U8 => view.data().iter().map(|&b| f32::from(b)).collect(),
+        other => panic!("`{name}`: {other:?}"),
+    }
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
+    let (cam120, cam60) = (
+        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
+        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
+    );
+    let size120 = (cam120.width as u32, cam120.height as u32);
+    let size60 = (cam60.width as u32, cam60.height as u32);
+    for kind in FfmKind::ALL {
+        let file = dual_file(kind, &loosely_metadata(kind));
+        let model = DualModel::from_file(&file).unwrap();
+        assert_eq!(model.mode(), DualMode::Loosely);
+        assert_eq!(model.ffm_kinds(), (kind, kind));
+        let expected = std::fs::read(
+            fixtures().join(format!("dual/expected_loosely_stage1_{kind}.safetensors")),
+        )
+        .unwrap();
+        for isa in Isa::all_supported() {
+            let mut ws = model
+                .workspace(&RigGeometry::AUTHORS, size120, size60)
+                .unwrap();
+            model.forward(isa, cam120.view().unwrap(), cam60.view().unwrap(), &mut ws);
+            let overlap: Vec<f32> = ws
+                .overlap120()
+                .iter()
+                .map(|&v| f32::from(u8::from(v)))
+                .collect();
+            assert_eq!(
+                overlap,
+                read(&expected, "overlap120"),
+                "{kind} {isa:?}: overlap"
+            );
+            let mut worst = 0.0f32;
+            for (name, ours) in [
+                ("seg_logits120", ws.seg_logits120().0),
+                ("shared60", ws.shared60()),
+                ("logits60", ws.logits60().0),
+                ("shared120", ws.shared120()),
+                ("logits120", ws.logits120().0),
+            ] {
+                let err = max_abs(ours, &read(&expected, name));
+                assert!(err <= MAX_ABS, "{kind} {isa:?}: {name} max |Δ| = {err}");
+                worst = worst.max(err);
+            }
+            let mut labels120 = vec![0u8; (size120.0 * size120.1) as usize];
+            let mut labels60 = vec![0u8; (size60.0 * size60.1) as usize];
+            model.write_labels(
+                isa,
+                &ws,
+                &mut labels120,
+                size120.0 as usize,
+                &mut labels60,
+                size60.0 as usize,
+            );
+            for (cam, ours) in [("120", &labels120), ("60", &labels60)] {
+                let theirs = read(&expected, &format!("labels{cam}"));
+                let margin = read(&expected, &format!("margin{cam}"));
+                let mut differing = 0;
+                for k in 0..ours.len() {
+                    if f32::from(ours[k]) != theirs[k] {
+                        assert!(
+                            margin[k] <= 2.0 * worst.max(1e-6),
+                            "{kind} {isa:?}: CAM-{cam} pixel {k} is {} but PyTorch says {} with margin {}",
+                            ours[k],
+                            theirs[k],
+                            margin[k]
+                        );
+                        differing += 1;
+                    }
+                }
+                assert!(
+                    differing * 1000 <= ours.len(),
+                    "{kind}: {differing} CAM-{cam} labels differ"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn a_dual_file_with_wrong_metadata_or_tensors_is_refused_naming_the_key() {
+    let kind = FfmKind::Residual;
+    let mut meta = loosely_metadata(kind);
+    meta.retain(|(k, _)| *k != "semshare.flow");
+    let err = DualModel::from_file(&dual_file(kind, &meta))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("`semshare.flow`") && err.contains("missing"),
+        "{err}"
+    );
+
+    let mut meta = loosely_metadata(kind);
+    meta[0] = ("semshare.mode", "sideways");
+    let err = DualModel::from_file(&dual_file(kind, &meta))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("`semshare.mode`"), "{err}");
+
+    // The metadata says bottleneck; the tensors are a residual module's.
+    let mut meta = loosely_metadata(kind);
+    meta[3] = ("semshare.ffm60", "bottleneck");
+    let err = DualModel::from_file(&dual_file(kind, &meta))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("ffm60.reshape.weight") || err.contains("ffm60.expand.0.weight"),
+        "{err}"
+    );
+}
