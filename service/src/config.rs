@@ -36,6 +36,32 @@ pub struct ServeConfig {
     pub sensor_timeout: Duration,
     /// Engine threads of each branch's pool, in [`CameraId`] order.
     pub threads: [usize; 2],
+    /// Whether the two branches overlap (`threads.schedule`).
+    pub schedule: Schedule,
+}
+
+/// How the two branches of a pair are run (`threads.schedule`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Schedule {
+    /// One thread per branch: CAM-120 and CAM-60 run at the same time, and frame n+1's branches
+    /// start while frame n is in the join stage.
+    #[default]
+    Pipelined,
+    /// One thread runs CAM-120's branch, then CAM-60's, each on its own pool of
+    /// `threads.cam120` / `threads.cam60` engine threads: the same work, pools and workspaces as
+    /// [`Schedule::Pipelined`] without the overlap, the baseline the pipeline is measured
+    /// against.
+    Serial,
+}
+
+impl Schedule {
+    /// The config value.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Schedule::Pipelined => "pipelined",
+            Schedule::Serial => "serial",
+        }
+    }
 }
 
 /// Overrides from the command line, applied after the files.
@@ -381,7 +407,17 @@ fn from_table(
     let sensor_timeout_ms = ipc.required_integer("sensor_timeout_ms", 1, 3_600_000)?;
 
     let threads = root.required_table("threads")?;
-    threads.allow_only(&["cam120", "cam60"])?;
+    threads.allow_only(&["cam120", "cam60", "schedule"])?;
+    let schedule = match threads.required_string("schedule")? {
+        "pipelined" => Schedule::Pipelined,
+        "serial" => Schedule::Serial,
+        other => {
+            return Err(ConfigLoadError::Invalid {
+                key: threads.key("schedule"),
+                reason: format!("{other:?} is not one of \"pipelined\", \"serial\""),
+            });
+        }
+    };
     let threads = [
         threads.required_integer("cam120", 1, MAX_THREADS)? as usize,
         threads.required_integer("cam60", 1, MAX_THREADS)? as usize,
@@ -395,6 +431,7 @@ fn from_table(
         prefix,
         sensor_timeout: Duration::from_millis(sensor_timeout_ms as u64),
         threads,
+        schedule,
     })
 }
 
@@ -416,6 +453,17 @@ mod tests {
         assert_eq!(config.threads, [1, 1]);
         assert_eq!(config.weights, PathBuf::from(DEFAULT_WEIGHTS));
         assert_eq!(config.mode, InferenceMode::Baseline);
+        assert_eq!(config.schedule, Schedule::Pipelined);
+    }
+
+    #[test]
+    fn the_schedule_is_pipelined_or_serial() {
+        let config = ServeConfig::from_toml_str("[threads]\nschedule = \"serial\"", None).unwrap();
+        assert_eq!(config.schedule, Schedule::Serial);
+        let message = error("[threads]\nschedule = \"parallel\"");
+        assert!(message.contains("`threads.schedule`"), "{message}");
+        assert!(message.contains("\"pipelined\", \"serial\""), "{message}");
+        assert!(error("[threads]\nschedule = 2").contains("`threads.schedule` must be a string"));
     }
 
     #[test]

@@ -288,22 +288,27 @@ impl DaemonPorts {
         })
     }
 
-    /// Touches every page of the label samples so the first published maps pay no page faults.
-    /// The loans are dropped unsent: planners see nothing.
+    /// Touches every page of the label sample each publisher loans first, so the first
+    /// published maps pay no page faults; the loan is dropped unsent: planners see nothing.
+    ///
+    /// Only that one sample can be touched: a publisher lends one sample at a time and iceoryx2
+    /// hands a returned sample out again first (its free list is LIFO), so loaning in a loop
+    /// would touch the same sample again. The other samples (those a planner still holds while
+    /// the next map is written) fault in on their first use, within the first few frames.
+    /// The frame samples belong to the sensor's publisher and the workspaces are touched by
+    /// each branch's warm-up pass.
     pub fn warm_up_label_pages(&self) {
         for ports in &self.labels {
-            for _ in 0..LABELS_SERVICE.preallocated_samples() {
-                match ports
-                    .publisher
-                    .loan_slice_uninit(ports.publisher.initial_max_slice_len())
-                {
-                    Ok(mut loan) => {
-                        for byte in loan.payload_mut() {
-                            byte.write(0);
-                        }
+            match ports
+                .publisher
+                .loan_slice_uninit(ports.publisher.initial_max_slice_len())
+            {
+                Ok(mut loan) => {
+                    for byte in loan.payload_mut() {
+                        byte.write(0);
                     }
-                    Err(err) => tracing::debug!(?err, "label page warm-up stopped"),
                 }
+                Err(err) => tracing::warn!(?err, "cannot loan a label sample to warm it up"),
             }
         }
     }

@@ -16,7 +16,8 @@ use semshare_proto::{
 use super::{DaemonPorts, FrameBytes, FrameSample, Ipc, LabelBuffer, LabelLoan};
 use crate::config::ServeConfig;
 use crate::pipeline::{
-    BranchFailure, BranchJob, ImagePlacement, PAIRS_IN_FLIGHT, PairDone, ServeError, Shutdown,
+    BranchFailure, BranchJob, ImagePlacement, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm, ServeError,
+    Shutdown,
 };
 
 /// How often the loop looks at the shutdown flag when nothing else wakes it.
@@ -41,6 +42,8 @@ pub struct ServeContext<'a> {
     pub jobs: [Sender<BranchJob>; 2],
     /// Pairs the join stage finished.
     pub done: Receiver<PairDone>,
+    /// Raised when a pipeline thread panicked.
+    pub alarm: &'a PipelineAlarm,
 }
 
 /// A pair in the pipeline: the IPC thread keeps its frame sample (and, while the branches write
@@ -61,6 +64,7 @@ struct Daemon<'a> {
     labels_holder: Option<usize>,
     heartbeat: StatusHeartbeat,
     last_valid_sequence: Option<u64>,
+    rejection_log: RejectionLog,
 }
 
 /// Serves until the shutdown is requested and the pipeline is drained.
@@ -91,77 +95,108 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServeError> {
         awaiting_labels: VecDeque::with_capacity(PAIRS_IN_FLIGHT),
         labels_holder: None,
         last_valid_sequence: None,
+        rejection_log: RejectionLog::default(),
     };
     daemon.publish_heartbeat();
     tracing::info!(
         rig = %daemon.ctx.config.rig,
         prefix = %daemon.ctx.config.prefix,
         mode = daemon.ctx.config.mode.name(),
+        schedule = daemon.ctx.config.schedule.name(),
         "ready"
     );
 
-    let mut draining = false;
-    loop {
-        let (mut frames_event, mut sensor_silent, mut pair_done, mut heartbeat_due) =
-            (false, false, false, false);
-        let run = waitset.wait_and_process_once(|id| {
-            if id.has_event_from(&frames_guard) {
-                frames_event = true;
-            }
-            if id.has_missed_deadline(&frames_guard) {
-                sensor_silent = true;
-            }
-            if id.has_event_from(&waker_guard) {
-                pair_done = true;
-            }
-            if id.has_event_from(&heartbeat_guard) {
-                heartbeat_due = true;
-            }
-            CallbackProgression::Continue
-        });
-        match run {
-            Ok(_) => {}
-            Err(err) => return Err(ServeError::WaitSet(format!("{err:?}"))),
-        }
-        if frames_event {
-            daemon.drain_frames_listener();
-        }
-        if sensor_silent && daemon.heartbeat.sensor_silent == 0 {
-            daemon.heartbeat.sensor_silent = 1;
-            tracing::warn!(
-                timeout_ms = daemon.ctx.config.sensor_timeout.as_millis() as u64,
-                "sensor silent: no frame pair within the sensor timeout"
-            );
-        }
-        if pair_done {
-            daemon.drain_waker();
-        }
-        // Finished pairs are collected on every wake-up: a byte on the waker may be read before
-        // its pair was received from the channel, never after.
-        daemon.publish_finished()?;
-        if heartbeat_due {
-            daemon.publish_heartbeat();
-        }
-        if !draining && daemon.ctx.shutdown.is_requested() {
-            draining = true;
-            tracing::info!(
-                in_flight = daemon.in_flight(),
-                "shutdown requested: draining the pairs in flight"
-            );
-        }
-        if draining {
-            if daemon.in_flight() == 0 {
-                daemon.publish_heartbeat();
-                tracing::info!("drained; stopping");
-                return Ok(());
-            }
-        } else {
-            daemon.take_frames();
-        }
+    let result = daemon.serve_loop(&waitset, &frames_guard, &waker_guard, &heartbeat_guard);
+    if result.is_err() {
+        daemon.abandon_in_flight();
     }
+    result
 }
 
 impl Daemon<'_> {
+    fn serve_loop(
+        &mut self,
+        waitset: &WaitSet<Ipc>,
+        frames_guard: &WaitSetGuard<'_, '_, Ipc>,
+        waker_guard: &WaitSetGuard<'_, '_, Ipc>,
+        heartbeat_guard: &WaitSetGuard<'_, '_, Ipc>,
+    ) -> Result<(), ServeError> {
+        let mut draining = false;
+        loop {
+            let (mut frames_event, mut sensor_silent, mut pair_done, mut heartbeat_due) =
+                (false, false, false, false);
+            let run = waitset.wait_and_process_once(|id| {
+                if id.has_event_from(frames_guard) {
+                    frames_event = true;
+                }
+                if id.has_missed_deadline(frames_guard) {
+                    sensor_silent = true;
+                }
+                if id.has_event_from(waker_guard) {
+                    pair_done = true;
+                }
+                if id.has_event_from(heartbeat_guard) {
+                    heartbeat_due = true;
+                }
+                CallbackProgression::Continue
+            });
+            match run {
+                Ok(_) => {}
+                Err(err) => return Err(ServeError::WaitSet(format!("{err:?}"))),
+            }
+            if let Some(thread) = self.ctx.alarm.raised() {
+                return Err(ServeError::PipelinePanicked(thread));
+            }
+            if frames_event {
+                self.drain_frames_listener();
+            }
+            if sensor_silent && self.heartbeat.sensor_silent == 0 {
+                self.heartbeat.sensor_silent = 1;
+                tracing::warn!(
+                    timeout_ms = self.ctx.config.sensor_timeout.as_millis() as u64,
+                    "sensor silent: no frame pair within the sensor timeout"
+                );
+            }
+            if pair_done {
+                self.drain_waker();
+            }
+            // Finished pairs are collected on every wake-up: a byte on the waker may be read before
+            // its pair was received from the channel, never after.
+            self.publish_finished()?;
+            if heartbeat_due {
+                self.rejection_log.summarize(monotonic_now_ns());
+                self.publish_heartbeat();
+            }
+            if !draining && self.ctx.shutdown.is_requested() {
+                draining = true;
+                tracing::info!(
+                    in_flight = self.in_flight(),
+                    "shutdown requested: draining the pairs in flight"
+                );
+            }
+            if draining {
+                if self.in_flight() == 0 {
+                    self.publish_heartbeat();
+                    tracing::info!("drained; stopping");
+                    return Ok(());
+                }
+            } else {
+                self.take_frames()?;
+            }
+        }
+    }
+
+    /// After a fatal error, while a branch may still read a frame or write a label sample:
+    /// the in-flight samples are leaked rather than handed back to iceoryx2 under a reader.
+    /// The process exits next and the sensor's node cleanup reclaims them.
+    fn abandon_in_flight(&mut self) {
+        for slot in &mut self.slots {
+            if let Some(in_flight) = slot.take() {
+                std::mem::forget(in_flight);
+            }
+        }
+    }
+
     fn in_flight(&self) -> usize {
         self.slots.iter().filter(|slot| slot.is_some()).count()
     }
@@ -198,21 +233,22 @@ impl Daemon<'_> {
 
     /// Takes frame pairs while a slot is free: the subscriber holds only the newest pair, so
     /// pairs superseded meanwhile are dropped by iceoryx2 and counted here by sequence gaps.
-    fn take_frames(&mut self) {
+    fn take_frames(&mut self) -> Result<(), ServeError> {
         while let Some(slot) = self.slots.iter().position(Option::is_none) {
             let sample = match self.ctx.ports.frames.receive() {
                 Ok(Some(sample)) => sample,
-                Ok(None) => return,
+                Ok(None) => return Ok(()),
                 Err(err) => {
                     tracing::warn!(?err, "cannot receive a frame pair");
-                    return;
+                    return Ok(());
                 }
             };
-            self.accept(slot, sample);
+            self.accept(slot, sample)?;
         }
+        Ok(())
     }
 
-    fn accept(&mut self, slot: usize, sample: FrameSample) {
+    fn accept(&mut self, slot: usize, sample: FrameSample) -> Result<(), ServeError> {
         let receive_ns = monotonic_now_ns();
         let header = *sample.user_header();
         let heartbeat = &mut self.heartbeat;
@@ -228,22 +264,25 @@ impl Daemon<'_> {
             Err(error) => {
                 let reason = error.reason();
                 self.heartbeat.count_rejection(reason);
-                tracing::warn!(
-                    sequence = header.sequence,
-                    reason = reason.name(),
-                    "frame pair rejected: {error}"
-                );
-                if reason == semshare_proto::RejectReason::PixelFormatNotAccepted {
+                let now_ns = monotonic_now_ns();
+                if self.rejection_log.admit(now_ns) {
                     tracing::warn!(
-                        "the engine reads RGB3 only; BGR3 and NV12 are not supported yet"
+                        sequence = header.sequence,
+                        reason = reason.name(),
+                        "frame pair rejected: {error}"
                     );
+                    if reason == semshare_proto::RejectReason::PixelFormatNotAccepted {
+                        tracing::warn!(
+                            "the engine reads RGB3 only; BGR3 and NV12 are not supported yet"
+                        );
+                    }
                 }
                 self.ctx.ports.publish_rejection(RejectedFrameEvent::new(
                     header.sequence,
-                    monotonic_now_ns(),
+                    now_ns,
                     &error,
                 ));
-                return;
+                return Ok(());
             }
         };
         if let Some(last) = self.last_valid_sequence
@@ -260,33 +299,38 @@ impl Daemon<'_> {
         // until the join stage's `PairDone` for `slot` arrives, after both branches (the only
         // holders of the handle) finished with it.
         let frame = unsafe { FrameBytes::new(payload) };
-        for camera in CameraId::ALL {
-            let image = ImagePlacement::from(pair.image(camera));
-            self.send_job(camera, BranchJob::Forward { slot, frame, image });
-        }
+        let images = CameraId::ALL.map(|camera| ImagePlacement::from(pair.image(camera)));
+        // Stored before the branches get the handle: on a fatal error the sample is abandoned
+        // with the slot, never released under a reader.
         self.slots[slot] = Some(InFlight {
             sample,
             pair,
             receive_ns,
             labels: None,
         });
+        for (camera, image) in CameraId::ALL.into_iter().zip(images) {
+            self.send_job(camera, BranchJob::Forward { slot, frame, image })?;
+        }
         if self.labels_holder.is_none() {
-            self.hand_out_labels(slot);
+            self.hand_out_labels(slot)
         } else {
             self.awaiting_labels.push_back(slot);
+            Ok(())
         }
     }
 
-    fn send_job(&self, camera: CameraId, job: BranchJob) {
+    /// Hands `job` to `camera`'s branch; a branch that is gone stops the daemon.
+    fn send_job(&self, camera: CameraId, job: BranchJob) -> Result<(), ServeError> {
         // Never blocks: per branch at most `Forward` + labels of one pair and `Forward` of the
         // next are queued, within the channel's capacity.
-        if self.ctx.jobs[camera.index()].send(job).is_err() {
+        self.ctx.jobs[camera.index()].send(job).map_err(|_| {
             tracing::error!(%camera, "branch thread is gone");
-        }
+            ServeError::PipelineStopped("branch")
+        })
     }
 
     /// Loans both label samples of `slot` and hands their buffers to the branches.
-    fn hand_out_labels(&mut self, slot: usize) {
+    fn hand_out_labels(&mut self, slot: usize) -> Result<(), ServeError> {
         let loan = |camera: CameraId| {
             let publisher = &self.ctx.ports.labels[camera.index()].publisher;
             let (width, height) = self.ctx.config.camera_size(camera);
@@ -299,22 +343,26 @@ impl Daemon<'_> {
         };
         let (Some(cam120), Some(cam60)) = (loan(CameraId::Cam120), loan(CameraId::Cam60)) else {
             for camera in CameraId::ALL {
-                self.send_job(camera, BranchJob::Discard { slot });
+                self.send_job(camera, BranchJob::Discard { slot })?;
             }
-            return;
+            return Ok(());
         };
         let mut loans = [cam120, cam60];
-        for camera in CameraId::ALL {
-            // SAFETY: the loan is stored in `self.slots[slot]` below and neither read nor
+        let buffers = loans.each_mut().map(|loan| {
+            // SAFETY: each loan is stored in `self.slots[slot]` right below (moving the loan
+            // does not move its payload, which lives in shared memory) and neither read nor
             // written by this thread until the pair's `PairDone` shows the branch dropped the
-            // buffer; the loan's payload lives in shared memory that does not move.
-            let labels = unsafe { LabelBuffer::new(loans[camera.index()].payload_mut()) };
-            self.send_job(camera, BranchJob::WriteLabels { slot, labels });
-        }
+            // buffer.
+            unsafe { LabelBuffer::new(loan.payload_mut()) }
+        });
         if let Some(in_flight) = &mut self.slots[slot] {
             in_flight.labels = Some(loans);
         }
         self.labels_holder = Some(slot);
+        for (camera, labels) in CameraId::ALL.into_iter().zip(buffers) {
+            self.send_job(camera, BranchJob::WriteLabels { slot, labels })?;
+        }
+        Ok(())
     }
 
     fn publish_finished(&mut self) -> Result<(), ServeError> {
@@ -326,14 +374,14 @@ impl Daemon<'_> {
                     return Err(ServeError::PipelineStopped("join"));
                 }
             };
-            self.publish_pair(done);
+            self.publish_pair(done)?;
         }
     }
 
-    fn publish_pair(&mut self, done: PairDone) {
+    fn publish_pair(&mut self, done: PairDone) -> Result<(), ServeError> {
         let Some(in_flight) = self.slots[done.slot].take() else {
             tracing::error!(slot = done.slot, "the join stage finished an empty slot");
-            return;
+            return Ok(());
         };
         let InFlight {
             sample,
@@ -365,6 +413,9 @@ impl Daemon<'_> {
                             BranchFailure::Image(err) => err.to_string(),
                             BranchFailure::Segment(err) => err.to_string(),
                             BranchFailure::Discarded => "no label sample".into(),
+                            BranchFailure::Panicked(message) => {
+                                format!("the branch panicked: {message}")
+                            }
                         };
                         tracing::error!(%camera, sequence = pair.sequence(), "no labels: {reason}");
                     }
@@ -376,8 +427,9 @@ impl Daemon<'_> {
         }
         // The branches and the join are done with the frame: release it to the sensor.
         drop(sample);
-        if let Some(next) = self.awaiting_labels.pop_front() {
-            self.hand_out_labels(next);
+        match self.awaiting_labels.pop_front() {
+            Some(next) => self.hand_out_labels(next),
+            None => Ok(()),
         }
     }
 
@@ -424,5 +476,93 @@ impl Daemon<'_> {
     fn publish_heartbeat(&mut self) {
         self.heartbeat.stamp(monotonic_now_ns());
         self.ctx.ports.publish_heartbeat(self.heartbeat);
+    }
+}
+
+/// Rejected frame pairs logged one by one before the log is rate-limited.
+const REJECTIONS_LOGGED_IN_FULL: u32 = 10;
+/// While rate-limited, at most one summary line per this many ns.
+const REJECTION_SUMMARY_INTERVAL_NS: u64 = 1_000_000_000;
+
+/// Rate limit of the per-rejected-pair WARN line: the first [`REJECTIONS_LOGGED_IN_FULL`] are
+/// logged, later ones only counted and summarised at most once per
+/// [`REJECTION_SUMMARY_INTERVAL_NS`]. Counters and rejection events are unaffected.
+#[derive(Debug, Default)]
+struct RejectionLog {
+    logged: u32,
+    suppressed: u64,
+    last_summary_ns: u64,
+}
+
+impl RejectionLog {
+    /// Whether the rejection at `now_ns` gets its own log line; otherwise it is counted for the
+    /// next summary (which is written here once the interval has passed).
+    fn admit(&mut self, now_ns: u64) -> bool {
+        if self.logged < REJECTIONS_LOGGED_IN_FULL {
+            self.logged += 1;
+            if self.logged == REJECTIONS_LOGGED_IN_FULL {
+                self.last_summary_ns = now_ns;
+                tracing::warn!(
+                    "{REJECTIONS_LOGGED_IN_FULL} frame pairs rejected: from now on rejections \
+                     are summarised once per second (counters and events stay exact)"
+                );
+            }
+            return true;
+        }
+        self.suppressed += 1;
+        self.summarize(now_ns);
+        false
+    }
+
+    /// Writes the summary of the rejections counted since the last one, if the interval passed.
+    fn summarize(&mut self, now_ns: u64) -> Option<u64> {
+        if self.suppressed == 0
+            || now_ns.saturating_sub(self.last_summary_ns) < REJECTION_SUMMARY_INTERVAL_NS
+        {
+            return None;
+        }
+        let suppressed = std::mem::take(&mut self.suppressed);
+        let seconds = now_ns.saturating_sub(self.last_summary_ns) as f64 / 1e9;
+        self.last_summary_ns = now_ns;
+        tracing::warn!(
+            rejected = suppressed,
+            "{suppressed} more frame pairs rejected in the last {seconds:.1} s (see the \
+             heartbeat's per-reason counters and the rejected-frames events)"
+        );
+        Some(suppressed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SECOND: u64 = 1_000_000_000;
+
+    #[test]
+    fn the_first_rejections_are_logged_then_one_summary_per_second_counts_the_rest() {
+        let mut log = RejectionLog::default();
+        let t0 = 5 * SECOND;
+        for i in 0..REJECTIONS_LOGGED_IN_FULL {
+            assert!(log.admit(t0 + u64::from(i)), "rejection {i} is logged");
+        }
+        for i in 0..100 {
+            assert!(!log.admit(t0 + SECOND / 2 + i));
+        }
+        assert_eq!(
+            log.summarize(t0 + SECOND / 2 + 100),
+            None,
+            "within the interval"
+        );
+        // The next rejection after the interval writes the summary of all 101 counted.
+        assert!(!log.admit(t0 + SECOND + 10));
+        assert_eq!(log.suppressed, 0);
+        assert!(!log.admit(t0 + SECOND + 20));
+        assert_eq!(
+            log.summarize(t0 + 2 * SECOND + 10),
+            Some(1),
+            "the heartbeat flushes"
+        );
+        assert_eq!(log.summarize(t0 + 5 * SECOND), None, "nothing to summarise");
     }
 }

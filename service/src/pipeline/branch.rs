@@ -1,5 +1,8 @@
-//! One branch thread: the segmentation network on one camera, with its own workspace and its
-//! own rayon pool (the kernels parallelise inside whatever pool is installed).
+//! A branch: the segmentation network on one camera, with its own workspace and its own rayon
+//! pool (the kernels parallelise inside whatever pool is installed). Pipelined, each branch has
+//! a thread; serial, one thread runs both branches in turn.
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use crossbeam_channel::{Receiver, Sender};
 use semshare_proto::{CameraId, monotonic_now_ns};
@@ -7,7 +10,7 @@ use semshare_proto::{CameraId, monotonic_now_ns};
 use super::{BranchFailure, BranchJob, BranchReport};
 use crate::engine::{Isa, Rgb8Image};
 use crate::model::LrasppMobileNetV3;
-use crate::model::lraspp::SegmentError;
+use crate::model::lraspp::{SegmentError, SegmentationWorkspace};
 
 /// A branch could not start.
 #[derive(Debug, thiserror::Error)]
@@ -49,56 +52,69 @@ pub struct BranchSetup<'a> {
     pub height: usize,
 }
 
-/// Plans the workspace, warms up with one pass, reports ready, then serves `jobs` until the
-/// IPC thread drops its sender.
-pub fn run_branch(
-    setup: BranchSetup<'_>,
-    jobs: Receiver<BranchJob>,
-    reports: Sender<BranchReport>,
-    ready: Sender<Result<CameraId, BranchWarmUpError>>,
-) {
-    let BranchSetup {
-        camera,
-        model,
-        isa,
-        threads,
-        width,
-        height,
-    } = setup;
-    let pool = match rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .thread_name(move |i| format!("engine-{camera}-{i}"))
-        .build()
-    {
-        Ok(pool) => pool,
-        Err(err) => {
-            let _ = ready.send(Err(BranchWarmUpError::ThreadPool {
+/// One camera's network with its pool and planned workspace, serving [`BranchJob`]s.
+pub struct Branch<'a> {
+    setup: BranchSetup<'a>,
+    pool: rayon::ThreadPool,
+    ws: SegmentationWorkspace,
+    /// The `Forward` result and start time of the pair whose labels are awaited.
+    forwarded: Option<(usize, u64, Result<(), BranchFailure>)>,
+    /// Test-only fault injection: the next network call panics.
+    #[cfg(test)]
+    panic_next: bool,
+}
+
+impl std::fmt::Debug for Branch<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Branch")
+            .field("camera", &self.setup.camera)
+            .field("threads", &self.setup.threads)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<'a> Branch<'a> {
+    /// Builds the pool, plans the workspace and runs one warm-up pass on a black image.
+    pub fn new(setup: BranchSetup<'a>) -> Result<Branch<'a>, BranchWarmUpError> {
+        let camera = setup.camera;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(setup.threads)
+            .thread_name(move |i| format!("engine-{camera}-{i}"))
+            .build()
+            .map_err(|err| BranchWarmUpError::ThreadPool {
                 camera,
-                threads,
+                threads: setup.threads,
                 reason: err.to_string(),
-            }));
-            return;
-        }
-    };
-    let mut ws = model.workspace(height, width);
-    {
+            })?;
+        let (width, height) = (setup.width, setup.height);
+        let mut ws = setup.model.workspace(height, width);
         let image = vec![0u8; 3 * width * height];
         let mut labels = vec![0u8; width * height];
         let view = Rgb8Image::packed(&image, width, height).expect("a packed image fits");
-        if let Err(source) = pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
-        {
-            let _ = ready.send(Err(BranchWarmUpError::WarmUp { camera, source }));
-            return;
-        }
+        pool.install(|| {
+            setup
+                .model
+                .segment(setup.isa, view, &mut ws, &mut labels, width)
+        })
+        .map_err(|source| BranchWarmUpError::WarmUp { camera, source })?;
+        Ok(Branch {
+            setup,
+            pool,
+            ws,
+            forwarded: None,
+            #[cfg(test)]
+            panic_next: false,
+        })
     }
-    if ready.send(Ok(camera)).is_err() {
-        return;
-    }
-    drop(ready);
 
-    // The `Forward` result and start time of the pair whose labels are awaited.
-    let mut forwarded: Option<(usize, u64, Result<(), BranchFailure>)> = None;
-    for job in jobs {
+    /// The branch's camera.
+    pub fn camera(&self) -> CameraId {
+        self.setup.camera
+    }
+
+    /// Runs `job`; returns the report of a finished pair (after `WriteLabels` or `Discard`).
+    pub fn handle(&mut self, job: BranchJob) -> Option<BranchReport> {
+        let camera = self.setup.camera;
         match job {
             BranchJob::Forward { slot, frame, image } => {
                 let inference_start_ns = monotonic_now_ns();
@@ -110,52 +126,246 @@ pub fn run_branch(
                 )
                 .map_err(BranchFailure::Image)
                 .and_then(|view| {
-                    pool.install(|| model.forward(isa, view, &mut ws))
-                        .map_err(BranchFailure::Segment)
+                    self.contained(|model, isa, ws| model.forward(isa, view, ws))
+                        .and_then(|result| result.map_err(BranchFailure::Segment))
                 });
-                forwarded = Some((slot, inference_start_ns, result));
+                self.forwarded = Some((slot, inference_start_ns, result));
+                None
             }
             BranchJob::WriteLabels { slot, mut labels } => {
-                let (inference_start_ns, result) = take_forwarded(&mut forwarded, slot);
+                let (inference_start_ns, result) = self.take_forwarded(slot);
+                let width = self.setup.width;
                 let result = result.and_then(|()| {
-                    pool.install(|| model.write_labels(isa, &ws, labels.bytes_mut(), width))
-                        .map_err(BranchFailure::Segment)
+                    self.contained(|model, isa, ws| {
+                        model.write_labels(isa, ws, labels.bytes_mut(), width)
+                    })
+                    .and_then(|result| result.map_err(BranchFailure::Segment))
                 });
-                let report = BranchReport {
+                Some(BranchReport {
                     slot,
                     camera,
                     inference_start_ns,
                     result,
-                };
-                if reports.send(report).is_err() {
-                    return;
-                }
+                })
             }
             BranchJob::Discard { slot } => {
-                let (inference_start_ns, _) = take_forwarded(&mut forwarded, slot);
-                let report = BranchReport {
+                let (inference_start_ns, _) = self.take_forwarded(slot);
+                Some(BranchReport {
                     slot,
                     camera,
                     inference_start_ns,
                     result: Err(BranchFailure::Discarded),
-                };
-                if reports.send(report).is_err() {
-                    return;
+                })
+            }
+        }
+    }
+
+    /// Runs `work` in the branch's pool. A panic (an engine bug) is caught and logged, the
+    /// workspace it may have left half-written is planned afresh, and the pair fails with
+    /// [`BranchFailure::Panicked`]: the next pair is served normally.
+    fn contained<T: Send>(
+        &mut self,
+        work: impl FnOnce(&LrasppMobileNetV3, Isa, &mut SegmentationWorkspace) -> T + Send,
+    ) -> Result<T, BranchFailure> {
+        let (model, isa) = (self.setup.model, self.setup.isa);
+        #[cfg(test)]
+        let inject = std::mem::take(&mut self.panic_next);
+        let ws = &mut self.ws;
+        let outcome = catch_unwind(AssertUnwindSafe(|| {
+            self.pool.install(|| {
+                #[cfg(test)]
+                if inject {
+                    panic!("injected fault");
                 }
+                work(model, isa, ws)
+            })
+        }));
+        outcome.map_err(|payload| {
+            let message = panic_message(payload.as_ref());
+            tracing::error!(
+                camera = %self.setup.camera,
+                "branch panicked: {message}; workspace re-planned, the pair has no labels"
+            );
+            self.ws = model.workspace(self.setup.height, self.setup.width);
+            BranchFailure::Panicked(message)
+        })
+    }
+
+    fn take_forwarded(&mut self, slot: usize) -> (u64, Result<(), BranchFailure>) {
+        match self.forwarded.take() {
+            Some((forwarded_slot, start, result)) => {
+                debug_assert_eq!(forwarded_slot, slot, "jobs alternate Forward, then labels");
+                (start, result)
+            }
+            None => unreachable!("the IPC thread sends Forward before the labels of a slot"),
+        }
+    }
+}
+
+/// The text of a panic payload (`&str` or `String`; anything else is named as such).
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    if let Some(text) = payload.downcast_ref::<&str>() {
+        (*text).to_owned()
+    } else if let Some(text) = payload.downcast_ref::<String>() {
+        text.clone()
+    } else {
+        "a panic without a message".to_owned()
+    }
+}
+
+/// Pipelined: one branch on its own thread. Warms up, reports ready, then serves `jobs` until
+/// the IPC thread drops its sender.
+pub fn run_branch(
+    setup: BranchSetup<'_>,
+    jobs: Receiver<BranchJob>,
+    reports: Sender<BranchReport>,
+    ready: Sender<Result<CameraId, BranchWarmUpError>>,
+) {
+    let camera = setup.camera;
+    let mut branch = match Branch::new(setup) {
+        Ok(branch) => branch,
+        Err(err) => {
+            let _ = ready.send(Err(err));
+            return;
+        }
+    };
+    if ready.send(Ok(camera)).is_err() {
+        return;
+    }
+    drop(ready);
+    for job in jobs {
+        if let Some(report) = branch.handle(job)
+            && reports.send(report).is_err()
+        {
+            return;
+        }
+    }
+}
+
+/// Serial: both branches on this one thread, each with its own pool and workspace. The IPC
+/// thread sends every job to the CAM-120 branch and then the same kind of job to the CAM-60
+/// branch, so taking one job from each queue in turn runs CAM-120's part of a pair, then
+/// CAM-60's, never both at once. Ends when the IPC thread drops its senders.
+pub fn run_serial(
+    setups: [BranchSetup<'_>; 2],
+    jobs: [Receiver<BranchJob>; 2],
+    reports: Sender<BranchReport>,
+    ready: Sender<Result<CameraId, BranchWarmUpError>>,
+) {
+    let mut branches = Vec::with_capacity(2);
+    for setup in setups {
+        let camera = setup.camera;
+        match Branch::new(setup) {
+            Ok(branch) => branches.push(branch),
+            Err(err) => {
+                let _ = ready.send(Err(err));
+                return;
+            }
+        }
+        if ready.send(Ok(camera)).is_err() {
+            return;
+        }
+    }
+    drop(ready);
+    loop {
+        for branch in &mut branches {
+            let Ok(job) = jobs[branch.camera().index()].recv() else {
+                return;
+            };
+            if let Some(report) = branch.handle(job)
+                && reports.send(report).is_err()
+            {
+                return;
             }
         }
     }
 }
 
-fn take_forwarded(
-    forwarded: &mut Option<(usize, u64, Result<(), BranchFailure>)>,
-    slot: usize,
-) -> (u64, Result<(), BranchFailure>) {
-    match forwarded.take() {
-        Some((forwarded_slot, start, result)) => {
-            debug_assert_eq!(forwarded_slot, slot, "jobs alternate Forward, then labels");
-            (start, result)
-        }
-        None => unreachable!("the IPC thread sends Forward before the labels of a slot"),
+#[cfg(test)]
+mod tests {
+    use std::mem::MaybeUninit;
+
+    use super::*;
+    use crate::engine::weights::WeightFile;
+    use crate::ipc::{FrameBytes, LabelBuffer};
+    use crate::pipeline::ImagePlacement;
+
+    const WIDTH: usize = 40;
+    const HEIGHT: usize = 24;
+
+    fn model() -> LrasppMobileNetV3 {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/lraspp/weights.safetensors"
+        );
+        LrasppMobileNetV3::from_file(&WeightFile::open(std::path::Path::new(path)).unwrap())
+            .unwrap()
+    }
+
+    /// Runs `Forward` then `WriteLabels` of one pair through `branch`.
+    fn serve_pair(
+        branch: &mut Branch<'_>,
+        image: &[u8],
+        labels: &mut [MaybeUninit<u8>],
+    ) -> BranchReport {
+        // SAFETY: `image` and `labels` outlive both jobs, which finish inside this function.
+        let frame = unsafe { FrameBytes::new(image) };
+        let placement = ImagePlacement {
+            byte_range: 0..image.len(),
+            row_stride: 3 * WIDTH,
+            width: WIDTH,
+            height: HEIGHT,
+        };
+        let forward = BranchJob::Forward {
+            slot: 1,
+            frame,
+            image: placement,
+        };
+        assert!(branch.handle(forward).is_none());
+        // SAFETY: as above; nothing else touches `labels` until the report is back.
+        let labels = unsafe { LabelBuffer::new(labels) };
+        branch
+            .handle(BranchJob::WriteLabels { slot: 1, labels })
+            .expect("labels finish a pair")
+    }
+
+    #[test]
+    fn a_panicking_pass_fails_its_pair_and_the_next_pair_gets_the_same_labels_as_before() {
+        let model = model();
+        let mut branch = Branch::new(BranchSetup {
+            camera: CameraId::Cam60,
+            model: &model,
+            isa: Isa::from_env().unwrap(),
+            threads: 1,
+            width: WIDTH,
+            height: HEIGHT,
+        })
+        .unwrap();
+        let image: Vec<u8> = (0..3 * WIDTH * HEIGHT)
+            .map(|i| (i * 37 % 251) as u8)
+            .collect();
+        let mut before = vec![MaybeUninit::new(0u8); WIDTH * HEIGHT];
+        assert!(serve_pair(&mut branch, &image, &mut before).result.is_ok());
+
+        branch.panic_next = true;
+        let mut scratch = vec![MaybeUninit::new(0u8); WIDTH * HEIGHT];
+        let report = serve_pair(&mut branch, &image, &mut scratch);
+        assert!(
+            matches!(&report.result, Err(BranchFailure::Panicked(message)) if message == "injected fault"),
+            "{:?}",
+            report.result
+        );
+
+        let mut after = vec![MaybeUninit::new(0xFFu8); WIDTH * HEIGHT];
+        let report = serve_pair(&mut branch, &image, &mut after);
+        assert!(report.result.is_ok(), "{:?}", report.result);
+        // SAFETY: both buffers were initialised above.
+        let (before, after) = unsafe {
+            (
+                std::slice::from_raw_parts(before.as_ptr().cast::<u8>(), before.len()),
+                std::slice::from_raw_parts(after.as_ptr().cast::<u8>(), after.len()),
+            )
+        };
+        assert_eq!(before, after);
     }
 }

@@ -6,6 +6,13 @@
 //!     ▲                                                            ▼
 //!     └──────────── PairDone (cap 2) + one byte on the waker ◄── join stage
 //! ```
+//! With `threads.schedule = "serial"` one thread takes the place of both branches and runs
+//! CAM-120's job, then CAM-60's ([`branch::run_serial`]); queues and join stay as drawn.
+//!
+//! A panic inside a network call is caught in its branch: the pair goes without labels and the
+//! next is served. A pipeline thread that dies anyway raises the [`PipelineAlarm`], and the IPC
+//! thread stops the daemon with [`DaemonExitCode::Runtime`] instead of waiting forever.
+//!
 //! The IPC thread (the caller of [`run`]) owns the node, every port and every sample; the branch
 //! threads and the join stage only see [`FrameBytes`] and [`LabelBuffer`] handles into samples
 //! the IPC thread keeps alive until the pair's [`PairDone`] comes back. `service/README.md`
@@ -23,7 +30,7 @@ use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 use semshare_proto::{CameraId, ValidatedImage};
 use sha2::{Digest, Sha256};
 
-use crate::config::ServeConfig;
+use crate::config::{Schedule, ServeConfig};
 use crate::engine::Isa;
 use crate::engine::isa::IsaSelectError;
 use crate::engine::weights::{WeightFile, WeightLoadError};
@@ -118,13 +125,18 @@ pub enum ServeError {
     /// A pipeline thread ended unexpectedly.
     #[error("pipeline thread {0} stopped unexpectedly")]
     PipelineStopped(&'static str),
+    /// A pipeline thread panicked outside a network call.
+    #[error("pipeline thread {0} panicked")]
+    PipelinePanicked(String),
 }
 
 impl ServeError {
     /// The exit code this error ends the process with.
     pub fn exit_code(&self) -> DaemonExitCode {
         match self {
-            ServeError::WaitSet(_) | ServeError::PipelineStopped(_) => DaemonExitCode::Runtime,
+            ServeError::WaitSet(_)
+            | ServeError::PipelineStopped(_)
+            | ServeError::PipelinePanicked(_) => DaemonExitCode::Runtime,
             _ => DaemonExitCode::Startup,
         }
     }
@@ -190,6 +202,8 @@ pub enum BranchFailure {
     Segment(SegmentError),
     /// The IPC thread could not loan a label sample.
     Discarded,
+    /// The network call panicked (an engine bug); the branch planned a fresh workspace.
+    Panicked(String),
 }
 
 /// A branch finished its part of a pair.
@@ -212,6 +226,50 @@ pub struct PairDone {
     pub slot: usize,
     /// The branches' reports.
     pub reports: [BranchReport; 2],
+}
+
+/// Raised when a pipeline thread unwinds: each thread holds a [`PipelineAlarmGuard`], and the
+/// IPC thread checks the alarm every time it wakes (at least every 100 ms).
+#[derive(Clone, Debug, Default)]
+pub struct PipelineAlarm(Arc<std::sync::Mutex<Option<String>>>);
+
+impl PipelineAlarm {
+    /// The name of the first thread that panicked, if any did.
+    pub fn raised(&self) -> Option<String> {
+        self.0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
+    }
+
+    /// A guard for the calling thread, named `thread` in the alarm.
+    pub fn guard(&self, thread: &'static str) -> PipelineAlarmGuard {
+        PipelineAlarmGuard {
+            alarm: self.clone(),
+            thread,
+        }
+    }
+}
+
+/// Raises its [`PipelineAlarm`] when dropped during a panic.
+#[derive(Debug)]
+pub struct PipelineAlarmGuard {
+    alarm: PipelineAlarm,
+    thread: &'static str,
+}
+
+impl Drop for PipelineAlarmGuard {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            tracing::error!(thread = self.thread, "pipeline thread panicked");
+            let mut raised = self
+                .alarm
+                .0
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            raised.get_or_insert_with(|| self.thread.to_owned());
+        }
+    }
 }
 
 /// The first 8 bytes (little-endian) of the SHA-256 of the weights file: the `model_id` of every
@@ -254,42 +312,44 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
     let (done_tx, done_rx) = bounded::<PairDone>(PAIRS_IN_FLIGHT);
     let (ready_tx, ready_rx) = bounded::<Result<CameraId, BranchWarmUpError>>(2);
 
+    let alarm = PipelineAlarm::default();
     std::thread::scope(|scope| {
         let model = &model;
-        let spawn_branch = |camera: CameraId, jobs, reports, ready| {
+        let setup = |camera: CameraId| {
             let (width, height) = config.camera_size(camera);
-            let threads = config.threads[camera.index()];
-            std::thread::Builder::new()
-                .name(format!("branch-{camera}"))
-                .spawn_scoped(scope, move || {
-                    branch::run_branch(
-                        branch::BranchSetup {
-                            camera,
-                            model,
-                            isa,
-                            threads,
-                            width: width as usize,
-                            height: height as usize,
-                        },
-                        jobs,
-                        reports,
-                        ready,
-                    )
-                })
-                .map_err(|_| ServeError::PipelineStopped("branch spawn"))
+            branch::BranchSetup {
+                camera,
+                model,
+                isa,
+                threads: config.threads[camera.index()],
+                width: width as usize,
+                height: height as usize,
+            }
         };
-        spawn_branch(
-            CameraId::Cam120,
-            job_rx_120,
-            report_tx.clone(),
-            ready_tx.clone(),
-        )?;
-        spawn_branch(CameraId::Cam60, job_rx_60, report_tx, ready_tx)?;
-        std::thread::Builder::new()
-            .name("join".into())
-            .spawn_scoped(scope, move || join::run_join(report_rx, done_tx, waker_tx))
-            .map_err(|_| ServeError::PipelineStopped("join spawn"))?;
-
+        let mut threads = Vec::with_capacity(3);
+        match config.schedule {
+            Schedule::Pipelined => {
+                let (reports, ready) = (report_tx.clone(), ready_tx.clone());
+                let cam120 = setup(CameraId::Cam120);
+                threads.push(spawn(scope, &alarm, "branch-cam120", move || {
+                    branch::run_branch(cam120, job_rx_120, reports, ready)
+                })?);
+                let cam60 = setup(CameraId::Cam60);
+                threads.push(spawn(scope, &alarm, "branch-cam60", move || {
+                    branch::run_branch(cam60, job_rx_60, report_tx, ready_tx)
+                })?);
+            }
+            Schedule::Serial => {
+                let setups = [setup(CameraId::Cam120), setup(CameraId::Cam60)];
+                let jobs = [job_rx_120, job_rx_60];
+                threads.push(spawn(scope, &alarm, "branches-serial", move || {
+                    branch::run_serial(setups, jobs, report_tx, ready_tx)
+                })?);
+            }
+        }
+        threads.push(spawn(scope, &alarm, "join", move || {
+            join::run_join(report_rx, done_tx, waker_tx)
+        })?);
         ports.warm_up_label_pages();
         for _ in CameraId::ALL {
             match ready_rx.recv() {
@@ -307,8 +367,31 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
             waker: waker_rx,
             jobs: [job_tx_120, job_tx_60],
             done: done_rx,
+            alarm: &alarm,
         });
-        // Dropping the context's senders (in `serve`) ends the branches, then the join stage.
+        // Dropping the context's senders (in `serve`) ended the branches, then the join stage.
+        // A thread that panicked was reported through the alarm; joining it here keeps the
+        // scope from re-raising the panic, so the exit code stays the typed one.
+        for thread in threads {
+            let _ = thread.join();
+        }
         result
     })
+}
+
+/// Spawns pipeline thread `name` in `scope`, guarded by `alarm`.
+fn spawn<'scope>(
+    scope: &'scope std::thread::Scope<'scope, '_>,
+    alarm: &PipelineAlarm,
+    name: &'static str,
+    work: impl FnOnce() + Send + 'scope,
+) -> Result<std::thread::ScopedJoinHandle<'scope, ()>, ServeError> {
+    let guard = alarm.guard(name);
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn_scoped(scope, move || {
+            let _guard = guard;
+            work();
+        })
+        .map_err(|_| ServeError::PipelineStopped(name))
 }
