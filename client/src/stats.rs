@@ -196,7 +196,10 @@ pub struct BenchReport {
     pub latency_cam120_us: Vec<f64>,
     /// Capture → label map received, per map of CAM-60, µs.
     pub latency_cam60_us: Vec<f64>,
-    /// Daemon receive − capture, per map, µs.
+    /// The sensor's fill of the loaned sample (first byte written → last byte written), per
+    /// pair, µs; before the capture stamp, so in no other stage.
+    pub fill_us: Vec<f64>,
+    /// Daemon receive − capture, per map, µs: header, send, notify and the daemon's wake-up.
     pub ipc_in_us: Vec<f64>,
     /// Inference start − daemon receive, per map, µs.
     pub queue_us: Vec<f64>,
@@ -231,7 +234,7 @@ impl BenchReport {
         }
     }
 
-    /// The report as JSON: `latency_us`, `ipc_in_us`, `ipc_out_us` (percentile objects, `null`
+    /// The report as JSON: `latency_us`, `fill_us`, `ipc_in_us`, `ipc_out_us` (percentile objects, `null`
     /// without samples), `latency_by_camera_us`, `stages_ms` (per-stage medians),
     /// `throughput_fps`, `frames_sent`, `frames_received`, `dropped`, `rate_hz`, `resolution`,
     /// `elapsed_s`.
@@ -245,9 +248,11 @@ impl BenchReport {
                 "cam120": percentiles(&self.latency_cam120_us),
                 "cam60": percentiles(&self.latency_cam60_us),
             },
+            "fill_us": percentiles(&self.fill_us),
             "ipc_in_us": percentiles(&self.ipc_in_us),
             "ipc_out_us": percentiles(&self.ipc_out_us),
             "stages_ms": {
+                "fill": median_ms(&self.fill_us),
                 "ipc_in": median_ms(&self.ipc_in_us),
                 "queue": median_ms(&self.queue_us),
                 "inference": median_ms(&self.inference_us),
@@ -312,6 +317,7 @@ mod tests {
             latency_us: vec![10.0, 20.0, 30.0],
             latency_cam120_us: vec![9.0],
             latency_cam60_us: vec![],
+            fill_us: vec![700.0],
             ipc_in_us: vec![1.0, 2.0],
             queue_us: vec![3.0],
             inference_us: vec![4000.0],
@@ -323,14 +329,15 @@ mod tests {
             resolution: "64x32".into(),
         };
         let json = report.to_json();
-        for key in ["latency_us", "ipc_in_us", "ipc_out_us"] {
+        for key in ["latency_us", "fill_us", "ipc_in_us", "ipc_out_us"] {
             for field in ["p50", "p90", "p99", "max"] {
                 assert!(json[key][field].is_number(), "{key}.{field}");
             }
         }
         assert_eq!(json["latency_us"]["p50"], 20.0);
         assert_eq!(json["stages_ms"]["inference"], 4.0);
-        for stage in ["ipc_in", "queue", "inference", "ipc_out"] {
+        assert_eq!(json["stages_ms"]["fill"], 0.7);
+        for stage in ["fill", "ipc_in", "queue", "inference", "ipc_out"] {
             assert!(json["stages_ms"][stage].is_number(), "{stage}");
         }
         assert_eq!(json["throughput_fps"], 2.0);

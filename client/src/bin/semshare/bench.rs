@@ -73,7 +73,8 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()
         if let Some(due) = due
             && due <= now
         {
-            let sent = frames.publish(&mut sensor, report.frames_sent)?;
+            let (sent, fill_ns) = frames.publish(&mut sensor, report.frames_sent)?;
+            report.fill_us.push(fill_ns as f64 / 1000.0);
             if report.frames_sent == 0 && sent.delivered_to == 0 {
                 bail!(
                     "no daemon is subscribed to semshare/{}/frames under prefix {:?}",
@@ -170,6 +171,7 @@ fn print_report(report: &BenchReport) {
     line("capture→labels (pair)", &report.latency_us);
     line("capture→labels cam120", &report.latency_cam120_us);
     line("capture→labels cam60", &report.latency_cam60_us);
+    line("fill (sensor)", &report.fill_us);
     line("ipc in", &report.ipc_in_us);
     line("queue", &report.queue_us);
     line("inference", &report.inference_us);

@@ -35,7 +35,7 @@ pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Resu
         if sensor.node().wait(wait).is_err() {
             break;
         }
-        let published = frames.publish(&mut sensor, sent)?;
+        let (published, _fill_ns) = frames.publish(&mut sensor, sent)?;
         sent += 1;
         if published.delivered_to == 0 {
             undelivered += 1;

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::Result;
-use semshare_client::proto::CameraId;
+use semshare_client::proto::{CameraId, monotonic_now_ns};
 use semshare_client::{FramePairPublishError, PublishedPair, SensorClient, SensorGeometry};
 
 use crate::images::{RgbImage, load_pair_folder, pattern_byte};
@@ -49,27 +49,43 @@ impl FrameSource {
         if a == b { a } else { format!("{a}+{b}") }
     }
 
-    /// Publishes frame `index` (the folder loops).
+    /// Publishes frame `index` (the folder loops). Both capture timestamps are taken when the
+    /// fill is complete, right before the header is written and the pair sent, as a camera
+    /// stamps a finished exposure: the fill itself is returned separately (ns).
     pub fn publish(
         &self,
         sensor: &mut SensorClient,
         index: u64,
-    ) -> Result<PublishedPair, FramePairPublishError> {
-        match self {
-            FrameSource::Folder(pairs) => {
-                let pair = &pairs[(index % pairs.len() as u64) as usize];
-                sensor.publish_slices(&pair[0].pixels, &pair[1].pixels, None)
-            }
-            FrameSource::Pattern { sizes } => sensor.publish_with(|pair| {
-                for camera in CameraId::ALL {
-                    let (width, height) = sizes[camera.index()];
-                    let image = pair.image(camera);
-                    for y in 0..height as usize {
-                        image.write_row_from_fn(|i| pattern_byte(width, height, index, y, i))?;
+    ) -> Result<(PublishedPair, u64), FramePairPublishError> {
+        let mut fill_ns = 0;
+        let published = sensor.publish_with(|pair| {
+            let fill_start_ns = monotonic_now_ns();
+            match self {
+                FrameSource::Folder(pairs) => {
+                    let images = &pairs[(index % pairs.len() as u64) as usize];
+                    for camera in CameraId::ALL {
+                        pair.image(camera)
+                            .write_image(&images[camera.index()].pixels)?;
                     }
                 }
-                Ok::<(), semshare_client::ImageWriteError>(())
-            }),
-        }
+                FrameSource::Pattern { sizes } => {
+                    for camera in CameraId::ALL {
+                        let (width, height) = sizes[camera.index()];
+                        let image = pair.image(camera);
+                        for y in 0..height as usize {
+                            image
+                                .write_row_from_fn(|i| pattern_byte(width, height, index, y, i))?;
+                        }
+                    }
+                }
+            }
+            let captured_ns = monotonic_now_ns();
+            fill_ns = captured_ns - fill_start_ns;
+            for camera in CameraId::ALL {
+                pair.image(camera).set_capture_timestamp_ns(captured_ns);
+            }
+            Ok::<(), semshare_client::ImageWriteError>(())
+        })?;
+        Ok((published, fill_ns))
     }
 }
