@@ -122,39 +122,43 @@ fn helper_bin(name: &str) -> PathBuf {
 /// and target folder of the running test, once per test process. `SEMSHARED_BIN` overrides it.
 pub fn semshared_bin() -> &'static Path {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        if let Some(path) = std::env::var_os("SEMSHARED_BIN") {
-            return PathBuf::from(path);
-        }
-        let profile_dir = profile_dir();
-        let target_dir = profile_dir.parent().expect("<target>/<profile>");
-        let profile = match profile_dir.file_name().and_then(|name| name.to_str()) {
-            Some("debug") => "dev",
-            Some(name) => name,
-            None => panic!("{} has no profile name", profile_dir.display()),
-        };
-        let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-        let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
-        let status = Command::new(cargo)
-            .args([
-                "build",
-                "--quiet",
-                "-p",
-                "semshare-service",
-                "--bin",
-                "semshared",
-            ])
-            .arg("--profile")
-            .arg(profile)
-            .arg("--target-dir")
-            .arg(target_dir)
-            .arg("--manifest-path")
-            .arg(manifest)
-            .status()
-            .expect("cargo runs");
-        assert!(status.success(), "building semshared failed: {status}");
-        profile_dir.join("semshared")
-    })
+    BIN.get_or_init(|| workspace_bin("SEMSHARED_BIN", "semshare-service", "semshared"))
+}
+
+/// The `semshare` CLI of this workspace, built like [`semshared_bin`]; `SEMSHARE_BIN`
+/// overrides it.
+pub fn semshare_bin() -> &'static Path {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| workspace_bin("SEMSHARE_BIN", "semshare-client", "semshare"))
+}
+
+/// Binary `bin` of workspace package `package`, built with the running test's profile and
+/// target folder (a no-op when up to date), unless environment variable `override_var` names one.
+fn workspace_bin(override_var: &str, package: &str, bin: &str) -> PathBuf {
+    if let Some(path) = std::env::var_os(override_var) {
+        return PathBuf::from(path);
+    }
+    let profile_dir = profile_dir();
+    let target_dir = profile_dir.parent().expect("<target>/<profile>");
+    let profile = match profile_dir.file_name().and_then(|name| name.to_str()) {
+        Some("debug") => "dev",
+        Some(name) => name,
+        None => panic!("{} has no profile name", profile_dir.display()),
+    };
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
+    let status = Command::new(cargo)
+        .args(["build", "--quiet", "-p", package, "--bin", bin])
+        .arg("--profile")
+        .arg(profile)
+        .arg("--target-dir")
+        .arg(target_dir)
+        .arg("--manifest-path")
+        .arg(manifest)
+        .status()
+        .expect("cargo runs");
+    assert!(status.success(), "building {bin} failed: {status}");
+    profile_dir.join(bin)
 }
 
 /// A line a child wrote, with the stream it came from.
