@@ -12,6 +12,7 @@ compile_error!(
 
 mod camera;
 mod clock;
+pub mod color;
 mod frame;
 mod labels;
 mod names;
