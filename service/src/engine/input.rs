@@ -1,5 +1,8 @@
 //! Borrowed camera images, the engine's input.
 
+use semshare_proto::PixelFormat;
+use semshare_proto::color::ycbcr_to_rgb;
+
 /// An interleaved 8-bit RGB image borrowed in place (e.g. a view into a shared-memory sample):
 /// pixel `(x, y)` channel `c` is at `data[y * row_stride + 3 * x + c]`.
 #[derive(Clone, Copy, Debug)]
@@ -21,15 +24,23 @@ pub enum ImageViewError {
         /// Rows.
         height: usize,
     },
+    /// An NV12 image has an odd width or height (its chroma covers 2×2 pixels).
+    #[error("NV12 image {width}×{height} needs even width and height")]
+    OddNv12Dimensions {
+        /// Columns.
+        width: usize,
+        /// Rows.
+        height: usize,
+    },
     /// The row stride is shorter than a row of pixels.
-    #[error("row stride {row_stride} B is less than 3·width = {min} B")]
+    #[error("row stride {row_stride} B is less than the {min} B a row needs")]
     StrideTooSmall {
         /// Bytes between rows.
         row_stride: usize,
         /// Bytes a row needs.
         min: usize,
     },
-    /// The buffer ends before the last row.
+    /// The buffer ends before the last row (of the last plane, for NV12).
     #[error(
         "image of {width}×{height} with row stride {row_stride} B needs {needed} B, buffer has {len} B"
     )]
@@ -56,33 +67,13 @@ impl<'a> Rgb8Image<'a> {
         height: usize,
         row_stride: usize,
     ) -> Result<Rgb8Image<'a>, ImageViewError> {
-        if width == 0 || height == 0 {
-            return Err(ImageViewError::Empty { width, height });
-        }
-        let min = width
-            .checked_mul(3)
-            .ok_or(ImageViewError::Empty { width, height })?;
-        if row_stride < min {
-            return Err(ImageViewError::StrideTooSmall { row_stride, min });
-        }
-        let needed = (height - 1)
-            .checked_mul(row_stride)
-            .and_then(|v| v.checked_add(min));
-        match needed {
-            Some(needed) if needed <= data.len() => Ok(Rgb8Image {
-                data,
-                width,
-                height,
-                row_stride,
-            }),
-            _ => Err(ImageViewError::BufferTooShort {
-                width,
-                height,
-                row_stride,
-                needed: needed.unwrap_or(usize::MAX),
-                len: data.len(),
-            }),
-        }
+        check_fits(data.len(), width, height, row_stride, 3, height)?;
+        Ok(Rgb8Image {
+            data,
+            width,
+            height,
+            row_stride,
+        })
     }
 
     /// A tightly packed image (`row_stride = 3 · width`).
@@ -121,6 +112,186 @@ impl<'a> Rgb8Image<'a> {
     }
 }
 
+/// Checks that `stored_rows` rows of `bytes_per_pixel · width` bytes, `row_stride` apart, fit
+/// in `len` bytes.
+fn check_fits(
+    len: usize,
+    width: usize,
+    height: usize,
+    row_stride: usize,
+    bytes_per_pixel: usize,
+    stored_rows: usize,
+) -> Result<(), ImageViewError> {
+    if width == 0 || height == 0 {
+        return Err(ImageViewError::Empty { width, height });
+    }
+    let min = width
+        .checked_mul(bytes_per_pixel)
+        .ok_or(ImageViewError::Empty { width, height })?;
+    if row_stride < min {
+        return Err(ImageViewError::StrideTooSmall { row_stride, min });
+    }
+    let needed = (stored_rows - 1)
+        .checked_mul(row_stride)
+        .and_then(|v| v.checked_add(min));
+    match needed {
+        Some(needed) if needed <= len => Ok(()),
+        _ => Err(ImageViewError::BufferTooShort {
+            width,
+            height,
+            row_stride,
+            needed: needed.unwrap_or(usize::MAX),
+            len,
+        }),
+    }
+}
+
+/// A camera image in any [`PixelFormat`], borrowed in place (e.g. a view into a shared-memory
+/// sample) and checked to fit its bytes; the engine converts its pixels as it reads them, never
+/// into a copy.
+///
+/// - [`PixelFormat::Rgb8`] / [`PixelFormat::Bgr8`]: `height` rows of `3 · width` bytes,
+///   `row_stride` apart; pixel `(x, y)` at `y · row_stride + 3 · x`, in R, G, B / B, G, R order.
+/// - [`PixelFormat::Nv12`]: the Y plane of `height` rows (`Y(x, y)` at `y · row_stride + x`),
+///   then, directly after it, the interleaved Cb, Cr plane of `height / 2` rows of the same
+///   stride (`Cb` of pixel `(x, y)` at `(height + y/2) · row_stride + 2·(x/2)`, `Cr` right after
+///   it); width and height even. The colour matrix is [`semshare_proto::color`]'s: BT.601 limited
+///   range, one chroma sample per 2×2 block, co-sited with the block's top-left pixel (read
+///   nearest, not interpolated).
+#[derive(Clone, Copy, Debug)]
+pub struct CameraImage<'a> {
+    format: PixelFormat,
+    data: &'a [u8],
+    width: usize,
+    height: usize,
+    row_stride: usize,
+}
+
+impl<'a> CameraImage<'a> {
+    /// Wraps `data` after checking that an image of `format`, `width × height` pixels with rows
+    /// `row_stride` bytes apart (every plane's) fits in it, and that NV12 dimensions are even.
+    pub fn new(
+        format: PixelFormat,
+        data: &'a [u8],
+        width: usize,
+        height: usize,
+        row_stride: usize,
+    ) -> Result<CameraImage<'a>, ImageViewError> {
+        match format {
+            PixelFormat::Rgb8 | PixelFormat::Bgr8 => {
+                check_fits(data.len(), width, height, row_stride, 3, height)?;
+            }
+            PixelFormat::Nv12 => {
+                if width == 0 || height == 0 {
+                    return Err(ImageViewError::Empty { width, height });
+                }
+                if !width.is_multiple_of(2) || !height.is_multiple_of(2) {
+                    return Err(ImageViewError::OddNv12Dimensions { width, height });
+                }
+                check_fits(
+                    data.len(),
+                    width,
+                    height,
+                    row_stride,
+                    1,
+                    height + height / 2,
+                )?;
+            }
+        }
+        Ok(CameraImage {
+            format,
+            data,
+            width,
+            height,
+            row_stride,
+        })
+    }
+
+    /// A tightly packed image (`row_stride` = the format's bytes per row: `3 · width` or
+    /// `width`).
+    pub fn packed(
+        format: PixelFormat,
+        data: &'a [u8],
+        width: usize,
+        height: usize,
+    ) -> Result<CameraImage<'a>, ImageViewError> {
+        let row_stride = match format {
+            PixelFormat::Rgb8 | PixelFormat::Bgr8 => width.saturating_mul(3),
+            PixelFormat::Nv12 => width,
+        };
+        CameraImage::new(format, data, width, height, row_stride)
+    }
+
+    /// How the bytes encode pixels.
+    pub fn format(&self) -> PixelFormat {
+        self.format
+    }
+
+    /// The bytes, starting at the first pixel (the first Y sample, for NV12).
+    pub fn data(&self) -> &'a [u8] {
+        self.data
+    }
+
+    /// Columns.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Rows.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Bytes between the starts of consecutive rows (of every plane).
+    pub fn row_stride(&self) -> usize {
+        self.row_stride
+    }
+
+    /// R, G, B of pixel `(x, y)` in `[0, 255]`: the bytes for RGB8 and BGR8, the colour matrix of
+    /// [`semshare_proto::color::ycbcr_to_rgb`] for NV12. The plain per-pixel definition the
+    /// engine's converting loaders are tested against.
+    ///
+    /// # Panics
+    /// If `(x, y)` is outside the image.
+    pub fn rgb(&self, x: usize, y: usize) -> [f32; 3] {
+        assert!(
+            x < self.width && y < self.height,
+            "pixel ({x}, {y}) is outside the image"
+        );
+        let stride = self.row_stride;
+        match self.format {
+            PixelFormat::Rgb8 => {
+                let i = y * stride + 3 * x;
+                [self.data[i], self.data[i + 1], self.data[i + 2]].map(f32::from)
+            }
+            PixelFormat::Bgr8 => {
+                let i = y * stride + 3 * x;
+                [self.data[i + 2], self.data[i + 1], self.data[i]].map(f32::from)
+            }
+            PixelFormat::Nv12 => {
+                let chroma = (self.height + y / 2) * stride + 2 * (x / 2);
+                ycbcr_to_rgb(
+                    self.data[y * stride + x],
+                    self.data[chroma],
+                    self.data[chroma + 1],
+                )
+            }
+        }
+    }
+}
+
+impl<'a> From<Rgb8Image<'a>> for CameraImage<'a> {
+    fn from(image: Rgb8Image<'a>) -> CameraImage<'a> {
+        CameraImage {
+            format: PixelFormat::Rgb8,
+            data: image.data,
+            width: image.width,
+            height: image.height,
+            row_stride: image.row_stride,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,5 +324,77 @@ mod tests {
             Rgb8Image::new(&data, usize::MAX, 1, usize::MAX),
             Err(ImageViewError::Empty { .. })
         ));
+    }
+
+    #[test]
+    fn camera_images_validate_each_format() {
+        let data = [0u8; 3 * 4 * 2 + 2];
+        for format in [PixelFormat::Rgb8, PixelFormat::Bgr8] {
+            assert!(CameraImage::packed(format, &data, 4, 2).is_ok());
+            assert!(CameraImage::new(format, &data, 4, 2, 13).is_ok());
+            assert_eq!(
+                CameraImage::new(format, &data, 4, 2, 11).unwrap_err(),
+                ImageViewError::StrideTooSmall {
+                    row_stride: 11,
+                    min: 12
+                }
+            );
+        }
+        // NV12 4×4: 4 Y rows and 2 chroma rows of ≥ 4 B; the last row needs only its pixels.
+        let nv12 = [0u8; 6 * 5];
+        assert!(CameraImage::packed(PixelFormat::Nv12, &nv12[..24], 4, 4).is_ok());
+        assert!(CameraImage::new(PixelFormat::Nv12, &nv12[..29], 4, 4, 5).is_ok());
+        assert_eq!(
+            CameraImage::new(PixelFormat::Nv12, &nv12[..28], 4, 4, 5).unwrap_err(),
+            ImageViewError::BufferTooShort {
+                width: 4,
+                height: 4,
+                row_stride: 5,
+                needed: 29,
+                len: 28
+            }
+        );
+        assert_eq!(
+            CameraImage::new(PixelFormat::Nv12, &nv12, 4, 4, 3).unwrap_err(),
+            ImageViewError::StrideTooSmall {
+                row_stride: 3,
+                min: 4
+            }
+        );
+        for (width, height) in [(3, 4), (4, 3)] {
+            assert_eq!(
+                CameraImage::packed(PixelFormat::Nv12, &nv12, width, height).unwrap_err(),
+                ImageViewError::OddNv12Dimensions { width, height }
+            );
+        }
+        assert!(matches!(
+            CameraImage::packed(PixelFormat::Nv12, &nv12, 0, 2),
+            Err(ImageViewError::Empty { .. })
+        ));
+    }
+
+    #[test]
+    fn rgb_reads_each_format_as_documented() {
+        let rgb = [1u8, 2, 3, 4, 5, 6, 0, 7, 8, 9, 10, 11, 12];
+        for (format, first, last) in [
+            (PixelFormat::Rgb8, [1.0, 2.0, 3.0], [10.0, 11.0, 12.0]),
+            (PixelFormat::Bgr8, [3.0, 2.0, 1.0], [12.0, 11.0, 10.0]),
+        ] {
+            let image = CameraImage::new(format, &rgb, 2, 2, 7).unwrap();
+            assert_eq!(image.rgb(0, 0), first);
+            assert_eq!(image.rgb(1, 1), last);
+        }
+        // NV12 2×2 with stride 3: Y rows [16, 235, _], [16, 235, _], chroma row [128, 128, _].
+        let nv12 = [16u8, 235, 0, 16, 235, 0, 128, 128];
+        let image = CameraImage::new(PixelFormat::Nv12, &nv12, 2, 2, 3).unwrap();
+        assert_eq!(image.rgb(0, 1), [0.0; 3]);
+        assert_eq!(image.rgb(1, 0), ycbcr_to_rgb(235, 128, 128));
+        // One chroma pair per 2×2 block: a red block next to a blue one.
+        let nv12 = [81u8, 81, 41, 41, 81, 81, 41, 41, 90, 240, 240, 110];
+        let image = CameraImage::packed(PixelFormat::Nv12, &nv12, 4, 2).unwrap();
+        for y in 0..2 {
+            assert_eq!(image.rgb(1, y), ycbcr_to_rgb(81, 90, 240));
+            assert_eq!(image.rgb(2, y), ycbcr_to_rgb(41, 240, 110));
+        }
     }
 }

@@ -7,6 +7,7 @@ pub mod kernels;
 pub mod tensor;
 pub mod weights;
 
-pub use input::{ImageViewError, Rgb8Image};
+pub use input::{CameraImage, ImageViewError, Rgb8Image};
 pub use isa::{Isa, IsaLevel};
+pub use semshare_proto::PixelFormat;
 pub use tensor::{Shape, Tensor};

@@ -7,7 +7,7 @@ use crate::engine::kernels::conv::{Conv2dParams, Conv2dWeights, InputNormalizati
 use crate::engine::kernels::depthwise::{DepthwiseParams, DepthwiseWeights};
 use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm};
 use crate::engine::weights::{WeightLoadError, Weights};
-use crate::engine::{Rgb8Image, Shape};
+use crate::engine::{CameraImage, Shape};
 
 /// `nn.BatchNorm2d` in inference form: `y = x · scale + shift` per channel.
 #[derive(Clone, Debug)]
@@ -195,8 +195,9 @@ impl DepthwiseConvBn {
     }
 }
 
-/// The stem `Conv2dNormActivation(3, c, 3, stride 2)` reading camera bytes directly, with the
-/// ImageNet normalisation applied as the bytes are read.
+/// The stem `Conv2dNormActivation(3, c, 3, stride 2)` reading camera bytes directly (RGB8, BGR8
+/// or NV12), with the colour conversion and the ImageNet normalisation applied as the bytes are
+/// read.
 #[derive(Debug)]
 pub struct RgbStemConvBn {
     weights: Conv2dWeights,
@@ -242,14 +243,11 @@ impl RgbStemConvBn {
             .output_shape(Shape::new(height, width, 3), self.out_channels)
     }
 
-    /// Normalises and convolves `image` into `out`.
-    pub fn forward(&self, isa: Isa, image: Rgb8Image<'_>, out: &mut [f32], out_shape: Shape) {
-        crate::engine::kernels::conv::conv2d_from_rgb8(
+    /// Converts, normalises and convolves `image` into `out`.
+    pub fn forward(&self, isa: Isa, image: &CameraImage<'_>, out: &mut [f32], out_shape: Shape) {
+        crate::engine::kernels::conv::conv2d_from_image(
             isa,
-            image.data(),
-            image.height(),
-            image.width(),
-            image.row_stride(),
+            image,
             &imagenet_normalization(),
             &self.weights,
             &self.params,

@@ -16,7 +16,7 @@ use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm};
 use crate::engine::kernels::pool::global_avg_pool;
 use crate::engine::kernels::resize::{resize_bilinear, upsample_argmax};
 use crate::engine::weights::{WeightFile, WeightLoadError, Weights};
-use crate::engine::{Isa, Rgb8Image, Shape};
+use crate::engine::{CameraImage, Isa, Shape};
 
 use super::ModelLoadError;
 use super::layers::PointwiseConvBn;
@@ -206,13 +206,15 @@ impl LrasppMobileNetV3 {
         }
     }
 
-    /// Runs the network up to the head's logits (1/8 resolution), left in `ws`.
-    pub fn forward(
+    /// Runs the network up to the head's logits (1/8 resolution), left in `ws`. `image` is a
+    /// [`CameraImage`] in any pixel format, or an [`Rgb8Image`](crate::engine::Rgb8Image).
+    pub fn forward<'a>(
         &self,
         isa: Isa,
-        image: Rgb8Image<'_>,
+        image: impl Into<CameraImage<'a>>,
         ws: &mut SegmentationWorkspace,
     ) -> Result<(), SegmentError> {
+        let image = image.into();
         let planned = ws.input_size();
         if (image.height(), image.width()) != planned {
             return Err(SegmentError::SizeMismatch {
@@ -220,7 +222,7 @@ impl LrasppMobileNetV3 {
                 image: (image.height(), image.width()),
             });
         }
-        self.backbone.forward(isa, image, &mut ws.backbone);
+        self.backbone.forward(isa, &image, &mut ws.backbone);
         let _span = tracing::trace_span!("lraspp_head").entered();
         let (low, low_shape) = ws.backbone.stage(BackboneStage::Low);
         let (high, high_shape) = ws.backbone.stage(BackboneStage::High);
@@ -316,10 +318,10 @@ impl LrasppMobileNetV3 {
     }
 
     /// [`forward`](Self::forward) then [`write_labels`](Self::write_labels).
-    pub fn segment(
+    pub fn segment<'a>(
         &self,
         isa: Isa,
-        image: Rgb8Image<'_>,
+        image: impl Into<CameraImage<'a>>,
         ws: &mut SegmentationWorkspace,
         labels: &mut [u8],
         row_stride: usize,

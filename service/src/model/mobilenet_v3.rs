@@ -15,7 +15,7 @@ use crate::engine::kernels::conv::Conv2dParams;
 use crate::engine::kernels::depthwise::DepthwiseParams;
 use crate::engine::kernels::gemm::PackedB;
 use crate::engine::weights::{WeightLoadError, Weights};
-use crate::engine::{Isa, Rgb8Image, Shape};
+use crate::engine::{CameraImage, Isa, Shape};
 
 use super::layers::{
     DepthwiseConvBn, PointwiseConvBn, RgbStemConvBn, SqueezeExcitation, make_divisible,
@@ -291,11 +291,11 @@ impl MobileNetV3Large {
         })
     }
 
-    /// Runs every feature module on `image`; the outputs stay in `ws`.
+    /// Runs every feature module on `image` (any pixel format); the outputs stay in `ws`.
     ///
     /// # Panics
     /// If `ws` was planned for another image size (callers check it).
-    pub fn forward(&self, isa: Isa, image: Rgb8Image<'_>, ws: &mut BackboneWorkspace) {
+    pub fn forward(&self, isa: Isa, image: &CameraImage<'_>, ws: &mut BackboneWorkspace) {
         assert_eq!(
             (image.height(), image.width()),
             (ws.height, ws.width),
