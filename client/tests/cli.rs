@@ -205,6 +205,68 @@ fn publish_runs_without_a_daemon() {
 }
 
 #[test]
+fn publish_sends_every_pixel_format_and_refuses_odd_nv12() {
+    let prefix = isolated_prefix("cli_formats");
+    let dir = scratch_dir("formats");
+    write_png(
+        &dir.join("0001_120.png"),
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &[10, 200, 30, 40, 50, 60, 70, 80, 90, 255, 0, 128],
+    );
+    write_png(
+        &dir.join("0001_60.png"),
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &[9; 12],
+    );
+    let folder = dir.to_str().unwrap();
+    for (format, fourcc) in [("rgb8", "RGB3"), ("bgr8", "BGR3"), ("nv12", "NV12")] {
+        for source in [["--images", folder], ["--pattern", "32x16"]] {
+            let output = semshare(&[
+                "publish", "--prefix", &prefix, "--rig", "t", "--format", format, source[0],
+                source[1], "--rate", "200", "--count", "2",
+            ]);
+            let text = stderr(&output);
+            assert!(output.status.success(), "{format}: {text}");
+            assert!(text.contains(&format!(" {fourcc} pairs")), "{text}");
+            assert!(text.contains("sent 2 frame pairs"), "{text}");
+        }
+    }
+    let output = semshare(&[
+        "publish",
+        "--prefix",
+        &prefix,
+        "--rig",
+        "t",
+        "--pattern",
+        "33x16",
+        "--format",
+        "nv12",
+        "--count",
+        "1",
+    ]);
+    assert!(!output.status.success());
+    assert!(
+        stderr(&output).contains("NV12 needs even image sizes; 33x16 is odd"),
+        "{}",
+        stderr(&output)
+    );
+    let output = semshare(&[
+        "publish",
+        "--rig",
+        "t",
+        "--pattern",
+        "32x16",
+        "--format",
+        "yuyv",
+    ]);
+    assert_eq!(output.status.code(), Some(2), "{}", stderr(&output));
+    let _ = std::fs::remove_dir_all(dir);
+    remove_leftovers(&prefix);
+}
+
+#[test]
 fn bench_reports_latency_json_and_svg_against_an_echo() {
     let prefix = isolated_prefix("cli_bench");
     let dir = scratch_dir("bench");

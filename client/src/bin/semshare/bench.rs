@@ -46,9 +46,10 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()
     let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
     let period = options.rate.map(|rate| Duration::from_secs_f64(1.0 / rate));
     eprintln!(
-        "bench: {} pairs of {} {}",
+        "bench: {} pairs of {} {} {}",
         options.count,
         report.resolution,
+        frames.format(),
         period.map_or(String::from("closed loop"), |_| format!(
             "at {} Hz",
             options.rate.unwrap_or(0.0)

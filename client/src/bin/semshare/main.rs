@@ -10,9 +10,9 @@ mod watch;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use semshare_client::DEFAULT_PREFIX;
-use semshare_client::proto::RigName;
+use semshare_client::proto::{PixelFormat, RigName};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -48,6 +48,28 @@ struct SourceArgs {
     pattern: Option<(u32, u32)>,
 }
 
+/// The pixel format frame pairs are sent in; PNGs and the pattern are converted to it (NV12:
+/// BT.601 limited range, as `proto/README.md` defines).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Format {
+    /// Interleaved R, G, B (`RGB3`).
+    Rgb8,
+    /// Interleaved B, G, R (`BGR3`).
+    Bgr8,
+    /// Y plane, then interleaved Cb, Cr at half resolution (`NV12`); even sizes only.
+    Nv12,
+}
+
+impl Format {
+    fn pixel_format(self) -> PixelFormat {
+        match self {
+            Format::Rgb8 => PixelFormat::Rgb8,
+            Format::Bgr8 => PixelFormat::Bgr8,
+            Format::Nv12 => PixelFormat::Nv12,
+        }
+    }
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Publish frame pairs at a rate, looping over the folder.
@@ -65,6 +87,9 @@ enum Command {
         /// Pairs to send; 0 = until interrupted.
         #[arg(long, default_value_t = 0)]
         count: u64,
+        /// Pixel format of both cameras' images.
+        #[arg(long, value_enum, default_value_t = Format::Rgb8)]
+        format: Format,
     },
     /// Receive label maps: rate, capture→received latency, drops; optional overlays.
     Watch {
@@ -97,6 +122,9 @@ enum Command {
         /// Test pattern size for both cameras.
         #[arg(long, value_parser = images::parse_size, default_value = "960x604")]
         pattern: (u32, u32),
+        /// Pixel format of both cameras' images.
+        #[arg(long, value_enum, default_value_t = Format::Rgb8)]
+        format: Format,
         /// Seconds to wait for a pair's labels before counting it dropped.
         #[arg(long, default_value_t = 5.0)]
         timeout: f64,
@@ -129,8 +157,14 @@ fn main() -> ExitCode {
             pattern60,
             rate,
             count,
-        } => source::FrameSource::new(source.images.as_deref(), source.pattern, pattern60)
-            .and_then(|frames| publish::run(&common, &frames, rate, count)),
+            format,
+        } => source::FrameSource::new(
+            source.images.as_deref(),
+            source.pattern,
+            pattern60,
+            format.pixel_format(),
+        )
+        .and_then(|frames| publish::run(&common, &frames, rate, count)),
         Command::Watch {
             common,
             overlay_every,
@@ -143,10 +177,17 @@ fn main() -> ExitCode {
             rate,
             images,
             pattern,
+            format,
             timeout,
             json,
             plot,
-        } => source::FrameSource::new(images.as_deref(), Some(pattern), None).and_then(|frames| {
+        } => source::FrameSource::new(
+            images.as_deref(),
+            Some(pattern),
+            None,
+            format.pixel_format(),
+        )
+        .and_then(|frames| {
             bench::run(
                 &common,
                 &frames,

@@ -19,8 +19,9 @@ pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Resu
     let (mut sent, mut undelivered) = (0u64, 0u64);
     let mut daemon = None;
     eprintln!(
-        "publishing {} pairs to semshare/{}/frames at {rate} Hz{}",
+        "publishing {} {} pairs to semshare/{}/frames at {rate} Hz{}",
         frames.describe(),
+        frames.format(),
         common.rig,
         if count == 0 {
             String::new()

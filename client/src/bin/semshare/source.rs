@@ -1,51 +1,90 @@
-//! The frame pairs `publish` and `bench` send: a PNG folder (looped) or a moving pattern.
+//! The frame pairs `publish` and `bench` send: a PNG folder (looped) or a moving pattern, in
+//! the chosen pixel format.
 
 use std::path::Path;
 
-use anyhow::Result;
-use semshare_client::proto::CameraId;
-use semshare_client::{FramePairPublishError, PublishedPair, SensorClient, SensorGeometry};
+use anyhow::{Result, ensure};
+use semshare_client::proto::{CameraId, PixelFormat};
+use semshare_client::{
+    FramePairPublishError, ImageGeometry, ImageWriteError, ImageWriter, PublishedPair,
+    SensorClient, SensorGeometry,
+};
 
-use crate::images::{RgbImage, load_pair_folder, pattern_byte};
+use crate::images::{encode_packed, load_pair_folder, pattern_rgb, rgb_to_ycbcr};
 
 #[derive(Debug)]
-pub enum FrameSource {
-    Folder(Vec<[RgbImage; 2]>),
-    Pattern { sizes: [(u32, u32); 2] },
+pub struct FrameSource {
+    format: PixelFormat,
+    /// (width, height) per camera, in [`CameraId`] order.
+    sizes: [(u32, u32); 2],
+    images: Images,
+}
+
+#[derive(Debug)]
+enum Images {
+    /// The folder's pairs, each image converted to the source's format once at load, rows packed.
+    Folder(Vec<[Vec<u8>; 2]>),
+    /// The moving test pattern, converted while it is written into the loaned sample.
+    Pattern,
 }
 
 impl FrameSource {
-    /// The folder if given, else the pattern (CAM-60 at `pattern60` or the same size).
+    /// The folder if given, else the pattern (CAM-60 at `pattern60` or the same size), sent as
+    /// `format`.
     pub fn new(
         images: Option<&Path>,
         pattern: Option<(u32, u32)>,
         pattern60: Option<(u32, u32)>,
+        format: PixelFormat,
     ) -> Result<FrameSource> {
-        match (images, pattern) {
-            (Some(dir), _) => Ok(FrameSource::Folder(load_pair_folder(dir)?)),
-            (None, Some(size)) => Ok(FrameSource::Pattern {
-                sizes: [size, pattern60.unwrap_or(size)],
-            }),
+        let (sizes, images) = match (images, pattern) {
+            (Some(dir), _) => {
+                let pairs = load_pair_folder(dir)?;
+                let sizes = [0, 1].map(|c| (pairs[0][c].width, pairs[0][c].height));
+                check_sizes(format, sizes)?;
+                let encoded = pairs
+                    .iter()
+                    .map(|pair| {
+                        [0, 1].map(|c| {
+                            let image = &pair[c];
+                            encode_packed(&image.pixels, image.width, image.height, format)
+                        })
+                    })
+                    .collect();
+                (sizes, Images::Folder(encoded))
+            }
+            (None, Some(size)) => {
+                let sizes = [size, pattern60.unwrap_or(size)];
+                check_sizes(format, sizes)?;
+                (sizes, Images::Pattern)
+            }
             (None, None) => anyhow::bail!("give --images DIR or --pattern WxH"),
-        }
+        };
+        Ok(FrameSource {
+            format,
+            sizes,
+            images,
+        })
     }
 
     pub fn geometry(&self) -> SensorGeometry {
-        match self {
-            FrameSource::Folder(pairs) => SensorGeometry::rgb(
-                (pairs[0][0].width, pairs[0][0].height),
-                (pairs[0][1].width, pairs[0][1].height),
-            ),
-            FrameSource::Pattern { sizes } => SensorGeometry::rgb(sizes[0], sizes[1]),
-        }
+        let [(w120, h120), (w60, h60)] = self.sizes;
+        SensorGeometry::new(
+            ImageGeometry::packed(w120, h120, self.format),
+            ImageGeometry::packed(w60, h60, self.format),
+        )
+    }
+
+    /// The pixel format sent.
+    pub fn format(&self) -> PixelFormat {
+        self.format
     }
 
     /// `WxH` of CAM-120 (and `+WxH` of CAM-60 when it differs).
     pub fn describe(&self) -> String {
-        let geometry = self.geometry();
-        let [a, b] = geometry
-            .cameras
-            .map(|c| format!("{}x{}", c.width, c.height));
+        let [a, b] = self
+            .sizes
+            .map(|(width, height)| format!("{width}x{height}"));
         if a == b { a } else { format!("{a}+{b}") }
     }
 
@@ -55,21 +94,66 @@ impl FrameSource {
         sensor: &mut SensorClient,
         index: u64,
     ) -> Result<PublishedPair, FramePairPublishError> {
-        match self {
-            FrameSource::Folder(pairs) => {
+        match &self.images {
+            Images::Folder(pairs) => {
                 let pair = &pairs[(index % pairs.len() as u64) as usize];
-                sensor.publish_slices(&pair[0].pixels, &pair[1].pixels, None)
+                sensor.publish_slices(&pair[0], &pair[1], None)
             }
-            FrameSource::Pattern { sizes } => sensor.publish_with(|pair| {
+            Images::Pattern => sensor.publish_with(|pair| {
                 for camera in CameraId::ALL {
-                    let (width, height) = sizes[camera.index()];
-                    let image = pair.image(camera);
-                    for y in 0..height as usize {
-                        image.write_row_from_fn(|i| pattern_byte(width, height, index, y, i))?;
-                    }
+                    let (width, height) = self.sizes[camera.index()];
+                    write_pattern(pair.image(camera), self.format, width, height, index)?;
                 }
-                Ok::<(), semshare_client::ImageWriteError>(())
+                Ok::<(), ImageWriteError>(())
             }),
         }
     }
+}
+
+/// NV12 images need even sizes; say so before anything is opened.
+fn check_sizes(format: PixelFormat, sizes: [(u32, u32); 2]) -> Result<()> {
+    if format == PixelFormat::Nv12 {
+        for (width, height) in sizes {
+            ensure!(
+                width.is_multiple_of(2) && height.is_multiple_of(2),
+                "NV12 needs even image sizes; {width}x{height} is odd"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Writes frame `frame` of the test pattern into `image` as `format`, row by row, computing
+/// each byte from the pattern's RGB (no buffer).
+fn write_pattern(
+    image: &mut ImageWriter<'_>,
+    format: PixelFormat,
+    width: u32,
+    height: u32,
+    frame: u64,
+) -> Result<(), ImageWriteError> {
+    let rgb = |x: usize, y: usize| pattern_rgb(width, height, frame, x, y);
+    let height = height as usize;
+    match format {
+        PixelFormat::Rgb8 => {
+            for y in 0..height {
+                image.write_row_from_fn(|i| rgb(i / 3, y)[i % 3])?;
+            }
+        }
+        PixelFormat::Bgr8 => {
+            for y in 0..height {
+                image.write_row_from_fn(|i| rgb(i / 3, y)[2 - i % 3])?;
+            }
+        }
+        PixelFormat::Nv12 => {
+            for y in 0..height {
+                image.write_row_from_fn(|x| rgb_to_ycbcr(rgb(x, y))[0])?;
+            }
+            // Chroma of each 2×2 block from its top-left pixel, where the daemon reads it.
+            for block_row in 0..height / 2 {
+                image.write_row_from_fn(|i| rgb_to_ycbcr(rgb(i & !1, 2 * block_row))[1 + i % 2])?;
+            }
+        }
+    }
+    Ok(())
 }

@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use semshare_client::PlannerClient;
+use semshare_client::proto::color::ycbcr_to_rgb;
 use semshare_client::proto::{
     CameraId, Class, FRAMES_SERVICE, FramePairHeader, PixelFormat, RigLimits, frames_service_name,
 };
@@ -185,7 +186,7 @@ impl FrameTap {
     }
 
     /// Copies the RGB images of waiting pairs with `sequence % every == 0` into `sources`
-    /// (keeping the newest 8); BGR is swapped, NV12 is skipped.
+    /// (keeping the newest 8); BGR is swapped, NV12 decoded with the contract's colour matrix.
     fn collect(&self, every: u64, sources: &mut BTreeMap<u64, [Option<Vec<u8>>; 2]>) {
         while let Ok(Some(sample)) = self.subscriber.receive() {
             let header = *sample.user_header();
@@ -199,20 +200,22 @@ impl FrameTap {
             };
             let images = CameraId::ALL.map(|camera| {
                 let image = pair.image(camera);
-                let bgr = match image.format() {
-                    PixelFormat::Rgb8 => false,
-                    PixelFormat::Bgr8 => true,
-                    PixelFormat::Nv12 => return None,
-                };
                 let bytes = image.bytes(sample.payload());
-                let mut rgb = Vec::with_capacity(image.width() * image.height() * 3);
-                for row in bytes.chunks(image.row_stride()).take(image.height()) {
-                    for pixel in row[..image.width() * 3].chunks_exact(3) {
-                        if bgr {
-                            rgb.extend_from_slice(&[pixel[2], pixel[1], pixel[0]]);
-                        } else {
-                            rgb.extend_from_slice(pixel);
-                        }
+                let (width, height, stride) = (image.width(), image.height(), image.row_stride());
+                let mut rgb = Vec::with_capacity(width * height * 3);
+                for y in 0..height {
+                    let row = &bytes[y * stride..];
+                    for x in 0..width {
+                        let pixel = match image.format() {
+                            PixelFormat::Rgb8 => [row[3 * x], row[3 * x + 1], row[3 * x + 2]],
+                            PixelFormat::Bgr8 => [row[3 * x + 2], row[3 * x + 1], row[3 * x]],
+                            PixelFormat::Nv12 => {
+                                let chroma = (height + y / 2) * stride + 2 * (x / 2);
+                                ycbcr_to_rgb(row[x], bytes[chroma], bytes[chroma + 1])
+                                    .map(|v| v.round() as u8)
+                            }
+                        };
+                        rgb.extend_from_slice(&pixel);
                     }
                 }
                 Some(rgb)
