@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use semshare_proto::{CameraId, InferenceMode, PixelFormat, PixelFormatSet, RigLimits, RigName};
+use semshare_proto::{CameraId, InferenceMode, RigLimits, RigName};
 
 /// The shipped defaults, embedded so the binary works from any folder.
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../models/default.toml");
@@ -156,16 +156,13 @@ impl ServeConfig {
         self.cameras[camera.index()]
     }
 
-    /// The limits every frame pair header is validated against. Only RGB8 is accepted: the
-    /// engine reads no other format yet, so BGR8 and NV12 pairs are rejected as
-    /// `pixel_format_not_accepted`.
+    /// The limits every frame pair header is validated against: the rig's image sizes, every
+    /// pixel format (the engine reads RGB8, BGR8 and NV12 in place), any calibration id and skew.
     pub fn rig_limits(&self) -> RigLimits {
-        let mut limits = RigLimits::new(
+        RigLimits::new(
             self.camera_size(CameraId::Cam120),
             self.camera_size(CameraId::Cam60),
-        );
-        limits.accepted_formats = PixelFormatSet::only(PixelFormat::Rgb8);
-        limits
+        )
     }
 }
 

@@ -5,8 +5,9 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use semshare_proto::PixelFormat;
 use semshare_service::engine::weights::WeightFile;
-use semshare_service::engine::{Isa, Rgb8Image};
+use semshare_service::engine::{CameraImage, Isa, Rgb8Image};
 use semshare_service::model::LrasppMobileNetV3;
 
 struct CountingAllocator;
@@ -49,34 +50,43 @@ fn forward_and_labels_allocate_nothing_after_planning() {
     let image: Vec<u8> = (0..width * height * 3)
         .map(|i| (i * 31 % 251) as u8)
         .collect();
-    let view = Rgb8Image::packed(&image, width, height).unwrap();
-    for threads in [1, 2] {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        for isa in Isa::all_supported() {
-            let mut ws = model.workspace(height, width);
-            let mut labels = vec![0u8; width * height];
-            // Warm-up: thread-local state of the pool's workers is created here.
-            pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
+    // Every pixel format is converted while it is read: no pass allocates.
+    let views = [
+        CameraImage::from(Rgb8Image::packed(&image, width, height).unwrap()),
+        CameraImage::packed(PixelFormat::Bgr8, &image, width, height).unwrap(),
+        CameraImage::packed(PixelFormat::Nv12, &image, width - 1, height - 1).unwrap(),
+    ];
+    for view in views {
+        let (width, height) = (view.width(), view.height());
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
                 .unwrap();
-            let (count, bytes) = (
-                ALLOCATIONS.load(Ordering::SeqCst),
-                BYTES.load(Ordering::SeqCst),
-            );
-            for _ in 0..3 {
+            for isa in Isa::all_supported() {
+                let mut ws = model.workspace(height, width);
+                let mut labels = vec![0u8; width * height];
+                // Warm-up: thread-local state of the pool's workers is created here.
                 pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
                     .unwrap();
+                let (count, bytes) = (
+                    ALLOCATIONS.load(Ordering::SeqCst),
+                    BYTES.load(Ordering::SeqCst),
+                );
+                for _ in 0..3 {
+                    pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
+                        .unwrap();
+                }
+                let count = ALLOCATIONS.load(Ordering::SeqCst) - count;
+                let bytes = BYTES.load(Ordering::SeqCst) - bytes;
+                assert_eq!(
+                    (count, bytes),
+                    (0, 0),
+                    "{}, {threads} thread(s), {}: {count} allocation(s), {bytes} B in three passes",
+                    view.format(),
+                    isa.level()
+                );
             }
-            let count = ALLOCATIONS.load(Ordering::SeqCst) - count;
-            let bytes = BYTES.load(Ordering::SeqCst) - bytes;
-            assert_eq!(
-                (count, bytes),
-                (0, 0),
-                "{threads} thread(s), {}: {count} allocation(s), {bytes} B in three passes",
-                isa.level()
-            );
         }
     }
 }

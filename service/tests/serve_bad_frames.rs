@@ -4,19 +4,12 @@
 mod serve_support;
 
 use semshare_proto::{
-    CameraId, FrameValidationError, NO_CAMERA, PixelFormat, PixelFormatSet, RejectReason,
-    RigLimits, RigName,
+    CameraId, FrameValidationError, NO_CAMERA, PixelFormat, RejectReason, RigLimits, RigName,
 };
 use serve_support::*;
 
 /// Turns a valid pair into a bad one.
 type Corruption = dyn Fn(&mut semshare_proto::FramePairHeader, &mut Vec<u8>);
-
-fn rgb_only_limits() -> RigLimits {
-    let mut limits = RigLimits::new(CAM120, CAM60);
-    limits.accepted_formats = PixelFormatSet::only(PixelFormat::Rgb8);
-    limits
-}
 
 #[test]
 fn bad_frames_are_rejected_with_their_reason_and_valid_frames_still_served() {
@@ -30,7 +23,8 @@ fn bad_frames_are_rejected_with_their_reason_and_valid_frames_still_served() {
     let mut rng = Rng(0x2545_f491_4f6c_dd1d);
     let (_, probe) = valid_pair(0, &mut rng);
     let sensor = Sensor::new(&node, &rig, probe.len());
-    let limits = rgb_only_limits();
+    // The daemon accepts every pixel format of the contract.
+    let limits = RigLimits::new(CAM120, CAM60);
     let mut rejected_by_reason = [0u64; 16];
     let mut sequence = 0u64;
 
@@ -78,15 +72,20 @@ fn bad_frames_are_rejected_with_their_reason_and_valid_frames_still_served() {
             Box::new(|header, _| header.cameras[1].pixel_format = 0x1234_5678),
         ),
         (
-            RejectReason::PixelFormatNotAccepted,
-            Box::new(|header, _| header.cameras[0].pixel_format = PixelFormat::Bgr8.code()),
+            RejectReason::UnknownPixelFormat,
+            Box::new(|header, _| header.cameras[0].pixel_format = u32::from_le_bytes(*b"YUYV")),
         ),
         (
-            RejectReason::PixelFormatNotAccepted,
+            RejectReason::StrideTooSmall,
             Box::new(|header, _| {
                 header.cameras[1].pixel_format = PixelFormat::Nv12.code();
-                header.cameras[1].row_stride = CAM60.0;
+                header.cameras[1].row_stride = CAM60.0 - 1;
             }),
+        ),
+        (
+            RejectReason::ImageOutOfBounds,
+            // An NV12 image with the RGB8 stride needs 1.5× the RGB8 image's bytes.
+            Box::new(|header, _| header.cameras[1].pixel_format = PixelFormat::Nv12.code()),
         ),
         (
             RejectReason::BadMagic,
@@ -128,6 +127,12 @@ fn bad_frames_are_rejected_with_their_reason_and_valid_frames_still_served() {
         check(header, &payload).is_none(),
         "a valid pair is served after bad ones"
     );
+    // BGR8 and NV12 are served, not rejected.
+    let (mut header, payload) = next(&mut rng);
+    header.cameras[0].pixel_format = PixelFormat::Bgr8.code();
+    header.cameras[1].pixel_format = PixelFormat::Nv12.code();
+    header.cameras[1].row_stride = CAM60.0;
+    assert!(check(header, &payload).is_none(), "BGR8 + NV12 are served");
 
     // A few hundred random corruptions of a valid pair.
     let formats = [

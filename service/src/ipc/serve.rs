@@ -233,11 +233,6 @@ impl Daemon<'_> {
                     reason = reason.name(),
                     "frame pair rejected: {error}"
                 );
-                if reason == semshare_proto::RejectReason::PixelFormatNotAccepted {
-                    tracing::warn!(
-                        "the engine reads RGB3 only; BGR3 and NV12 are not supported yet"
-                    );
-                }
                 self.ctx.ports.publish_rejection(RejectedFrameEvent::new(
                     header.sequence,
                     monotonic_now_ns(),

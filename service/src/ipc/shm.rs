@@ -40,11 +40,18 @@ pub enum ShmCheckError {
 }
 
 /// Bytes of shared memory all services of `config` preallocate: the sensor's frames publisher
-/// (sized for the largest RGB8 pair the rig accepts), both label publishers and the status
-/// services, plus iceoryx2's own bookkeeping.
+/// (sized for the largest packed pair the rig accepts: per camera, the largest image over the
+/// accepted pixel formats, RGB8/BGR8's `3·w·h` before NV12's `1.5·w·h`), both label publishers
+/// and the status services, plus iceoryx2's own bookkeeping.
 pub fn shm_bytes_needed(config: &ServeConfig) -> u64 {
+    let accepted = config.rig_limits().accepted_formats;
     let image = |(width, height): (u32, u32)| {
-        PixelFormat::Rgb8.stored_rows(height) * PixelFormat::Rgb8.min_row_stride(width)
+        PixelFormat::ALL
+            .into_iter()
+            .filter(|&format| accepted.contains(format))
+            .map(|format| format.stored_rows(height) * format.min_row_stride(width))
+            .max()
+            .unwrap_or(0)
     };
     let pair = image(config.cameras[0]) + image(config.cameras[1]);
     let frames =

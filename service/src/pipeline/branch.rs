@@ -5,7 +5,7 @@ use crossbeam_channel::{Receiver, Sender};
 use semshare_proto::{CameraId, monotonic_now_ns};
 
 use super::{BranchFailure, BranchJob, BranchReport};
-use crate::engine::{Isa, Rgb8Image};
+use crate::engine::{CameraImage, Isa, Rgb8Image};
 use crate::model::LrasppMobileNetV3;
 use crate::model::lraspp::SegmentError;
 
@@ -102,7 +102,8 @@ pub fn run_branch(
         match job {
             BranchJob::Forward { slot, frame, image } => {
                 let inference_start_ns = monotonic_now_ns();
-                let result = Rgb8Image::new(
+                let result = CameraImage::new(
+                    image.format,
                     &frame.bytes()[image.byte_range.clone()],
                     image.width,
                     image.height,

@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use crossbeam_channel::bounded;
 use iceoryx2_bb_posix::socket_pair::StreamingSocket;
-use semshare_proto::{CameraId, ValidatedImage};
+use semshare_proto::{CameraId, PixelFormat, ValidatedImage};
 use sha2::{Digest, Sha256};
 
 use crate::config::ServeConfig;
@@ -130,10 +130,13 @@ impl ServeError {
     }
 }
 
-/// Where a camera's image lies in the frame payload (checked by `FramePairHeader::validate`).
+/// Where a camera's image lies in the frame payload and how its bytes encode pixels (checked
+/// by `FramePairHeader::validate`).
 #[derive(Clone, Debug)]
 pub struct ImagePlacement {
-    /// Byte range of the image in the payload.
+    /// The pixel format.
+    pub format: PixelFormat,
+    /// Byte range of the image in the payload (every plane, for NV12).
     pub byte_range: std::ops::Range<usize>,
     /// Bytes between rows.
     pub row_stride: usize,
@@ -146,6 +149,7 @@ pub struct ImagePlacement {
 impl From<&ValidatedImage> for ImagePlacement {
     fn from(image: &ValidatedImage) -> ImagePlacement {
         ImagePlacement {
+            format: image.format(),
             byte_range: image.byte_range(),
             row_stride: image.row_stride(),
             width: image.width(),
