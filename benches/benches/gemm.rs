@@ -1,4 +1,4 @@
-//! GEMM (1×1 conv), dense 3×3 conv and the RGB8 stem, with 1 and 2 threads.
+//! GEMM (1×1 conv), dense 3×3 conv and the camera stem (RGB8, BGR8, NV12), with 1 and 2 threads.
 //!
 //! Throughput is in FLOP (2 per multiply-add), so criterion's "elem/s" reads as FLOP/s.
 
@@ -7,10 +7,11 @@ use std::time::Duration;
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use semshare_service::engine::kernels::Activation;
 use semshare_service::engine::kernels::conv::{
-    Conv2dParams, Conv2dWeights, InputNormalization, conv2d, conv2d_from_rgb8, conv2d_scratch_len,
+    Conv2dParams, Conv2dWeights, InputNormalization, conv2d, conv2d_from_image, conv2d_from_rgb8,
+    conv2d_scratch_len,
 };
 use semshare_service::engine::kernels::gemm::{Epilogue, PackedB, gemm};
-use semshare_service::engine::{Isa, Shape};
+use semshare_service::engine::{CameraImage, Isa, PixelFormat, Shape};
 
 const THREADS: [usize; 2] = [1, 2];
 
@@ -148,6 +149,33 @@ fn bench_conv(c: &mut Criterion) {
                 })
             })
         });
+    }
+    // The same stem reading BGR8 and NV12 in place (same bytes, read as each format).
+    for (format, name) in [
+        (PixelFormat::Bgr8, "bgr8_stem_604x960"),
+        (PixelFormat::Nv12, "nv12_stem_604x960"),
+    ] {
+        let view = CameraImage::packed(format, &image, width, height).expect("image fits");
+        for threads in THREADS {
+            let pool = pool(threads);
+            let id = BenchmarkId::new(name, format!("{threads}t"));
+            group.bench_function(id, |bench| {
+                pool.install(|| {
+                    bench.iter(|| {
+                        conv2d_from_image(
+                            isa,
+                            &view,
+                            &normalization,
+                            &weights,
+                            &params,
+                            &mut out,
+                            out_shape,
+                            Activation::Hardswish,
+                        )
+                    })
+                })
+            });
+        }
     }
     group.finish();
 }
