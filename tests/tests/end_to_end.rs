@@ -32,7 +32,11 @@ fn write_image(path: &Path, (width, height): (u32, u32), seed: u32) {
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
-    encoder.write_header().unwrap().write_image_data(&data).unwrap();
+    encoder
+        .write_header()
+        .unwrap()
+        .write_image_data(&data)
+        .unwrap();
 }
 
 fn read_gray(path: &Path) -> Vec<u8> {
@@ -40,7 +44,12 @@ fn read_gray(path: &Path) -> Vec<u8> {
     let mut reader = decoder.read_info().unwrap();
     let mut buf = vec![0; reader.output_buffer_size().unwrap()];
     let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!(info.color_type, png::ColorType::Grayscale, "{}", path.display());
+    assert_eq!(
+        info.color_type,
+        png::ColorType::Grayscale,
+        "{}",
+        path.display()
+    );
     buf.truncate(info.buffer_size());
     buf
 }
@@ -88,8 +97,14 @@ fn a_published_png_pair_comes_back_as_the_labels_of_semshared_infer() {
     let pair = wait_for_pair(&planner, |_| true);
     let status = publisher.wait_exit();
     assert!(status.success(), "semshare publish failed: {status}");
-    assert_eq!(pair.cam120, expected120, "CAM-120 labels differ from semshared infer");
-    assert_eq!(pair.cam60, expected60, "CAM-60 labels differ from semshared infer");
+    assert_eq!(
+        pair.cam120, expected120,
+        "CAM-120 labels differ from semshared infer"
+    );
+    assert_eq!(
+        pair.cam60, expected60,
+        "CAM-60 labels differ from semshared infer"
+    );
 
     daemon.process.signal("TERM");
     let status = daemon.process.wait_exit();

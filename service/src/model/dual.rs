@@ -17,8 +17,8 @@
 use std::collections::BTreeMap;
 use std::fmt;
 
+use crate::engine::CameraImage;
 use crate::engine::Isa;
-use crate::engine::Rgb8Image;
 use crate::engine::kernels::resize::upsample_argmax;
 use crate::engine::tensor::Shape;
 use crate::engine::weights::{WeightFile, WeightLoadError};
@@ -229,23 +229,23 @@ impl DualModel {
     ///
     /// # Panics
     /// If an image's size is not the one `ws` was planned for.
-    pub fn forward(
+    pub fn forward<'a, 'b>(
         &self,
         isa: Isa,
-        cam120: Rgb8Image<'_>,
-        cam60: Rgb8Image<'_>,
+        cam120: impl Into<CameraImage<'a>>,
+        cam60: impl Into<CameraImage<'b>>,
         ws: &mut DualWorkspace,
     ) {
         let _span = tracing::trace_span!("dual_model", mode = self.mode.name()).entered();
         self.seg
             .forward(isa, cam120, &mut ws.seg120)
             .expect("the workspace was planned for this CAM-120 size");
-        self.forward_cam60_light(isa, cam60, ws);
+        self.forward_cam60_light(isa, &cam60.into(), ws);
         self.join(isa, ws);
     }
 
     /// The CAM-60 branch's own work: the light CNN.
-    pub fn forward_cam60_light(&self, isa: Isa, cam60: Rgb8Image<'_>, ws: &mut DualWorkspace) {
+    pub fn forward_cam60_light(&self, isa: Isa, cam60: &CameraImage<'_>, ws: &mut DualWorkspace) {
         let _span = tracing::trace_span!("light_cnn").entered();
         self.seg
             .backbone()

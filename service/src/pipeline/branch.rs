@@ -8,7 +8,7 @@ use crossbeam_channel::{Receiver, Sender};
 use semshare_proto::{CameraId, monotonic_now_ns};
 
 use super::{BranchFailure, BranchJob, BranchReport};
-use crate::engine::{Isa, Rgb8Image};
+use crate::engine::{CameraImage, Isa, Rgb8Image};
 use crate::model::LrasppMobileNetV3;
 use crate::model::lraspp::{SegmentError, SegmentationWorkspace};
 
@@ -118,7 +118,8 @@ impl<'a> Branch<'a> {
         match job {
             BranchJob::Forward { slot, frame, image } => {
                 let inference_start_ns = monotonic_now_ns();
-                let result = Rgb8Image::new(
+                let result = CameraImage::new(
+                    image.format,
                     &frame.bytes()[image.byte_range.clone()],
                     image.width,
                     image.height,
