@@ -312,6 +312,7 @@ mod tests {
         // SAFETY: `image` and `labels` outlive both jobs, which finish inside this function.
         let frame = unsafe { FrameBytes::new(image) };
         let placement = ImagePlacement {
+            format: semshare_proto::PixelFormat::Rgb8,
             byte_range: 0..image.len(),
             row_stride: 3 * WIDTH,
             width: WIDTH,
