@@ -1,9 +1,11 @@
-//! `semshare`: publish frame pairs, watch label maps, benchmark the daemon's latency.
+//! `semshare`: publish frame pairs, watch label maps, benchmark the daemon's latency, render the
+//! synthetic rig.
 
 mod bench;
 mod images;
 mod progress;
 mod publish;
+mod sim;
 mod source;
 mod watch;
 
@@ -46,6 +48,24 @@ struct SourceArgs {
     /// A generated moving test pattern of WIDTHxHEIGHT for both cameras.
     #[arg(long, value_parser = images::parse_size)]
     pattern: Option<(u32, u32)>,
+    /// A sequence of the synthetic rig (semshare-sim), pre-rendered at start and looped: see
+    /// --seed, --sim-size, --sim-frames.
+    #[arg(long)]
+    sim: bool,
+}
+
+/// How `--sim` renders its sequence.
+#[derive(Debug, Args)]
+struct SimSourceArgs {
+    /// Scene seed of `--sim`.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Image size of both cameras for `--sim`.
+    #[arg(long, value_parser = images::parse_size, default_value = "960x604")]
+    sim_size: (u32, u32),
+    /// Consecutive 30 fps frames `--sim` renders before publishing (then loops over).
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u32).range(1..))]
+    sim_frames: u32,
 }
 
 #[derive(Debug, Subcommand)]
@@ -56,6 +76,8 @@ enum Command {
         common: Common,
         #[command(flatten)]
         source: SourceArgs,
+        #[command(flatten)]
+        sim: SimSourceArgs,
         /// CAM-60's size when it differs from --pattern's.
         #[arg(long, value_parser = images::parse_size, requires = "pattern")]
         pattern60: Option<(u32, u32)>,
@@ -107,6 +129,68 @@ enum Command {
         #[arg(long)]
         plot: Option<PathBuf>,
     },
+    /// The synthetic dual-camera rig (semshare-sim).
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Render samples with exact labels, depth, flow and occlusion into a folder (layout:
+    /// sim/README.md), with manifest.json.
+    Export {
+        /// Samples (frame pairs) to write.
+        #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+        pairs: u32,
+        /// Seed; the same seed writes the same files.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Image size of CAM-120 (and of CAM-60 without --size60).
+        #[arg(long, value_parser = images::parse_size, default_value = "960x604")]
+        size: (u32, u32),
+        /// CAM-60's image size when it differs.
+        #[arg(long, value_parser = images::parse_size)]
+        size60: Option<(u32, u32)>,
+        /// Consecutive 30 fps frames per scene: 1 = independent scenes, N = sequences.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        frames_per_scene: u32,
+        /// Output folder (created if missing).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write palette-coloured label PNGs (`NNNN_120_labels_color.png`, ...).
+        #[arg(long)]
+        color_labels: bool,
+        /// Render threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Render frames of one scene and print each pair's render time (no files written).
+    Bench {
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Image size of both cameras.
+        #[arg(long, value_parser = images::parse_size, default_value = "1920x1208")]
+        size: (u32, u32),
+        /// Pairs to render.
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+        pairs: u32,
+        /// Render threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+}
+
+fn set_threads(threads: Option<usize>) -> anyhow::Result<()> {
+    if let Some(threads) = threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build_global()
+            .map_err(|error| anyhow::anyhow!("cannot start {threads} render threads: {error}"))?;
+    }
+    Ok(())
 }
 
 fn parse_rig(text: &str) -> Result<RigName, String> {
@@ -126,11 +210,16 @@ fn main() -> ExitCode {
         Command::Publish {
             common,
             source,
+            sim,
             pattern60,
             rate,
             count,
-        } => source::FrameSource::new(source.images.as_deref(), source.pattern, pattern60)
-            .and_then(|frames| publish::run(&common, &frames, rate, count)),
+        } => if source.sim {
+            sim::prerender(sim.seed, sim.sim_size, sim.sim_frames).map(source::FrameSource::Folder)
+        } else {
+            source::FrameSource::new(source.images.as_deref(), source.pattern, pattern60)
+        }
+        .and_then(|frames| publish::run(&common, &frames, rate, count)),
         Command::Watch {
             common,
             overlay_every,
@@ -159,6 +248,38 @@ fn main() -> ExitCode {
                 },
             )
         }),
+        Command::Sim {
+            command:
+                SimCommand::Export {
+                    pairs,
+                    seed,
+                    size,
+                    size60,
+                    frames_per_scene,
+                    out,
+                    color_labels,
+                    threads,
+                },
+        } => set_threads(threads).and_then(|()| {
+            sim::export(sim::ExportArgs {
+                pairs,
+                seed,
+                size,
+                size60,
+                frames_per_scene,
+                out,
+                color_labels,
+            })
+        }),
+        Command::Sim {
+            command:
+                SimCommand::Bench {
+                    seed,
+                    size,
+                    pairs,
+                    threads,
+                },
+        } => set_threads(threads).and_then(|()| sim::bench(seed, size, pairs)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
