@@ -366,3 +366,52 @@ fn a_frame_later_moving_actors_have_moved() {
     // Same cameras, same noise: only the actors moved.
     assert_ne!(first.cam120.labels, later.cam120.labels);
 }
+
+#[test]
+fn flow_and_reverse_map_are_inverse_where_both_cameras_see_the_point() {
+    let rig = Rig::authors();
+    let pair = scene_pair(8, SIZE);
+    let h = rig.homography_120_to_60(SIZE, SIZE);
+    let h_inverse: Matrix3<f64> = h.try_inverse().unwrap();
+    let width = SIZE.0 as usize;
+    let mut errors = Vec::new();
+    for (i, &state) in pair.visibility_60_in_120.iter().enumerate() {
+        if state != VISIBLE {
+            continue;
+        }
+        let p = [(i % width) as f64, (i / width) as f64];
+        let flow = pair.flow_60_to_120[i];
+        let q = apply_homography(
+            &h_inverse,
+            [p[0] + f64::from(flow[0]), p[1] + f64::from(flow[1])],
+        )
+        .unwrap();
+        let pixel = [q[0].round(), q[1].round()];
+        let j = pixel[1] as usize * width + pixel[0] as usize;
+        if pair.visibility_120_in_60[j] != VISIBLE {
+            continue;
+        }
+        // That pixel's point p' solves p' + f(p') = H·pixel; the flow barely changes from p to
+        // p' (up to depth edges), so p' ≈ H·pixel − f(p).
+        let h_pixel = apply_homography(&h, pixel).unwrap();
+        let expected = [
+            h_pixel[0] - f64::from(flow[0]),
+            h_pixel[1] - f64::from(flow[1]),
+        ];
+        let back = pair.map_120_to_60[j];
+        errors.push((f64::from(back[0]) - expected[0]).hypot(f64::from(back[1]) - expected[1]));
+    }
+    errors.sort_by(f64::total_cmp);
+    assert!(
+        errors.len() > (SIZE.0 * SIZE.1 / 2) as usize,
+        "{} round trips",
+        errors.len()
+    );
+    // Rounding q to a CAM-120 pixel moves up to 0.5 px there, about 0.93 px in CAM-60.
+    let median = errors[errors.len() / 2];
+    let p90 = errors[errors.len() * 9 / 10];
+    assert!(
+        median < 0.7 && p90 < 1.2,
+        "median {median}, 90th percentile {p90}"
+    );
+}
