@@ -10,7 +10,7 @@ use semshare_client::{
     SensorClient, SensorGeometry,
 };
 
-use crate::images::{encode_packed, load_pair_folder, pattern_rgb, rgb_to_ycbcr};
+use crate::images::{RgbImage, encode_packed, load_pair_folder, pattern_rgb, rgb_to_ycbcr};
 
 #[derive(Debug)]
 pub struct FrameSource {
@@ -37,33 +37,40 @@ impl FrameSource {
         pattern60: Option<(u32, u32)>,
         format: PixelFormat,
     ) -> Result<FrameSource> {
-        let (sizes, images) = match (images, pattern) {
-            (Some(dir), _) => {
-                let pairs = load_pair_folder(dir)?;
-                let sizes = [0, 1].map(|c| (pairs[0][c].width, pairs[0][c].height));
-                check_sizes(format, sizes)?;
-                let encoded = pairs
-                    .iter()
-                    .map(|pair| {
-                        [0, 1].map(|c| {
-                            let image = &pair[c];
-                            encode_packed(&image.pixels, image.width, image.height, format)
-                        })
-                    })
-                    .collect();
-                (sizes, Images::Folder(encoded))
-            }
+        match (images, pattern) {
+            (Some(dir), _) => FrameSource::from_pairs(load_pair_folder(dir)?, format),
             (None, Some(size)) => {
                 let sizes = [size, pattern60.unwrap_or(size)];
                 check_sizes(format, sizes)?;
-                (sizes, Images::Pattern)
+                Ok(FrameSource {
+                    format,
+                    sizes,
+                    images: Images::Pattern,
+                })
             }
             (None, None) => anyhow::bail!("give --images DIR or --pattern WxH"),
-        };
+        }
+    }
+
+    /// Pairs of RGB images (all pairs the sizes of the first), sent as `format`: each image is
+    /// converted once, here.
+    pub fn from_pairs(pairs: Vec<[RgbImage; 2]>, format: PixelFormat) -> Result<FrameSource> {
+        ensure!(!pairs.is_empty(), "no frame pairs to send");
+        let sizes = [0, 1].map(|c| (pairs[0][c].width, pairs[0][c].height));
+        check_sizes(format, sizes)?;
+        let encoded = pairs
+            .iter()
+            .map(|pair| {
+                [0, 1].map(|c| {
+                    let image = &pair[c];
+                    encode_packed(&image.pixels, image.width, image.height, format)
+                })
+            })
+            .collect();
         Ok(FrameSource {
             format,
             sizes,
-            images,
+            images: Images::Folder(encoded),
         })
     }
 
