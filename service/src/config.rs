@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use semshare_proto::{CameraId, InferenceMode, PixelFormat, PixelFormatSet, RigLimits, RigName};
+use semshare_proto::{CameraId, InferenceMode, RigLimits, RigName};
+
+use crate::model::rig::{Intrinsics, RigGeometry};
 
 /// The shipped defaults, embedded so the binary works from any folder.
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../models/default.toml");
@@ -20,12 +22,14 @@ pub const DEFAULT_WEIGHTS: &str = concat!(
 const MAX_THREADS: i64 = 256;
 
 /// Everything `semshared serve` runs with, checked.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct ServeConfig {
     /// The rig name, root of every service name.
     pub rig: RigName,
     /// Image width and height per camera, in [`CameraId`] order.
     pub cameras: [(u32, u32); 2],
+    /// The cameras' intrinsics and relative rotation (checked: finite, invertible, overlapping).
+    pub geometry: RigGeometry,
     /// The segmentation weights (safetensors).
     pub weights: PathBuf,
     /// The inference mode; only [`InferenceMode::Baseline`] exists so far.
@@ -36,6 +40,32 @@ pub struct ServeConfig {
     pub sensor_timeout: Duration,
     /// Engine threads of each branch's pool, in [`CameraId`] order.
     pub threads: [usize; 2],
+    /// Whether the two branches overlap (`threads.schedule`).
+    pub schedule: Schedule,
+}
+
+/// How the two branches of a pair are run (`threads.schedule`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Schedule {
+    /// One thread per branch: CAM-120 and CAM-60 run at the same time, and frame n+1's branches
+    /// start while frame n is in the join stage.
+    #[default]
+    Pipelined,
+    /// One thread runs CAM-120's branch, then CAM-60's, each on its own pool of
+    /// `threads.cam120` / `threads.cam60` engine threads: the same work, pools and workspaces as
+    /// [`Schedule::Pipelined`] without the overlap, the baseline the pipeline is measured
+    /// against.
+    Serial,
+}
+
+impl Schedule {
+    /// The config value.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Schedule::Pipelined => "pipelined",
+            Schedule::Serial => "serial",
+        }
+    }
 }
 
 /// Overrides from the command line, applied after the files.
@@ -156,16 +186,13 @@ impl ServeConfig {
         self.cameras[camera.index()]
     }
 
-    /// The limits every frame pair header is validated against. Only RGB8 is accepted: the
-    /// engine reads no other format yet, so BGR8 and NV12 pairs are rejected as
-    /// `pixel_format_not_accepted`.
+    /// The limits every frame pair header is validated against: the rig's image sizes, every
+    /// pixel format (the engine reads RGB8, BGR8 and NV12 in place), any calibration id and skew.
     pub fn rig_limits(&self) -> RigLimits {
-        let mut limits = RigLimits::new(
+        RigLimits::new(
             self.camera_size(CameraId::Cam120),
             self.camera_size(CameraId::Cam60),
-        );
-        limits.accepted_formats = PixelFormatSet::only(PixelFormat::Rgb8);
-        limits
+        )
     }
 }
 
@@ -230,6 +257,64 @@ impl<'a> Section<'a> {
         }
     }
 
+    /// A finite float (an integer is taken as a float).
+    fn required_float(&self, name: &str) -> Result<f64, ConfigLoadError> {
+        match self.table.get(name) {
+            None => Err(ConfigLoadError::Missing {
+                key: self.key(name),
+            }),
+            Some(toml::Value::Float(value)) if value.is_finite() => Ok(*value),
+            Some(toml::Value::Integer(value)) => Ok(*value as f64),
+            Some(_) => Err(ConfigLoadError::WrongType {
+                key: self.key(name),
+                expected: "a finite number",
+            }),
+        }
+    }
+
+    /// An array of three finite numbers.
+    fn required_vector3(&self, name: &str) -> Result<[f64; 3], ConfigLoadError> {
+        let wrong = || ConfigLoadError::WrongType {
+            key: self.key(name),
+            expected: "an array of three finite numbers",
+        };
+        match self.table.get(name) {
+            None => Err(ConfigLoadError::Missing {
+                key: self.key(name),
+            }),
+            Some(toml::Value::Array(items)) if items.len() == 3 => {
+                let mut out = [0.0; 3];
+                for (slot, item) in out.iter_mut().zip(items) {
+                    *slot = match item {
+                        toml::Value::Float(v) if v.is_finite() => *v,
+                        toml::Value::Integer(v) => *v as f64,
+                        _ => return Err(wrong()),
+                    };
+                }
+                Ok(out)
+            }
+            Some(_) => Err(wrong()),
+        }
+    }
+
+    /// A camera table: `width`, `height` and its `intrinsics` sub-table.
+    fn camera(&self) -> Result<((u32, u32), Intrinsics), ConfigLoadError> {
+        self.allow_only(&["width", "height", "intrinsics"])?;
+        let size = self.dimensions()?;
+        let k = self.required_table("intrinsics")?;
+        k.allow_only(&["fx", "fy", "cx", "cy", "width", "height"])?;
+        let (width, height) = k.dimensions()?;
+        let intrinsics = Intrinsics {
+            fx: k.required_float("fx")?,
+            fy: k.required_float("fy")?,
+            cx: k.required_float("cx")?,
+            cy: k.required_float("cy")?,
+            width,
+            height,
+        };
+        Ok((size, intrinsics))
+    }
+
     fn required_table(&self, name: &str) -> Result<Section<'a>, ConfigLoadError> {
         self.table(name)?.ok_or_else(|| ConfigLoadError::Missing {
             key: self.key(name),
@@ -273,6 +358,11 @@ impl<'a> Section<'a> {
 
     fn size(&self) -> Result<(u32, u32), ConfigLoadError> {
         self.allow_only(&["width", "height"])?;
+        self.dimensions()
+    }
+
+    /// `width` and `height`, whatever else the table holds.
+    fn dimensions(&self) -> Result<(u32, u32), ConfigLoadError> {
         let max = i64::from(semshare_proto::MAX_IMAGE_DIMENSION);
         Ok((
             self.required_integer("width", 1, max)? as u32,
@@ -310,24 +400,30 @@ fn from_table(
     root.allow_only(&["rig", "model", "inference", "ipc", "threads"])?;
 
     let rig = root.required_table("rig")?;
-    rig.allow_only(&["name", "cam120", "cam60", "calibration"])?;
+    rig.allow_only(&["name", "cam120", "cam60", "extrinsics"])?;
     let name = rig.required_string("name")?;
     let rig_name = RigName::new(name).map_err(|err| ConfigLoadError::Invalid {
         key: rig.key("name"),
         reason: err.to_string(),
     })?;
-    let cameras = [
-        rig.required_table("cam120")?.size()?,
-        rig.required_table("cam60")?.size()?,
-    ];
-    if let Some(calibration) = rig.table("calibration")?
-        && let Some(key) = calibration.table.keys().next()
-    {
-        return Err(ConfigLoadError::NotSupportedYet {
-            key: calibration.key(key),
-            what: "a rig calibration (used by the sharing module)".into(),
-        });
-    }
+    let (size120, cam120) = rig.required_table("cam120")?.camera()?;
+    let (size60, cam60) = rig.required_table("cam60")?.camera()?;
+    let cameras = [size120, size60];
+    let extrinsics = rig.required_table("extrinsics")?;
+    extrinsics.allow_only(&["euler_xyz_rad", "translation_m"])?;
+    let geometry = RigGeometry {
+        cam120,
+        cam60,
+        euler_xyz_rad: extrinsics.required_vector3("euler_xyz_rad")?,
+        translation_m: extrinsics.required_vector3("translation_m")?,
+    };
+    geometry
+        .validate()
+        .and_then(|_| geometry.homography_120_to_60(size120, size60))
+        .map_err(|err| ConfigLoadError::Invalid {
+            key: rig.key(&err.field),
+            reason: err.reason,
+        })?;
 
     let model = root.required_table("model")?;
     model.allow_only(&["weights"])?;
@@ -381,7 +477,17 @@ fn from_table(
     let sensor_timeout_ms = ipc.required_integer("sensor_timeout_ms", 1, 3_600_000)?;
 
     let threads = root.required_table("threads")?;
-    threads.allow_only(&["cam120", "cam60"])?;
+    threads.allow_only(&["cam120", "cam60", "schedule"])?;
+    let schedule = match threads.required_string("schedule")? {
+        "pipelined" => Schedule::Pipelined,
+        "serial" => Schedule::Serial,
+        other => {
+            return Err(ConfigLoadError::Invalid {
+                key: threads.key("schedule"),
+                reason: format!("{other:?} is not one of \"pipelined\", \"serial\""),
+            });
+        }
+    };
     let threads = [
         threads.required_integer("cam120", 1, MAX_THREADS)? as usize,
         threads.required_integer("cam60", 1, MAX_THREADS)? as usize,
@@ -390,11 +496,13 @@ fn from_table(
     Ok(ServeConfig {
         rig: rig_name,
         cameras,
+        geometry,
         weights,
         mode,
         prefix,
         sensor_timeout: Duration::from_millis(sensor_timeout_ms as u64),
         threads,
+        schedule,
     })
 }
 
@@ -416,6 +524,17 @@ mod tests {
         assert_eq!(config.threads, [1, 1]);
         assert_eq!(config.weights, PathBuf::from(DEFAULT_WEIGHTS));
         assert_eq!(config.mode, InferenceMode::Baseline);
+        assert_eq!(config.schedule, Schedule::Pipelined);
+    }
+
+    #[test]
+    fn the_schedule_is_pipelined_or_serial() {
+        let config = ServeConfig::from_toml_str("[threads]\nschedule = \"serial\"", None).unwrap();
+        assert_eq!(config.schedule, Schedule::Serial);
+        let message = error("[threads]\nschedule = \"parallel\"");
+        assert!(message.contains("`threads.schedule`"), "{message}");
+        assert!(message.contains("\"pipelined\", \"serial\""), "{message}");
+        assert!(error("[threads]\nschedule = 2").contains("`threads.schedule` must be a string"));
     }
 
     #[test]
@@ -443,7 +562,31 @@ mod tests {
         assert!(error("[ipc]\nprefix = \"a/b\"").contains("`ipc.prefix`"));
         assert!(error("[inference]\nmode = \"fast\"").contains("`inference.mode`"));
         assert!(error("[inference]\nmode = \"tightly\"").contains("not supported yet"));
-        assert!(error("[rig.calibration]\nk = 1").contains("`rig.calibration.k`"));
+        assert!(error("[rig.calibration]\nk = 1").contains("`rig.calibration` is unknown"));
+        assert!(error("[rig.cam60.intrinsics]\nfx = -3.0").contains("`rig.cam60.intrinsics.fx`"));
+        assert!(
+            error("[rig.cam120.intrinsics]\ncy = \"mid\"")
+                .contains("`rig.cam120.intrinsics.cy` must be a finite number")
+        );
+        assert!(
+            error("[rig.cam120.intrinsics]\nwidth = 0").contains("`rig.cam120.intrinsics.width`")
+        );
+        assert!(
+            error("[rig.extrinsics]\neuler_xyz_rad = [0.0, 0.1]")
+                .contains("`rig.extrinsics.euler_xyz_rad` must be an array of three")
+        );
+        let backwards = error("[rig.extrinsics]\neuler_xyz_rad = [0.0, 3.14159, 0.0]");
+        assert!(
+            backwards.contains("`rig.extrinsics.euler_xyz_rad`"),
+            "{backwards}"
+        );
+        assert!(backwards.contains("does not overlap"), "{backwards}");
+    }
+
+    #[test]
+    fn the_default_rig_is_the_authors_calibration() {
+        let config = ServeConfig::from_toml_str("", None).unwrap();
+        assert_eq!(config.geometry, RigGeometry::AUTHORS);
     }
 
     #[test]
