@@ -13,7 +13,7 @@ out=${1:-target/daemon-bench}
 count960=${2:-300}
 count1920=${3:-80}
 mkdir -p "$out"
-cargo build --release -q -p semshare-service --bin semshared -p semshare-client --bin semshare
+[ -n "${SKIP_BUILD:-}" ] || cargo build --release -q -p semshare-service --bin semshared -p semshare-client --bin semshare
 bin=target/release
 
 run_case() { # name width height schedule threads count
@@ -38,7 +38,7 @@ schedule = "$schedule"
 TOML
     "$bin/semshared" serve --config "$config" >"$out/$name.daemon.log" 2>&1 &
     local daemon=$!
-    for _ in $(seq 600); do grep -q 'ready' "$out/$name.daemon.log" && break; sleep 0.1; done
+    for _ in $(seq 600); do grep -q 'serve.* ready' "$out/$name.daemon.log" && break; sleep 0.1; done
     "$bin/semshare" bench --prefix "$prefix" --rig "$rig" --pattern "${width}x${height}" \
         --count 20 >/dev/null 2>&1 || true  # warm-up: page faults, caches
     "$bin/semshare" bench --prefix "$prefix" --rig "$rig" --pattern "${width}x${height}" \

@@ -295,7 +295,7 @@ fn log_rig_geometry(config: &ServeConfig) {
             cam120_hfov_deg = format_args!("{:.1}", geometry.cam120.horizontal_fov_deg()),
             cam60_hfov_deg = format_args!("{:.1}", geometry.cam60.horizontal_fov_deg()),
             cam60_seen_by_cam120 = format_args!("{:.1}%", 100.0 * stage_one.overlap_fraction()),
-            "rig geometry: H(120→60) = K60·R·K120⁻¹ ready"
+            "rig geometry checked: H(120→60) = K60·R·K120⁻¹"
         );
     }
 }
