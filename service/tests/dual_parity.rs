@@ -116,7 +116,7 @@ fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
         let file = dual_file(kind, &loosely_metadata(kind));
         let model = DualModel::from_file(&file).unwrap();
         assert_eq!(model.mode(), DualMode::Loosely);
-        assert_eq!(model.ffm_kinds(), (kind, kind));
+        assert_eq!(model.ffm_kinds(), Some((kind, kind)));
         let expected = std::fs::read(
             fixtures().join(format!("dual/expected_loosely_stage1_{kind}.safetensors")),
         )
@@ -127,7 +127,9 @@ fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
                 .unwrap();
             model.forward(isa, cam120.view().unwrap(), cam60.view().unwrap(), &mut ws);
             let overlap: Vec<f32> = ws
+                .join
                 .overlap120()
+                .unwrap()
                 .iter()
                 .map(|&v| f32::from(u8::from(v)))
                 .collect();
@@ -139,9 +141,9 @@ fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
             let mut worst = 0.0f32;
             for (name, ours) in [
                 ("seg_logits120", ws.seg_logits120().0),
-                ("shared60", ws.shared60()),
+                ("shared60", ws.join.shared60().unwrap()),
                 ("logits60", ws.logits60().0),
-                ("shared120", ws.shared120()),
+                ("shared120", ws.join.shared120().unwrap()),
                 ("logits120", ws.logits120().0),
             ] {
                 let err = max_abs(ours, &read(&expected, name));
@@ -152,7 +154,7 @@ fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
             let mut labels60 = vec![0u8; (size60.0 * size60.1) as usize];
             model.write_labels(
                 isa,
-                &ws,
+                &ws.join,
                 &mut labels120,
                 size120.0 as usize,
                 &mut labels60,
@@ -181,6 +183,48 @@ fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
             }
         }
     }
+}
+
+#[test]
+fn a_baseline_file_runs_the_segmentation_network_on_each_camera() {
+    let (cam120, cam60) = (
+        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
+        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
+    );
+    let size120 = (cam120.width as u32, cam120.height as u32);
+    let size60 = (cam60.width as u32, cam60.height as u32);
+    let seg_only = [("seg.", fixtures().join("lraspp/weights.safetensors"), "")];
+    let meta = [("semshare.mode", "baseline"), ("semshare.classes", "6")];
+    let file = WeightFile::from_bytes("baseline.safetensors", assemble(&seg_only, &meta)).unwrap();
+    let model = DualModel::from_file(&file).unwrap();
+    assert_eq!(model.mode(), DualMode::Baseline);
+    assert_eq!(model.ffm_kinds(), None);
+    let isa = Isa::best();
+    let mut ws = model
+        .workspace(&RigGeometry::AUTHORS, size120, size60)
+        .unwrap();
+    model.forward(isa, cam120.view().unwrap(), cam60.view().unwrap(), &mut ws);
+    assert!(ws.join.shared60().is_none() && ws.join.overlap120().is_none());
+    // The same network alone, on each image: the same logits, bit for bit.
+    for (image, ours) in [(&cam120, ws.logits120().0), (&cam60, ws.logits60().0)] {
+        let mut alone = model.seg().workspace(image.height, image.width);
+        model
+            .seg()
+            .forward(isa, image.view().unwrap(), &mut alone)
+            .unwrap();
+        assert_eq!(alone.logits().0, ours);
+    }
+
+    // A baseline file may not carry fusion modules it would not use.
+    let fusion = fixtures().join("fusion/weights_basic.safetensors");
+    let extra = [
+        ("seg.", fixtures().join("lraspp/weights.safetensors"), ""),
+        ("ffm60.", fusion, "ffm60."),
+    ];
+    let file =
+        WeightFile::from_bytes("baseline_extra.safetensors", assemble(&extra, &meta)).unwrap();
+    let err = DualModel::from_file(&file).unwrap_err().to_string();
+    assert!(err.contains("ffm60."), "{err}");
 }
 
 #[test]

@@ -118,47 +118,67 @@ fn helper_bin(name: &str) -> PathBuf {
     path
 }
 
-/// The `semshared` binary of this workspace, built (a no-op when up to date) with the profile
-/// and target folder of the running test, once per test process. `SEMSHARED_BIN` overrides it.
+/// The `semshared` binary of this workspace, as `cargo test --workspace` built it with the
+/// running test's profile and target folder; `SEMSHARED_BIN` overrides it.
 pub fn semshared_bin() -> &'static Path {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| workspace_bin("SEMSHARED_BIN", "semshare-service", "semshared"))
+    BIN.get_or_init(|| workspace_bin("SEMSHARED_BIN", "semshared"))
 }
 
-/// The `semshare` CLI of this workspace, built like [`semshared_bin`]; `SEMSHARE_BIN`
+/// The `semshare` CLI of this workspace, found like [`semshared_bin`]; `SEMSHARE_BIN`
 /// overrides it.
 pub fn semshare_bin() -> &'static Path {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| workspace_bin("SEMSHARE_BIN", "semshare-client", "semshare"))
+    BIN.get_or_init(|| workspace_bin("SEMSHARE_BIN", "semshare"))
 }
 
-/// Binary `bin` of workspace package `package`, built with the running test's profile and
-/// target folder (a no-op when up to date), unless environment variable `override_var` names one.
-fn workspace_bin(override_var: &str, package: &str, bin: &str) -> PathBuf {
+/// Binary `bin` of this workspace, unless environment variable `override_var` names one.
+///
+/// The first call runs `cargo test --workspace --no-run` with the running test's profile and
+/// target folder. Under `cargo test --workspace` that is a no-op that leaves the binaries the
+/// other packages' integration tests use in `<target>/<profile>/`: the same command, so the same
+/// feature unification. (A `cargo build -p semshare-service --bin semshared` would unify the
+/// features without the dev-dependencies and rebuild the engine a second time, about ten
+/// minutes on two cores.) Run alone, `cargo test -p semshare-system-tests` builds the rest of
+/// the workspace's tests once.
+fn workspace_bin(override_var: &str, bin: &str) -> PathBuf {
+    static BUILT: OnceLock<PathBuf> = OnceLock::new();
     if let Some(path) = std::env::var_os(override_var) {
         return PathBuf::from(path);
     }
-    let profile_dir = profile_dir();
-    let target_dir = profile_dir.parent().expect("<target>/<profile>");
-    let profile = match profile_dir.file_name().and_then(|name| name.to_str()) {
-        Some("debug") => "dev",
-        Some(name) => name,
-        None => panic!("{} has no profile name", profile_dir.display()),
-    };
-    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
-    let status = Command::new(cargo)
-        .args(["build", "--quiet", "-p", package, "--bin", bin])
-        .arg("--profile")
-        .arg(profile)
-        .arg("--target-dir")
-        .arg(target_dir)
-        .arg("--manifest-path")
-        .arg(manifest)
-        .status()
-        .expect("cargo runs");
-    assert!(status.success(), "building {bin} failed: {status}");
-    profile_dir.join(bin)
+    let profile_dir = BUILT.get_or_init(|| {
+        let profile_dir = profile_dir();
+        let target_dir = profile_dir.parent().expect("<target>/<profile>");
+        let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+        let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
+        let mut command = Command::new(cargo);
+        command.args(["test", "--workspace", "--no-run", "--quiet"]);
+        match profile_dir.file_name().and_then(|name| name.to_str()) {
+            Some("debug") => {}
+            Some("release") => {
+                command.arg("--release");
+            }
+            Some(name) => {
+                command.args(["--profile", name]);
+            }
+            None => panic!("{} has no profile name", profile_dir.display()),
+        }
+        let status = command
+            .arg("--target-dir")
+            .arg(target_dir)
+            .arg("--manifest-path")
+            .arg(manifest)
+            .status()
+            .expect("cargo runs");
+        assert!(
+            status.success(),
+            "building the workspace's binaries failed: {status}"
+        );
+        profile_dir
+    });
+    let path = profile_dir.join(bin);
+    assert!(path.exists(), "{} was not built", path.display());
+    path
 }
 
 /// A line a child wrote, with the stream it came from.

@@ -13,6 +13,22 @@
 //!    `shared120 = warp(logits60, m120→60)`, `fused120 = ffm120(logits120, shared120)`, and
 //!    CAM-120 keeps `logits120` outside the overlap (see [`crate::model::sharing`] for the maps).
 //! 4. Labels: bilinear upsample + argmax of each camera's logits, into any `u8` buffer.
+//!
+//! Baseline (`semshare.mode = "baseline"`, only `seg.`): the segmentation network on each camera,
+//! nothing shared.
+//!
+//! # Stages and who owns what
+//! The pass is split where the daemon's threads meet, each stage with its own workspace, so a
+//! CAM-120 thread, a CAM-60 thread and a join stage can run a pair between them:
+//!
+//! | stage | reads | writes |
+//! |---|---|---|
+//! | [`DualModel::forward_cam120`] | the CAM-120 image | [`Cam120Workspace`] (CAM-120 logits) |
+//! | [`DualModel::forward_cam60`] | the CAM-60 image (and the raw CAM-120 image, for stage I of a flow network) | [`Cam60Workspace`] (the light CNN's features, or CAM-60's logits in baseline) |
+//! | [`DualModel::join`] | both branch workspaces | [`JoinWorkspace`] (both final logit maps) |
+//! | [`DualModel::write_labels`] | the join workspace | both label maps |
+//!
+//! [`DualWorkspace`] bundles one of each for the offline path ([`DualModel::forward`]).
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -92,6 +108,12 @@ pub struct DualModel {
     mode: DualMode,
     flow: FlowKind,
     seg: LrasppMobileNetV3,
+    /// CAM-60's and CAM-120's fusion modules (none in baseline).
+    ffm: Option<Fusions>,
+}
+
+#[derive(Debug)]
+struct Fusions {
     ffm60: FeatureFusion,
     ffm120: FeatureFusion,
 }
@@ -121,11 +143,12 @@ impl DualModel {
             reason,
         };
         let mode = match metadata(file, &meta, "semshare.mode")? {
+            "baseline" => DualMode::Baseline,
             "loosely" => DualMode::Loosely,
-            other @ ("baseline" | "tightly") => {
+            "tightly" => {
                 return Err(bad(
                     "semshare.mode",
-                    format!("{other:?} dual files are not supported yet (only \"loosely\")"),
+                    "\"tightly\" dual files are not supported yet (\"baseline\" and \"loosely\" are)".into(),
                 ));
             }
             other => {
@@ -135,6 +158,22 @@ impl DualModel {
                 ));
             }
         };
+        let classes: usize = metadata(file, &meta, "semshare.classes")?
+            .parse()
+            .ok()
+            .filter(|n| (1..=256).contains(n))
+            .ok_or_else(|| bad("semshare.classes", "must be an integer in 1..=256".into()))?;
+        let root = file.root();
+        let seg = LrasppMobileNetV3::load(&root.pp("seg"), classes)?;
+        if mode == DualMode::Baseline {
+            file.check_all_used()?;
+            return Ok(DualModel {
+                mode,
+                flow: FlowKind::None,
+                seg,
+                ffm: None,
+            });
+        }
         let flow = match metadata(file, &meta, "semshare.flow")? {
             "none" => FlowKind::None,
             other => {
@@ -144,19 +183,12 @@ impl DualModel {
                 ));
             }
         };
-        let classes: usize = metadata(file, &meta, "semshare.classes")?
-            .parse()
-            .ok()
-            .filter(|n| (1..=256).contains(n))
-            .ok_or_else(|| bad("semshare.classes", "must be an integer in 1..=256".into()))?;
         let kind = |key: &str| -> Result<FfmKind, DualModelLoadError> {
             metadata(file, &meta, key)?
                 .parse()
                 .map_err(|err: crate::model::fusion::UnknownFfmKind| bad(key, err.to_string()))
         };
         let (kind60, kind120) = (kind("semshare.ffm60")?, kind("semshare.ffm120")?);
-        let root = file.root();
-        let seg = LrasppMobileNetV3::load(&root.pp("seg"), classes)?;
         let ffm60 = FeatureFusion::load(&root.pp("ffm60"), kind60, LIGHT_CHANNELS, classes)?;
         let ffm120 = FeatureFusion::load(&root.pp("ffm120"), kind120, classes, classes)?;
         file.check_all_used()?;
@@ -164,8 +196,7 @@ impl DualModel {
             mode,
             flow,
             seg,
-            ffm60,
-            ffm120,
+            ffm: Some(Fusions { ffm60, ffm120 }),
         })
     }
 
@@ -184,48 +215,112 @@ impl DualModel {
         self.seg.num_classes()
     }
 
-    /// The fusion modules' types, CAM-60 then CAM-120.
-    pub fn ffm_kinds(&self) -> (FfmKind, FfmKind) {
-        (self.ffm60.kind(), self.ffm120.kind())
+    /// The fusion modules' types, CAM-60 then CAM-120 (`None` in baseline).
+    pub fn ffm_kinds(&self) -> Option<(FfmKind, FfmKind)> {
+        self.ffm
+            .as_ref()
+            .map(|ffm| (ffm.ffm60.kind(), ffm.ffm120.kind()))
     }
 
-    /// Plans every buffer and the sharing maps' homography for CAM-120 images of `size120` and
-    /// CAM-60 images of `size60` (each `(width, height)`) on `rig`.
+    /// The segmentation network (CAM-120's; in baseline, CAM-60's too).
+    pub fn seg(&self) -> &LrasppMobileNetV3 {
+        &self.seg
+    }
+
+    /// Plans the CAM-120 branch for images of `size120 = (width, height)`.
+    pub fn cam120_workspace(&self, size120: (u32, u32)) -> Cam120Workspace {
+        Cam120Workspace {
+            seg: self.seg.workspace(size120.1 as usize, size120.0 as usize),
+        }
+    }
+
+    /// Plans the CAM-60 branch for CAM-120 images of `size120` and CAM-60 images of `size60`
+    /// (each `(width, height)`) on `rig`.
+    pub fn cam60_workspace(
+        &self,
+        rig: &RigGeometry,
+        size120: (u32, u32),
+        size60: (u32, u32),
+    ) -> Result<Cam60Workspace, RigGeometryError> {
+        let stage_one = rig.homography_120_to_60(size120, size60)?;
+        let (h, w) = (size60.1 as usize, size60.0 as usize);
+        let own = match self.mode {
+            DualMode::Baseline => Cam60Features::Segmentation(self.seg.workspace(h, w)),
+            DualMode::Loosely | DualMode::Tightly => Cam60Features::Light(
+                self.seg
+                    .backbone()
+                    .workspace(h, w)
+                    .expect("every layer is padded, so any non-empty input has outputs"),
+            ),
+        };
+        Ok(Cam60Workspace { stage_one, own })
+    }
+
+    /// Plans the join stage (the sharing maps and both fusion modules) for CAM-120 images of
+    /// `size120` and CAM-60 images of `size60` on `rig`.
+    pub fn join_workspace(
+        &self,
+        rig: &RigGeometry,
+        size120: (u32, u32),
+        size60: (u32, u32),
+    ) -> Result<JoinWorkspace, RigGeometryError> {
+        let stage_one = rig.homography_120_to_60(size120, size60)?;
+        let classes = self.num_classes();
+        let logits120_shape = self
+            .seg
+            .workspace(size120.1 as usize, size120.0 as usize)
+            .logits()
+            .1;
+        let grid60 = self
+            .seg
+            .backbone()
+            .workspace(size60.1 as usize, size60.0 as usize)
+            .expect("every layer is padded, so any non-empty input has outputs")
+            .feature(LIGHT_LAST_FEATURE)
+            .1;
+        let logits60_shape = match self.mode {
+            DualMode::Baseline => {
+                self.seg
+                    .workspace(size60.1 as usize, size60.0 as usize)
+                    .logits()
+                    .1
+            }
+            DualMode::Loosely | DualMode::Tightly => grid60.with_channels(classes),
+        };
+        let sharing = self.ffm.as_ref().map(|ffm| SharingBuffers {
+            map60: Correspondence::new(logits60_shape.h, logits60_shape.w),
+            map120: Correspondence::new(logits120_shape.h, logits120_shape.w),
+            shared60: vec![0.0; logits60_shape.len()],
+            shared120: vec![0.0; logits120_shape.len()],
+            ffm60: ffm.ffm60.workspace(logits60_shape.h, logits60_shape.w),
+            ffm120: ffm.ffm120.workspace(logits120_shape.h, logits120_shape.w),
+        });
+        Ok(JoinWorkspace {
+            stage_one,
+            logits60: vec![0.0; logits60_shape.len()],
+            logits120: vec![0.0; logits120_shape.len()],
+            logits60_shape,
+            logits120_shape,
+            sharing,
+        })
+    }
+
+    /// Plans all three stages for CAM-120 images of `size120` and CAM-60 images of `size60`
+    /// (each `(width, height)`) on `rig`.
     pub fn workspace(
         &self,
         rig: &RigGeometry,
         size120: (u32, u32),
         size60: (u32, u32),
     ) -> Result<DualWorkspace, RigGeometryError> {
-        let stage_one = rig.homography_120_to_60(size120, size60)?;
-        let seg120 = self.seg.workspace(size120.1 as usize, size120.0 as usize);
-        let light60 = self
-            .seg
-            .backbone()
-            .workspace(size60.1 as usize, size60.0 as usize)
-            .expect("every layer is padded, so any non-empty input has outputs");
-        let (_, logits120_shape) = seg120.logits();
-        let (_, light_shape) = light60.feature(LIGHT_LAST_FEATURE);
-        let classes = self.num_classes();
-        let logits60_shape = light_shape.with_channels(classes);
         Ok(DualWorkspace {
-            stage_one,
-            map60: Correspondence::new(light_shape.h, light_shape.w),
-            map120: Correspondence::new(logits120_shape.h, logits120_shape.w),
-            shared60: vec![0.0; logits60_shape.len()],
-            logits60: vec![0.0; logits60_shape.len()],
-            shared120: vec![0.0; logits120_shape.len()],
-            logits120: vec![0.0; logits120_shape.len()],
-            ffm60: self.ffm60.workspace(light_shape.h, light_shape.w),
-            ffm120: self.ffm120.workspace(logits120_shape.h, logits120_shape.w),
-            logits60_shape,
-            logits120_shape,
-            seg120,
-            light60,
+            cam120: self.cam120_workspace(size120),
+            cam60: self.cam60_workspace(rig, size120, size60)?,
+            join: self.join_workspace(rig, size120, size60)?,
         })
     }
 
-    /// Runs the whole pair; the logits stay in `ws`.
+    /// Runs the whole pair, stage after stage; the logits stay in `ws`.
     ///
     /// # Panics
     /// If an image's size is not the one `ws` was planned for.
@@ -237,48 +332,112 @@ impl DualModel {
         ws: &mut DualWorkspace,
     ) {
         let _span = tracing::trace_span!("dual_model", mode = self.mode.name()).entered();
+        let cam120 = cam120.into();
+        self.forward_cam120(isa, &cam120, &mut ws.cam120);
+        self.forward_cam60(isa, &cam120, &cam60.into(), &mut ws.cam60);
+        self.join(isa, &ws.cam120, &ws.cam60, &mut ws.join);
+    }
+
+    /// The CAM-120 branch: the segmentation network.
+    ///
+    /// # Panics
+    /// If the image's size is not the one `ws` was planned for.
+    pub fn forward_cam120(&self, isa: Isa, cam120: &CameraImage<'_>, ws: &mut Cam120Workspace) {
+        let _span = tracing::trace_span!("cam120_segmentation").entered();
         self.seg
-            .forward(isa, cam120, &mut ws.seg120)
+            .forward(isa, *cam120, &mut ws.seg)
             .expect("the workspace was planned for this CAM-120 size");
-        self.forward_cam60_light(isa, &cam60.into(), ws);
-        self.join(isa, ws);
     }
 
-    /// The CAM-60 branch's own work: the light CNN.
-    pub fn forward_cam60_light(&self, isa: Isa, cam60: &CameraImage<'_>, ws: &mut DualWorkspace) {
-        let _span = tracing::trace_span!("light_cnn").entered();
-        self.seg
-            .backbone()
-            .forward_until(isa, cam60, &mut ws.light60, LIGHT_LAST_FEATURE);
+    /// The CAM-60 branch's own work: the light CNN (in baseline, the whole segmentation
+    /// network). `cam120` is the raw CAM-120 image of the same pair, which stage I of a flow
+    /// network warps into CAM-60's view; the stage-I-only sharing of this build does not read
+    /// it.
+    ///
+    /// # Panics
+    /// If an image's size is not the one `ws` was planned for.
+    pub fn forward_cam60(
+        &self,
+        isa: Isa,
+        cam120: &CameraImage<'_>,
+        cam60: &CameraImage<'_>,
+        ws: &mut Cam60Workspace,
+    ) {
+        let _ = cam120;
+        match &mut ws.own {
+            Cam60Features::Segmentation(seg) => {
+                let _span = tracing::trace_span!("cam60_segmentation").entered();
+                self.seg
+                    .forward(isa, *cam60, seg)
+                    .expect("the workspace was planned for this CAM-60 size");
+            }
+            Cam60Features::Light(light) => {
+                let _span = tracing::trace_span!("light_cnn").entered();
+                self.seg
+                    .backbone()
+                    .forward_until(isa, cam60, light, LIGHT_LAST_FEATURE);
+            }
+        }
     }
 
-    /// The sharing module and both fusion modules, after both branches ran.
-    pub fn join(&self, isa: Isa, ws: &mut DualWorkspace) {
+    /// The sharing module and both fusion modules, after both branches ran (in baseline, each
+    /// camera's logits as they are).
+    pub fn join(
+        &self,
+        isa: Isa,
+        cam120: &Cam120Workspace,
+        cam60: &Cam60Workspace,
+        ws: &mut JoinWorkspace,
+    ) {
         let _span = tracing::trace_span!("sharing_and_fusion").entered();
-        let (logits120, logits120_shape) = ws.seg120.logits();
+        let (logits120, logits120_shape) = cam120.seg.logits();
+        assert_eq!(
+            logits120_shape, ws.logits120_shape,
+            "the CAM-120 workspace was planned for another size than the join's"
+        );
+        let (light, sharing, ffm) = match (&cam60.own, &mut ws.sharing, &self.ffm) {
+            (Cam60Features::Segmentation(seg), None, None) => {
+                ws.logits120.copy_from_slice(logits120);
+                ws.logits60.copy_from_slice(seg.logits().0);
+                return;
+            }
+            (Cam60Features::Light(light), Some(sharing), Some(ffm)) => {
+                (light.feature(LIGHT_LAST_FEATURE).0, sharing, ffm)
+            }
+            _ => panic!("the CAM-60 and join workspaces were planned for another model"),
+        };
         let grid120 = (logits120_shape.h, logits120_shape.w);
         let grid60 = (ws.logits60_shape.h, ws.logits60_shape.w);
-        map_60_to_120(&ws.stage_one, None, grid120, &mut ws.map60);
-        warp_features(logits120, logits120_shape, &ws.map60, &mut ws.shared60);
-        let (light, _) = ws.light60.feature(LIGHT_LAST_FEATURE);
-        self.ffm60
-            .forward(isa, light, &ws.shared60, &mut ws.ffm60, &mut ws.logits60);
-        map_120_to_60(&ws.stage_one, None, grid60, &mut ws.map120);
+        map_60_to_120(&ws.stage_one, None, grid120, &mut sharing.map60);
+        warp_features(
+            logits120,
+            logits120_shape,
+            &sharing.map60,
+            &mut sharing.shared60,
+        );
+        ffm.ffm60.forward(
+            isa,
+            light,
+            &sharing.shared60,
+            &mut sharing.ffm60,
+            &mut ws.logits60,
+        );
+        map_120_to_60(&ws.stage_one, None, grid60, &mut sharing.map120);
         warp_features(
             &ws.logits60,
             ws.logits60_shape,
-            &ws.map120,
-            &mut ws.shared120,
+            &sharing.map120,
+            &mut sharing.shared120,
         );
-        self.ffm120.forward(
+        ffm.ffm120.forward(
             isa,
             logits120,
-            &ws.shared120,
-            &mut ws.ffm120,
+            &sharing.shared120,
+            &mut sharing.ffm120,
             &mut ws.logits120,
         );
         let classes = logits120_shape.c;
-        for (k, valid) in ws.map120.valid.iter().enumerate() {
+        for (k, valid) in sharing.map120.valid.iter().enumerate() {
             if !valid {
                 let own = &logits120[k * classes..(k + 1) * classes];
                 ws.logits120[k * classes..(k + 1) * classes].copy_from_slice(own);
@@ -286,7 +445,7 @@ impl DualModel {
         }
     }
 
-    /// Writes both label maps of the last pass (bilinear upsample + argmax) into `labels120`
+    /// Writes both label maps of the last join (bilinear upsample + argmax) into `labels120`
     /// and `labels60`, rows `stride120` / `stride60` bytes apart.
     ///
     /// # Panics
@@ -294,84 +453,162 @@ impl DualModel {
     pub fn write_labels(
         &self,
         isa: Isa,
-        ws: &DualWorkspace,
+        ws: &JoinWorkspace,
         labels120: &mut [u8],
         stride120: usize,
         labels60: &mut [u8],
         stride60: usize,
     ) {
-        let (w120, h120) = ws.stage_one.size120;
-        let (w60, h60) = ws.stage_one.size60;
         let _span = tracing::trace_span!("upsample_argmax").entered();
+        self.write_labels_120(isa, ws, labels120, stride120);
+        self.write_labels_60(isa, ws, labels60, stride60);
+    }
+
+    /// Writes CAM-120's label map of the last join (see [`write_labels`](Self::write_labels)).
+    ///
+    /// # Panics
+    /// If the buffer is shorter than the image.
+    pub fn write_labels_120(&self, isa: Isa, ws: &JoinWorkspace, labels: &mut [u8], stride: usize) {
+        let (w, h) = ws.stage_one.size120;
         upsample_argmax(
             isa,
             &ws.logits120,
             ws.logits120_shape,
-            h120 as usize,
-            w120 as usize,
+            h as usize,
+            w as usize,
             false,
-            labels120,
-            stride120,
+            labels,
+            stride,
         );
+    }
+
+    /// Writes CAM-60's label map of the last join (see [`write_labels`](Self::write_labels)).
+    ///
+    /// # Panics
+    /// If the buffer is shorter than the image.
+    pub fn write_labels_60(&self, isa: Isa, ws: &JoinWorkspace, labels: &mut [u8], stride: usize) {
+        let (w, h) = ws.stage_one.size60;
         upsample_argmax(
             isa,
             &ws.logits60,
             ws.logits60_shape,
-            h60 as usize,
-            w60 as usize,
+            h as usize,
+            w as usize,
             false,
-            labels60,
-            stride60,
+            labels,
+            stride,
         );
     }
 }
 
-/// Buffers and maps for one pair of image sizes, planned by [`DualModel::workspace`].
+/// The CAM-120 branch's buffers, planned by [`DualModel::cam120_workspace`].
 #[derive(Debug)]
-pub struct DualWorkspace {
+pub struct Cam120Workspace {
+    seg: SegmentationWorkspace,
+}
+
+impl Cam120Workspace {
+    /// The segmentation network's own CAM-120 logits (1/8, NHWC), before fusion.
+    pub fn logits(&self) -> (&[f32], Shape) {
+        self.seg.logits()
+    }
+}
+
+/// What the CAM-60 branch computes.
+#[derive(Debug)]
+enum Cam60Features {
+    /// Baseline: the whole segmentation network.
+    Segmentation(SegmentationWorkspace),
+    /// Loosely / tightly coupled: the light CNN.
+    Light(BackboneWorkspace),
+}
+
+/// The CAM-60 branch's buffers, planned by [`DualModel::cam60_workspace`].
+#[derive(Debug)]
+pub struct Cam60Workspace {
+    #[allow(
+        dead_code,
+        reason = "stage I of the flow networks warps the raw CAM-120 image with it"
+    )]
     stage_one: StageOneHomography,
-    seg120: SegmentationWorkspace,
-    light60: BackboneWorkspace,
+    own: Cam60Features,
+}
+
+/// The sharing module's maps and the fusion modules' buffers (not in baseline).
+#[derive(Debug)]
+struct SharingBuffers {
     map60: Correspondence,
     map120: Correspondence,
     shared60: Vec<f32>,
-    logits60: Vec<f32>,
     shared120: Vec<f32>,
-    logits120: Vec<f32>,
     ffm60: FusionWorkspace,
     ffm120: FusionWorkspace,
-    logits60_shape: Shape,
-    logits120_shape: Shape,
 }
 
-impl DualWorkspace {
-    /// CAM-120's fused logits (1/8, NHWC).
+/// The join stage's buffers and both final logit maps, planned by
+/// [`DualModel::join_workspace`].
+#[derive(Debug)]
+pub struct JoinWorkspace {
+    stage_one: StageOneHomography,
+    logits60: Vec<f32>,
+    logits120: Vec<f32>,
+    logits60_shape: Shape,
+    logits120_shape: Shape,
+    sharing: Option<SharingBuffers>,
+}
+
+impl JoinWorkspace {
+    /// CAM-120's final logits (1/8, NHWC): fused inside the overlap, its own outside.
     pub fn logits120(&self) -> (&[f32], Shape) {
         (&self.logits120, self.logits120_shape)
     }
 
-    /// CAM-60's logits (1/8, NHWC).
+    /// CAM-60's final logits (1/8, NHWC).
     pub fn logits60(&self) -> (&[f32], Shape) {
         (&self.logits60, self.logits60_shape)
     }
 
+    /// CAM-120's semantics warped into CAM-60's 1/8 grid (`None` in baseline).
+    pub fn shared60(&self) -> Option<&[f32]> {
+        self.sharing.as_ref().map(|s| s.shared60.as_slice())
+    }
+
+    /// CAM-60's logits warped into CAM-120's 1/8 grid, zeros outside the overlap (`None` in
+    /// baseline).
+    pub fn shared120(&self) -> Option<&[f32]> {
+        self.sharing.as_ref().map(|s| s.shared120.as_slice())
+    }
+
+    /// Which CAM-120 1/8 pixels CAM-60 sees (`None` in baseline).
+    pub fn overlap120(&self) -> Option<&[bool]> {
+        self.sharing.as_ref().map(|s| s.map120.valid.as_slice())
+    }
+}
+
+/// One workspace per stage, planned by [`DualModel::workspace`], for the offline path.
+#[derive(Debug)]
+pub struct DualWorkspace {
+    /// The CAM-120 branch's.
+    pub cam120: Cam120Workspace,
+    /// The CAM-60 branch's.
+    pub cam60: Cam60Workspace,
+    /// The join stage's, with both final logit maps.
+    pub join: JoinWorkspace,
+}
+
+impl DualWorkspace {
+    /// CAM-120's final logits (1/8, NHWC).
+    pub fn logits120(&self) -> (&[f32], Shape) {
+        self.join.logits120()
+    }
+
+    /// CAM-60's final logits (1/8, NHWC).
+    pub fn logits60(&self) -> (&[f32], Shape) {
+        self.join.logits60()
+    }
+
     /// The segmentation network's own CAM-120 logits, before fusion.
     pub fn seg_logits120(&self) -> (&[f32], Shape) {
-        self.seg120.logits()
-    }
-
-    /// CAM-120's semantics warped into CAM-60's 1/8 grid.
-    pub fn shared60(&self) -> &[f32] {
-        &self.shared60
-    }
-
-    /// CAM-60's logits warped into CAM-120's 1/8 grid (zeros outside the overlap).
-    pub fn shared120(&self) -> &[f32] {
-        &self.shared120
-    }
-
-    /// Which CAM-120 1/8 pixels CAM-60 sees.
-    pub fn overlap120(&self) -> &[bool] {
-        &self.map120.valid
+        self.cam120.logits()
     }
 }
