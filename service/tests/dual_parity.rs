@@ -16,11 +16,13 @@ use safetensors::{Dtype, SafeTensors};
 use semshare_service::engine::Isa;
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::image::read_rgb_png;
-use semshare_service::model::dual::{DualMode, DualModel};
+use semshare_service::model::dual::{DualMode, DualModel, FlowKind};
 use semshare_service::model::fusion::FfmKind;
 use semshare_service::model::rig::RigGeometry;
 
 const MAX_ABS: f32 = 1e-3;
+/// The CAM-120 fixture image's `(width, height)`.
+const SIZE120: (usize, usize) = (240, 152);
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
@@ -257,4 +259,243 @@ fn a_dual_file_with_wrong_metadata_or_tensors_is_refused_naming_the_key() {
         err.contains("ffm60.reshape.weight") || err.contains("ffm60.expand.0.weight"),
         "{err}"
     );
+}
+
+/// A dual-model file from the fixtures: `seg.`, the residual fusion modules, and `extra`.
+fn coupled_file(
+    name: &str,
+    extra: &[(&str, PathBuf, &str)],
+    metadata: &[(&str, &str)],
+) -> WeightFile {
+    let fusion = fixtures().join("fusion/weights_residual.safetensors");
+    let mut parts = vec![
+        ("seg.", fixtures().join("lraspp/weights.safetensors"), ""),
+        ("ffm60.", fusion.clone(), "ffm60."),
+        ("ffm120.", fusion, "ffm120."),
+    ];
+    parts.extend(extra.iter().cloned());
+    WeightFile::from_bytes(name, assemble(&parts, metadata)).unwrap()
+}
+
+/// Compares every named output (NHWC f32) of the last pass and both label maps with the fixture.
+fn check_outputs(
+    label: &str,
+    model: &DualModel,
+    isa: Isa,
+    ws: &semshare_service::model::dual::DualWorkspace,
+    expected: &[u8],
+    ours: &[(&str, &[f32], f32)],
+) {
+    let overlap: Vec<f32> = ws
+        .join
+        .overlap120()
+        .unwrap()
+        .iter()
+        .map(|&v| f32::from(u8::from(v)))
+        .collect();
+    let theirs = read(expected, "overlap120");
+    let overlap_diff = overlap.iter().zip(&theirs).filter(|(a, b)| a != b).count();
+    // With a flow, a pixel right on the border of the other image may flip: allow 0.5 %.
+    assert!(
+        overlap_diff * 200 <= overlap.len(),
+        "{label}: {overlap_diff} overlap pixels differ"
+    );
+    let mut worst = 0.0f32;
+    for &(name, values, tolerance) in ours {
+        let err = max_abs(values, &read(expected, name));
+        assert!(
+            err <= tolerance,
+            "{label} {isa:?}: {name} max |Δ| = {err} > {tolerance}"
+        );
+        worst = worst.max(err);
+    }
+    let (w120, h120) = SIZE120;
+    let (w60, h60) = (ws.size60().0 as usize, ws.size60().1 as usize);
+    let mut labels120 = vec![0u8; w120 * h120];
+    let mut labels60 = vec![0u8; w60 * h60];
+    model.write_labels(isa, &ws.join, &mut labels120, w120, &mut labels60, w60);
+    for (cam, ours) in [("120", &labels120), ("60", &labels60)] {
+        let theirs = read(expected, &format!("labels{cam}"));
+        let margin = read(expected, &format!("margin{cam}"));
+        let mut differing = 0;
+        for k in 0..ours.len() {
+            if f32::from(ours[k]) != theirs[k] {
+                assert!(
+                    margin[k] <= 4.0 * worst.max(1e-6),
+                    "{label} {isa:?}: CAM-{cam} pixel {k} is {} but PyTorch says {} with margin {}",
+                    ours[k],
+                    theirs[k],
+                    margin[k]
+                );
+                differing += 1;
+            }
+        }
+        assert!(
+            differing * 1000 <= ours.len(),
+            "{label}: {differing} CAM-{cam} labels differ"
+        );
+    }
+}
+
+#[test]
+fn loosely_coupled_with_a_pwc_net_matches_pytorch() {
+    let (cam120, cam60) = (
+        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
+        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
+    );
+    let size120 = (cam120.width as u32, cam120.height as u32);
+    let size60 = (cam60.width as u32, cam60.height as u32);
+    let flow = [(
+        "flow.",
+        fixtures().join("pwcnet/lite_weights.safetensors"),
+        "",
+    )];
+    let meta = [
+        ("semshare.mode", "loosely"),
+        ("semshare.flow", "pwc"),
+        ("semshare.flow_scale", "0.4"),
+        ("semshare.classes", "6"),
+        ("semshare.ffm60", "residual"),
+        ("semshare.ffm120", "residual"),
+    ];
+    let model =
+        DualModel::from_file(&coupled_file("loosely_pwc.safetensors", &flow, &meta)).unwrap();
+    assert_eq!(model.flow(), FlowKind::Pwc);
+    let expected =
+        std::fs::read(fixtures().join("dual/expected_loosely_pwc_residual.safetensors")).unwrap();
+    for isa in Isa::all_supported() {
+        let mut ws = model
+            .workspace(&RigGeometry::AUTHORS, size120, size60)
+            .unwrap();
+        model.forward(isa, cam120.view().unwrap(), cam60.view().unwrap(), &mut ws);
+        let stage_one = ws.cam60.stage_one_images().unwrap();
+        assert_eq!(
+            stage_one.grid,
+            (64, 128),
+            "0.4 × 126×200, rounded up to multiples of 64"
+        );
+        let flow = ws.flow().unwrap();
+        assert_eq!((flow.height, flow.width), (16, 32));
+        check_outputs(
+            "loosely+pwc",
+            &model,
+            isa,
+            &ws,
+            &expected,
+            &[
+                ("net60", stage_one.cam60, 1e-6),
+                ("warped120", stage_one.warped120, 1e-5),
+                ("flow", flow.data, 1e-4),
+                ("seg_logits120", ws.seg_logits120().0, MAX_ABS),
+                ("shared60", ws.join.shared60().unwrap(), MAX_ABS),
+                ("logits60", ws.logits60().0, MAX_ABS),
+                ("shared120", ws.join.shared120().unwrap(), MAX_ABS),
+                ("logits120", ws.logits120().0, MAX_ABS),
+            ],
+        );
+    }
+}
+
+#[test]
+fn tightly_coupled_matches_pytorch() {
+    let (cam120, cam60) = (
+        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
+        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
+    );
+    let size120 = (cam120.width as u32, cam120.height as u32);
+    let size60 = (cam60.width as u32, cam60.height as u32);
+    let tight = fixtures().join("dual/tightly_weights.safetensors");
+    let extra = [
+        ("light.", tight.clone(), "light."),
+        ("flow.", tight, "flow."),
+    ];
+    let meta = [
+        ("semshare.mode", "tightly"),
+        ("semshare.flow", "tight"),
+        ("semshare.classes", "6"),
+        ("semshare.ffm60", "residual"),
+        ("semshare.ffm120", "residual"),
+    ];
+    let model = DualModel::from_file(&coupled_file("tightly.safetensors", &extra, &meta)).unwrap();
+    assert_eq!(
+        (model.mode(), model.flow()),
+        (DualMode::Tightly, FlowKind::Tight)
+    );
+    let expected =
+        std::fs::read(fixtures().join("dual/expected_tightly_residual.safetensors")).unwrap();
+    for isa in Isa::all_supported() {
+        let mut ws = model
+            .workspace(&RigGeometry::AUTHORS, size120, size60)
+            .unwrap();
+        model.forward(isa, cam120.view().unwrap(), cam60.view().unwrap(), &mut ws);
+        let tight = ws.join.tight().unwrap();
+        let flow = ws.flow().unwrap();
+        assert_eq!((flow.height, flow.width), (32, 50), "CAM-60's 1/4 grid");
+        check_outputs(
+            "tightly",
+            &model,
+            isa,
+            &ws,
+            &expected,
+            &[
+                ("warped120_2", tight.warped120(2).0, MAX_ABS),
+                ("warped120_3", tight.warped120(3).0, MAX_ABS),
+                ("warped120_4", tight.warped120(4).0, MAX_ABS),
+                ("flow", flow.data, 1e-3),
+                ("seg_logits120", ws.seg_logits120().0, MAX_ABS),
+                ("logits60", ws.logits60().0, MAX_ABS),
+                ("logits120", ws.logits120().0, MAX_ABS),
+            ],
+        );
+    }
+}
+
+#[test]
+fn coupled_files_with_the_wrong_flow_are_refused_naming_the_key() {
+    let tight = fixtures().join("dual/tightly_weights.safetensors");
+    let extra = [
+        ("light.", tight.clone(), "light."),
+        ("flow.", tight, "flow."),
+    ];
+    // Tightly coupled tensors, loosely coupled metadata.
+    let meta = [
+        ("semshare.mode", "loosely"),
+        ("semshare.flow", "tight"),
+        ("semshare.classes", "6"),
+        ("semshare.ffm60", "residual"),
+        ("semshare.ffm120", "residual"),
+    ];
+    let err = DualModel::from_file(&coupled_file("mixed.safetensors", &extra, &meta))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("`semshare.flow`"), "{err}");
+    // `pwc` without a PWC-Net under `flow.`.
+    let meta = [
+        ("semshare.mode", "loosely"),
+        ("semshare.flow", "pwc"),
+        ("semshare.classes", "6"),
+        ("semshare.ffm60", "residual"),
+        ("semshare.ffm120", "residual"),
+    ];
+    let err = DualModel::from_file(&coupled_file("nopwc.safetensors", &[], &meta))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("flow.conv1a.0.weight"), "{err}");
+    let flow = [(
+        "flow.",
+        fixtures().join("pwcnet/lite_weights.safetensors"),
+        "",
+    )];
+    let meta = [
+        ("semshare.mode", "loosely"),
+        ("semshare.flow", "pwc"),
+        ("semshare.flow_scale", "1.5"),
+        ("semshare.classes", "6"),
+        ("semshare.ffm60", "residual"),
+        ("semshare.ffm120", "residual"),
+    ];
+    let err = DualModel::from_file(&coupled_file("scale.safetensors", &flow, &meta))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("`semshare.flow_scale`"), "{err}");
 }

@@ -1,14 +1,31 @@
 //! The dual-camera scene parser: the segmentation network on CAM-120, the light CNN on CAM-60,
 //! the semantics sharing module between them and a feature fusion module per branch.
 //!
-//! One safetensors file holds a whole model under prefixes (`seg.`, `ffm60.`, `ffm120.`; later
-//! `flow.` and `light.`), and its metadata names the architecture (`semshare.mode`,
-//! `semshare.ffm60`, `semshare.ffm120`, `semshare.flow`, `semshare.classes`);
-//! `train/semshare_train/dual.py` is the PyTorch reference with the same names.
+//! One safetensors file holds a whole model under prefixes (`seg.`, `ffm60.`, `ffm120.`, `flow.`,
+//! `light.`), and its metadata names the architecture; `train/semshare_train/dual.py` is the
+//! PyTorch reference with the same names:
+//!
+//! | key | values |
+//! |---|---|
+//! | `semshare.mode` | `baseline` (only `seg.`), `loosely`, `tightly` |
+//! | `semshare.classes` | the number of classes, 1 … 256 |
+//! | `semshare.flow` | loosely: `none` (stage I alone, the homography-only ablation) or `pwc` (a PWC-Net under `flow.`, its configuration read from the tensor shapes); tightly: `tight` |
+//! | `semshare.flow_scale` | with `pwc`: the flow network's working scale of the CAM-60 image, in (0, 1]; default 0.4 |
+//! | `semshare.ffm60`, `semshare.ffm120` | `basic`, `residual`, `bottleneck` (not in baseline) |
+//!
+//! Stage I of the loosely coupled PWC-Net ([`sample_onto_grid`]): both images are sampled onto
+//! the network's input grid over CAM-60 — `0.4 ×` the CAM-60 size, each side rounded up to a
+//! multiple of 64 — CAM-60 bilinearly, CAM-120 at `H⁻¹` of each grid point, as RGB in `[0, 1]`
+//! (not BGR: these are our own weights); `flow = pwc(net60, warped120) · 20 / 2^L` is the flow on
+//! the network's `1/2^L` grid, in that grid's pixels, the convention of
+//! [`crate::model::sharing::FlowField`]. The tightly coupled structure is
+//! [`crate::model::tightly`].
 //!
 //! Loosely coupled pass (each camera at its own size):
 //! 1. CAM-120: `logits120 = seg(cam120)` at 1/8.
-//! 2. CAM-60: the light CNN is the same backbone's `features[0..=6]` (1/8, 40 channels).
+//! 2. CAM-60: the light CNN is the same backbone's `features[0..=6]` (1/8, 40 channels), and with
+//!    a PWC-Net, stage I and the flow (on the CAM-60 thread: it needs only the raw CAM-120
+//!    image). Tightly coupled: the `light.` pyramid; its flow decoders run in the join.
 //! 3. `shared60 = warp(logits120, m60→120)`, `logits60 = ffm60(light60, shared60)`;
 //!    `shared120 = warp(logits60, m120→60)`, `fused120 = ffm120(logits120, shared120)`, and
 //!    CAM-120 keeps `logits120` outside the overlap (see [`crate::model::sharing`] for the maps).
@@ -41,8 +58,13 @@ use crate::engine::weights::{WeightFile, WeightLoadError};
 use crate::model::fusion::{FeatureFusion, FfmKind, FusionWorkspace};
 use crate::model::lraspp::{LrasppMobileNetV3, SegmentationWorkspace};
 use crate::model::mobilenet_v3::BackboneWorkspace;
+use crate::model::pwcnet::{DIV_FLOW, PwcNet, PwcWorkspace, detect_config_in, network_size};
 use crate::model::rig::{RigGeometry, RigGeometryError, StageOneHomography};
 use crate::model::sharing::{Correspondence, map_60_to_120, map_120_to_60, warp_features};
+use crate::model::sharing::{FlowField, sample_onto_grid};
+use crate::model::tightly::{
+    LIGHT_LEVEL, LightPyramid, PyramidWorkspace, TightFlow, TightJoinWorkspace,
+};
 
 /// The backbone feature module that ends the light CNN (the last block at 1/8, 40 channels).
 pub const LIGHT_LAST_FEATURE: usize = 6;
@@ -82,6 +104,21 @@ impl fmt::Display for DualMode {
 pub enum FlowKind {
     /// Nothing: stage I alone (the paper's "P.T. only" ablation).
     None,
+    /// A complete PWC-Net after stage I (loosely coupled).
+    Pwc,
+    /// The tightly coupled flow decoders on the segmentation backbone's features.
+    Tight,
+}
+
+impl FlowKind {
+    /// The metadata name.
+    pub const fn name(self) -> &'static str {
+        match self {
+            FlowKind::None => "none",
+            FlowKind::Pwc => "pwc",
+            FlowKind::Tight => "tight",
+        }
+    }
 }
 
 /// A dual model file does not describe a model this build can run.
@@ -100,6 +137,14 @@ pub enum DualModelLoadError {
     /// A tensor is missing, mis-shaped, non-finite or unused.
     #[error(transparent)]
     Weights(#[from] WeightLoadError),
+    /// The flow network's tensors describe no network this build can run.
+    #[error("{path}: flow network: {reason}")]
+    Flow {
+        /// The weights file.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
 }
 
 /// A loaded dual-camera model.
@@ -110,6 +155,10 @@ pub struct DualModel {
     seg: LrasppMobileNetV3,
     /// CAM-60's and CAM-120's fusion modules (none in baseline).
     ffm: Option<Fusions>,
+    /// Loosely coupled with `flow = pwc`: the PWC-Net and its working scale.
+    pwc: Option<(PwcNet, f32)>,
+    /// Tightly coupled: the CAM-60 pyramid and the flow decoders.
+    tight: Option<(LightPyramid, TightFlow)>,
 }
 
 #[derive(Debug)]
@@ -145,12 +194,7 @@ impl DualModel {
         let mode = match metadata(file, &meta, "semshare.mode")? {
             "baseline" => DualMode::Baseline,
             "loosely" => DualMode::Loosely,
-            "tightly" => {
-                return Err(bad(
-                    "semshare.mode",
-                    "\"tightly\" dual files are not supported yet (\"baseline\" and \"loosely\" are)".into(),
-                ));
-            }
+            "tightly" => DualMode::Tightly,
             other => {
                 return Err(bad(
                     "semshare.mode",
@@ -172,16 +216,62 @@ impl DualModel {
                 flow: FlowKind::None,
                 seg,
                 ffm: None,
+                pwc: None,
+                tight: None,
             });
         }
-        let flow = match metadata(file, &meta, "semshare.flow")? {
-            "none" => FlowKind::None,
-            other => {
+        let flow = match (mode, metadata(file, &meta, "semshare.flow")?) {
+            (DualMode::Loosely, "none") => FlowKind::None,
+            (DualMode::Loosely, "pwc") => FlowKind::Pwc,
+            (DualMode::Tightly, "tight") => FlowKind::Tight,
+            (DualMode::Loosely, other) => {
                 return Err(bad(
                     "semshare.flow",
-                    format!("{other:?}: only \"none\" (stage I alone) is supported yet"),
+                    format!("{other:?}: a loosely coupled model has \"none\" or \"pwc\""),
                 ));
             }
+            (_, other) => {
+                return Err(bad(
+                    "semshare.flow",
+                    format!("{other:?}: a tightly coupled model has \"tight\""),
+                ));
+            }
+        };
+        let pwc = if flow == FlowKind::Pwc {
+            let mut config =
+                detect_config_in(file, "flow.").map_err(|err| DualModelLoadError::Flow {
+                    path: file.path().display().to_string(),
+                    reason: err.to_string(),
+                })?;
+            if let Some(scale) = meta.get("semshare.flow_scale") {
+                config.working_scale = scale
+                    .parse::<f32>()
+                    .ok()
+                    .filter(|s| s.is_finite() && *s > 0.0 && *s <= 1.0)
+                    .ok_or_else(|| {
+                        bad(
+                            "semshare.flow_scale",
+                            format!("{scale:?} is not a number in (0, 1]"),
+                        )
+                    })?;
+            }
+            let net = PwcNet::load(&root.pp("flow"), &config).map_err(|err| {
+                DualModelLoadError::Flow {
+                    path: file.path().display().to_string(),
+                    reason: err.to_string(),
+                }
+            })?;
+            Some((net, config.working_scale))
+        } else {
+            None
+        };
+        let tight = if flow == FlowKind::Tight {
+            Some((
+                LightPyramid::load(&root.pp("light"))?,
+                TightFlow::load(&root.pp("flow"))?,
+            ))
+        } else {
+            None
         };
         let kind = |key: &str| -> Result<FfmKind, DualModelLoadError> {
             metadata(file, &meta, key)?
@@ -197,6 +287,8 @@ impl DualModel {
             flow,
             seg,
             ffm: Some(Fusions { ffm60, ffm120 }),
+            pwc,
+            tight,
         })
     }
 
@@ -234,6 +326,13 @@ impl DualModel {
         }
     }
 
+    /// The flow network's input size `(height, width)` for CAM-60 images of `size60`:
+    /// the working scale of the CAM-60 size, each side rounded up to a multiple of 64.
+    fn pwc_input_size(scale: f32, size60: (u32, u32)) -> (usize, usize) {
+        let working = |v: u32| ((f64::from(v) * f64::from(scale)).round() as usize).max(1);
+        network_size(working(size60.1), working(size60.0))
+    }
+
     /// Plans the CAM-60 branch for CAM-120 images of `size120` and CAM-60 images of `size60`
     /// (each `(width, height)`) on `rig`.
     pub fn cam60_workspace(
@@ -244,20 +343,37 @@ impl DualModel {
     ) -> Result<Cam60Workspace, RigGeometryError> {
         let stage_one = rig.homography_120_to_60(size120, size60)?;
         let (h, w) = (size60.1 as usize, size60.0 as usize);
-        let own = match self.mode {
-            DualMode::Baseline => Cam60Features::Segmentation(self.seg.workspace(h, w)),
-            DualMode::Loosely | DualMode::Tightly => Cam60Features::Light(
+        let own = match (self.mode, &self.tight) {
+            (DualMode::Baseline, _) => Cam60Features::Segmentation(self.seg.workspace(h, w)),
+            (_, Some((light, _))) => Cam60Features::Pyramid(light.workspace(h, w)),
+            (_, None) => Cam60Features::Light(
                 self.seg
                     .backbone()
                     .workspace(h, w)
                     .expect("every layer is padded, so any non-empty input has outputs"),
             ),
         };
-        Ok(Cam60Workspace { stage_one, own })
+        let flow = self.pwc.as_ref().map(|(net, scale)| {
+            let (nh, nw) = Self::pwc_input_size(*scale, size60);
+            let level = net.config().finest_level;
+            let grid_shape = Shape::new(nh >> level, nw >> level, 2);
+            PwcStage {
+                net60: vec![0.0; nh * nw * 3],
+                warped120: vec![0.0; nh * nw * 3],
+                network: net.workspace(nh, nw),
+                grid_flow: vec![0.0; grid_shape.len()],
+                grid_shape,
+            }
+        });
+        Ok(Cam60Workspace {
+            stage_one,
+            own,
+            flow,
+        })
     }
 
-    /// Plans the join stage (the sharing maps and both fusion modules) for CAM-120 images of
-    /// `size120` and CAM-60 images of `size60` on `rig`.
+    /// Plans the join stage (the sharing maps, the tightly coupled flow decoders and both
+    /// fusion modules) for CAM-120 images of `size120` and CAM-60 images of `size60` on `rig`.
     pub fn join_workspace(
         &self,
         rig: &RigGeometry,
@@ -266,26 +382,21 @@ impl DualModel {
     ) -> Result<JoinWorkspace, RigGeometryError> {
         let stage_one = rig.homography_120_to_60(size120, size60)?;
         let classes = self.num_classes();
-        let logits120_shape = self
-            .seg
-            .workspace(size120.1 as usize, size120.0 as usize)
-            .logits()
-            .1;
-        let grid60 = self
-            .seg
-            .backbone()
-            .workspace(size60.1 as usize, size60.0 as usize)
-            .expect("every layer is padded, so any non-empty input has outputs")
-            .feature(LIGHT_LAST_FEATURE)
-            .1;
-        let logits60_shape = match self.mode {
-            DualMode::Baseline => {
-                self.seg
-                    .workspace(size60.1 as usize, size60.0 as usize)
-                    .logits()
-                    .1
+        let seg120 = self.seg.workspace(size120.1 as usize, size120.0 as usize);
+        let logits120_shape = seg120.logits().1;
+        let cam60 = self.cam60_workspace(rig, size120, size60)?;
+        let logits60_shape = match &cam60.own {
+            Cam60Features::Segmentation(seg) => seg.logits().1,
+            Cam60Features::Light(light) => {
+                light.feature(LIGHT_LAST_FEATURE).1.with_channels(classes)
             }
-            DualMode::Loosely | DualMode::Tightly => grid60.with_channels(classes),
+            Cam60Features::Pyramid(pyramid) => pyramid.level(LIGHT_LEVEL).1.with_channels(classes),
+        };
+        let tight = match (&self.tight, &cam60.own) {
+            (Some((_, flow)), Cam60Features::Pyramid(pyramid)) => {
+                Some(flow.workspace(pyramid, seg120.backbone(), stage_one))
+            }
+            _ => None,
         };
         let sharing = self.ffm.as_ref().map(|ffm| SharingBuffers {
             map60: Correspondence::new(logits60_shape.h, logits60_shape.w),
@@ -302,6 +413,7 @@ impl DualModel {
             logits60_shape,
             logits120_shape,
             sharing,
+            tight,
         })
     }
 
@@ -350,9 +462,9 @@ impl DualModel {
     }
 
     /// The CAM-60 branch's own work: the light CNN (in baseline, the whole segmentation
-    /// network). `cam120` is the raw CAM-120 image of the same pair, which stage I of a flow
-    /// network warps into CAM-60's view; the stage-I-only sharing of this build does not read
-    /// it.
+    /// network), and with a loosely coupled PWC-Net stage I and the flow. `cam120` is the raw
+    /// CAM-120 image of the same pair, which stage I warps into CAM-60's view; nothing else
+    /// reads it.
     ///
     /// # Panics
     /// If an image's size is not the one `ws` was planned for.
@@ -363,7 +475,6 @@ impl DualModel {
         cam60: &CameraImage<'_>,
         ws: &mut Cam60Workspace,
     ) {
-        let _ = cam120;
         match &mut ws.own {
             Cam60Features::Segmentation(seg) => {
                 let _span = tracing::trace_span!("cam60_segmentation").entered();
@@ -377,11 +488,41 @@ impl DualModel {
                     .backbone()
                     .forward_until(isa, cam60, light, LIGHT_LAST_FEATURE);
             }
+            Cam60Features::Pyramid(pyramid) => {
+                let (light, _) = self
+                    .tight
+                    .as_ref()
+                    .expect("a pyramid workspace is planned for a tightly coupled model");
+                light.forward(isa, cam60, pyramid);
+            }
+        }
+        if let (Some((net, _)), Some(stage)) = (&self.pwc, &mut ws.flow) {
+            let _span = tracing::trace_span!("stage_one_and_flow").entered();
+            assert_eq!(
+                (cam120.width() as u32, cam120.height() as u32),
+                ws.stage_one.size120,
+                "the CAM-60 workspace was planned for another CAM-120 size"
+            );
+            let size60 = ws.stage_one.size60;
+            let grid = stage.network.input_size();
+            sample_onto_grid(cam60, None, size60, grid, &mut stage.net60);
+            sample_onto_grid(
+                cam120,
+                Some(&ws.stage_one.inverse),
+                size60,
+                grid,
+                &mut stage.warped120,
+            );
+            let (raw, _) = net.forward(isa, &stage.net60, &stage.warped120, &mut stage.network);
+            let scale = DIV_FLOW / (1u32 << net.config().finest_level) as f32;
+            for (out, v) in stage.grid_flow.iter_mut().zip(raw) {
+                *out = v * scale;
+            }
         }
     }
 
     /// The sharing module and both fusion modules, after both branches ran (in baseline, each
-    /// camera's logits as they are).
+    /// camera's logits as they are); tightly coupled, the flow decoders first.
     pub fn join(
         &self,
         isa: Isa,
@@ -395,37 +536,61 @@ impl DualModel {
             logits120_shape, ws.logits120_shape,
             "the CAM-120 workspace was planned for another size than the join's"
         );
-        let (light, sharing, ffm) = match (&cam60.own, &mut ws.sharing, &self.ffm) {
+        let JoinWorkspace {
+            stage_one,
+            logits60,
+            logits120: fused120,
+            logits60_shape,
+            sharing,
+            tight,
+            ..
+        } = ws;
+        let (light, sharing, ffm) = match (&cam60.own, sharing, &self.ffm) {
             (Cam60Features::Segmentation(seg), None, None) => {
-                ws.logits120.copy_from_slice(logits120);
-                ws.logits60.copy_from_slice(seg.logits().0);
+                fused120.copy_from_slice(logits120);
+                logits60.copy_from_slice(seg.logits().0);
                 return;
             }
             (Cam60Features::Light(light), Some(sharing), Some(ffm)) => {
                 (light.feature(LIGHT_LAST_FEATURE).0, sharing, ffm)
             }
+            (Cam60Features::Pyramid(pyramid), Some(sharing), Some(ffm)) => {
+                (pyramid.level(LIGHT_LEVEL).0, sharing, ffm)
+            }
             _ => panic!("the CAM-60 and join workspaces were planned for another model"),
         };
+        let flow = match (&cam60.flow, &self.tight, &cam60.own, tight) {
+            (Some(stage), _, _, _) => Some(FlowField {
+                data: &stage.grid_flow,
+                height: stage.grid_shape.h,
+                width: stage.grid_shape.w,
+            }),
+            (None, Some((_, decoders)), Cam60Features::Pyramid(pyramid), Some(tight)) => {
+                decoders.forward(isa, pyramid, cam120.seg.backbone(), tight);
+                let (data, shape) = tight.grid_flow();
+                Some(FlowField {
+                    data,
+                    height: shape.h,
+                    width: shape.w,
+                })
+            }
+            _ => None,
+        };
         let grid120 = (logits120_shape.h, logits120_shape.w);
-        let grid60 = (ws.logits60_shape.h, ws.logits60_shape.w);
-        map_60_to_120(&ws.stage_one, None, grid120, &mut sharing.map60);
+        let grid60 = (logits60_shape.h, logits60_shape.w);
+        map_60_to_120(stage_one, flow, grid120, &mut sharing.map60);
         warp_features(
             logits120,
             logits120_shape,
             &sharing.map60,
             &mut sharing.shared60,
         );
-        ffm.ffm60.forward(
-            isa,
-            light,
-            &sharing.shared60,
-            &mut sharing.ffm60,
-            &mut ws.logits60,
-        );
-        map_120_to_60(&ws.stage_one, None, grid60, &mut sharing.map120);
+        ffm.ffm60
+            .forward(isa, light, &sharing.shared60, &mut sharing.ffm60, logits60);
+        map_120_to_60(stage_one, flow, grid60, &mut sharing.map120);
         warp_features(
-            &ws.logits60,
-            ws.logits60_shape,
+            logits60,
+            *logits60_shape,
             &sharing.map120,
             &mut sharing.shared120,
         );
@@ -434,13 +599,13 @@ impl DualModel {
             logits120,
             &sharing.shared120,
             &mut sharing.ffm120,
-            &mut ws.logits120,
+            fused120,
         );
         let classes = logits120_shape.c;
         for (k, valid) in sharing.map120.valid.iter().enumerate() {
             if !valid {
                 let own = &logits120[k * classes..(k + 1) * classes];
-                ws.logits120[k * classes..(k + 1) * classes].copy_from_slice(own);
+                fused120[k * classes..(k + 1) * classes].copy_from_slice(own);
             }
         }
     }
@@ -519,19 +684,54 @@ impl Cam120Workspace {
 enum Cam60Features {
     /// Baseline: the whole segmentation network.
     Segmentation(SegmentationWorkspace),
-    /// Loosely / tightly coupled: the light CNN.
+    /// Loosely coupled: the backbone to 1/8.
     Light(BackboneWorkspace),
+    /// Tightly coupled: the `light.` pyramid.
+    Pyramid(PyramidWorkspace),
+}
+
+/// Stage I and the loosely coupled PWC-Net.
+#[derive(Debug)]
+struct PwcStage {
+    /// CAM-60 on the network's grid, RGB in `[0, 1]`.
+    net60: Vec<f32>,
+    /// CAM-120 warped into CAM-60's view on the same grid.
+    warped120: Vec<f32>,
+    network: PwcWorkspace,
+    /// The network's flow × 20 / 2^L: on its finest grid, in that grid's pixels.
+    grid_flow: Vec<f32>,
+    grid_shape: Shape,
+}
+
+/// Stage I's images on a PWC-Net's input grid, from [`Cam60Workspace::stage_one_images`].
+#[derive(Clone, Copy, Debug)]
+pub struct StageOneImages<'a> {
+    /// CAM-60, NHWC RGB in `[0, 1]`.
+    pub cam60: &'a [f32],
+    /// CAM-120 warped into CAM-60's view.
+    pub warped120: &'a [f32],
+    /// The grid's `(height, width)`.
+    pub grid: (usize, usize),
 }
 
 /// The CAM-60 branch's buffers, planned by [`DualModel::cam60_workspace`].
 #[derive(Debug)]
 pub struct Cam60Workspace {
-    #[allow(
-        dead_code,
-        reason = "stage I of the flow networks warps the raw CAM-120 image with it"
-    )]
     stage_one: StageOneHomography,
     own: Cam60Features,
+    flow: Option<PwcStage>,
+}
+
+impl Cam60Workspace {
+    /// Stage I's two images on the PWC-Net's input grid (CAM-60, then CAM-120 warped into its
+    /// view; NHWC RGB in `[0, 1]`) and the grid's size, for a loosely coupled PWC-Net.
+    pub fn stage_one_images(&self) -> Option<StageOneImages<'_>> {
+        self.flow.as_ref().map(|stage| StageOneImages {
+            cam60: &stage.net60,
+            warped120: &stage.warped120,
+            grid: stage.network.input_size(),
+        })
+    }
 }
 
 /// The sharing module's maps and the fusion modules' buffers (not in baseline).
@@ -555,6 +755,7 @@ pub struct JoinWorkspace {
     logits60_shape: Shape,
     logits120_shape: Shape,
     sharing: Option<SharingBuffers>,
+    tight: Option<TightJoinWorkspace>,
 }
 
 impl JoinWorkspace {
@@ -583,6 +784,11 @@ impl JoinWorkspace {
     pub fn overlap120(&self) -> Option<&[bool]> {
         self.sharing.as_ref().map(|s| s.map120.valid.as_slice())
     }
+
+    /// The tightly coupled flow decoders' buffers (`None` unless tightly coupled).
+    pub fn tight(&self) -> Option<&TightJoinWorkspace> {
+        self.tight.as_ref()
+    }
 }
 
 /// One workspace per stage, planned by [`DualModel::workspace`], for the offline path.
@@ -610,5 +816,30 @@ impl DualWorkspace {
     /// The segmentation network's own CAM-120 logits, before fusion.
     pub fn seg_logits120(&self) -> (&[f32], Shape) {
         self.cam120.logits()
+    }
+
+    /// The flow the last join used (`None` without a flow network), on its own grid: the
+    /// loosely coupled PWC-Net's finest grid, or CAM-60's 1/4 grid tightly coupled.
+    pub fn flow(&self) -> Option<FlowField<'_>> {
+        if let Some(stage) = &self.cam60.flow {
+            return Some(FlowField {
+                data: &stage.grid_flow,
+                height: stage.grid_shape.h,
+                width: stage.grid_shape.w,
+            });
+        }
+        self.join.tight.as_ref().map(|tight| {
+            let (data, shape) = tight.grid_flow();
+            FlowField {
+                data,
+                height: shape.h,
+                width: shape.w,
+            }
+        })
+    }
+
+    /// CAM-60's image size `(width, height)` the workspace was planned for.
+    pub fn size60(&self) -> (u32, u32) {
+        self.join.stage_one.size60
     }
 }

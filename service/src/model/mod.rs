@@ -17,6 +17,7 @@ pub mod mobilenet_v3;
 pub mod pwcnet;
 pub mod rig;
 pub mod sharing;
+pub mod tightly;
 
 pub use lraspp::{LrasppMobileNetV3, SegmentationWorkspace};
 pub use mobilenet_v3::{BackboneStage, MobileNetV3Large};

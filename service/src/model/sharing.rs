@@ -28,8 +28,9 @@
 //! point lies outside the other camera's image, or behind it. The caller decides what an invalid
 //! pixel means (CAM-120 keeps its own result outside the overlap).
 
+use crate::engine::CameraImage;
 use crate::engine::tensor::Shape;
-use crate::model::rig::StageOneHomography;
+use crate::model::rig::{Homography, StageOneHomography};
 
 /// A dense 2-channel flow field on its own grid (see the module doc for units and placement).
 #[derive(Clone, Copy, Debug)]
@@ -61,6 +62,29 @@ impl FlowField<'_> {
             top * (1.0 - ay) + bottom * ay
         };
         (lerp(0) / sx, lerp(1) / sy)
+    }
+
+    /// The flow at every pixel of the CAM-60 image of size `full = (W, H)`, in full-resolution
+    /// pixels (`H × W × (u, v)` into `out`): what a `.flo` file of the estimated flow holds.
+    ///
+    /// # Panics
+    /// If `out` does not hold `2·W·H` values or the field is malformed.
+    pub fn to_full_resolution(&self, full: (u32, u32), out: &mut [f32]) {
+        self.check();
+        let (w, h) = (full.0 as usize, full.1 as usize);
+        assert_eq!(
+            out.len(),
+            2 * w * h,
+            "a {w}×{h} flow needs {} values",
+            2 * w * h
+        );
+        for y in 0..h {
+            for x in 0..w {
+                let (u, v) = self.at(x as f64, y as f64, full);
+                out[2 * (y * w + x)] = u as f32;
+                out[2 * (y * w + x) + 1] = v as f32;
+            }
+        }
     }
 
     fn check(&self) {
@@ -127,6 +151,60 @@ fn full_to_grid(x: f64, n: usize, full: u32) -> f64 {
 
 fn inside(x: f64, y: f64, (w, h): (u32, u32)) -> bool {
     (-0.5..=f64::from(w) - 0.5).contains(&x) && (-0.5..=f64::from(h) - 0.5).contains(&y)
+}
+
+/// Stage I for a flow network: samples a camera image onto a `grid = (h, w)` grid over CAM-60
+/// (full-resolution size `size60 = (W, H)`, grid pixel centres at `(j + 0.5)·W/w − 0.5`), at
+/// each point itself (`through = None`, the CAM-60 image) or at `through.apply(point)` (the
+/// CAM-120 image through `H⁻¹`, i.e. CAM-120 warped into CAM-60's view). Bilinear, with the
+/// coordinates clamped to the image (border padding), RGB in `[0, 1]` NHWC into `out`; computed
+/// in f64 from the 8-bit values. A point behind the camera (cannot happen on a validated rig)
+/// gets zeros.
+///
+/// # Panics
+/// If `out` does not hold `h · w · 3` values or the grid is empty.
+pub fn sample_onto_grid(
+    image: &CameraImage<'_>,
+    through: Option<&Homography>,
+    size60: (u32, u32),
+    grid: (usize, usize),
+    out: &mut [f32],
+) {
+    let (h, w) = grid;
+    assert!(h > 0 && w > 0, "empty grid {h}×{w}");
+    assert_eq!(
+        out.len(),
+        h * w * 3,
+        "a {h}×{w} RGB grid needs {} values",
+        h * w * 3
+    );
+    let (iw, ih) = (image.width(), image.height());
+    let max_x = (iw - 1) as f64;
+    let max_y = (ih - 1) as f64;
+    let unit = |v: f32| f64::from(v / 255.0);
+    for i in 0..h {
+        let y = grid_to_full(i, h, size60.1);
+        for j in 0..w {
+            let x = grid_to_full(j, w, size60.0);
+            let px = &mut out[(i * w + j) * 3..][..3];
+            let Some((sx, sy)) = through.map_or(Some((x, y)), |hm| hm.apply(x, y)) else {
+                px.fill(0.0);
+                continue;
+            };
+            let gx = sx.clamp(0.0, max_x);
+            let gy = sy.clamp(0.0, max_y);
+            let (x0, y0) = (gx.floor() as usize, gy.floor() as usize);
+            let (x1, y1) = ((x0 + 1).min(iw - 1), (y0 + 1).min(ih - 1));
+            let (ax, ay) = (gx - x0 as f64, gy - y0 as f64);
+            let (p00, p01) = (image.rgb(x0, y0), image.rgb(x1, y0));
+            let (p10, p11) = (image.rgb(x0, y1), image.rgb(x1, y1));
+            for c in 0..3 {
+                let top = unit(p00[c]) * (1.0 - ax) + unit(p01[c]) * ax;
+                let bottom = unit(p10[c]) * (1.0 - ax) + unit(p11[c]) * ax;
+                px[c] = (top * (1.0 - ay) + bottom * ay) as f32;
+            }
+        }
+    }
 }
 
 /// Fills `out` (a grid over CAM-60) with `m(p) = H⁻¹(p + f(p))` in the coordinates of a

@@ -25,7 +25,9 @@ pub use config::{
 };
 
 use crate::engine::kernels::Activation;
-use crate::engine::kernels::conv::{Conv2dParams, Conv2dWeights, conv2d, conv2d_concat};
+use crate::engine::kernels::conv::{
+    Conv2dParams, Conv2dWeights, InputNormalization, conv2d, conv2d_concat, conv2d_from_image,
+};
 pub use crate::engine::kernels::correlation::cost_volume_channels;
 use crate::engine::kernels::correlation::{CostVolumeOut, cost_volume};
 use crate::engine::kernels::deconv::{ConvTranspose2dWeights, conv_transpose_4x4_s2};
@@ -33,7 +35,7 @@ use crate::engine::kernels::elementwise::{add_in_place, copy_into_channels};
 use crate::engine::kernels::resize::resize_bilinear;
 use crate::engine::kernels::warp::backward_warp;
 use crate::engine::weights::{WeightFile, WeightLoadError, Weights};
-use crate::engine::{Isa, Rgb8Image, Shape};
+use crate::engine::{CameraImage, Isa, Rgb8Image, Shape};
 use crate::model::ModelLoadError;
 
 use config::COARSEST_LEVEL;
@@ -44,7 +46,7 @@ const LEAKY: Activation = Activation::LeakyRelu(0.1);
 /// A 3×3 convolution with bias (`nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation)`)
 /// and a fused activation.
 #[derive(Clone, Debug)]
-struct Conv3x3 {
+pub(crate) struct Conv3x3 {
     weights: Conv2dWeights,
     params: Conv2dParams,
     activation: Activation,
@@ -71,7 +73,7 @@ impl Conv3x3 {
     }
 
     /// NVlabs' `conv(...)`: `Sequential(Conv2d, LeakyReLU(0.1))`, keys `w.0.weight`, `w.0.bias`.
-    fn load_leaky(
+    pub(crate) fn load_leaky(
         w: &Weights<'_>,
         cin: usize,
         cout: usize,
@@ -82,17 +84,49 @@ impl Conv3x3 {
     }
 
     /// NVlabs' `predict_flow(cin)`: a plain `Conv2d(cin, 2, 3, 1, 1)`.
-    fn load_predict_flow(w: &Weights<'_>, cin: usize) -> Result<Conv3x3, WeightLoadError> {
+    pub(crate) fn load_predict_flow(
+        w: &Weights<'_>,
+        cin: usize,
+    ) -> Result<Conv3x3, WeightLoadError> {
         Conv3x3::load(w, cin, 2, 1, 1, Activation::None)
     }
 
-    fn output_shape(&self, input: Shape) -> Shape {
+    pub(crate) fn output_shape(&self, input: Shape) -> Shape {
         self.params
             .output_shape(input, self.weights.out_channels())
             .expect("3×3 convs padded by their dilation have outputs for any non-empty input")
     }
 
-    fn forward(&self, isa: Isa, input: &[f32], in_shape: Shape, out: &mut [f32]) -> Shape {
+    /// The conv on a camera image read in place (normalised by `normalization`), for a first
+    /// layer; see [`conv2d_from_image`].
+    pub(crate) fn forward_image(
+        &self,
+        isa: Isa,
+        image: &CameraImage<'_>,
+        normalization: &InputNormalization,
+        out: &mut [f32],
+    ) -> Shape {
+        let out_shape = self.output_shape(Shape::new(image.height(), image.width(), 3));
+        conv2d_from_image(
+            isa,
+            image,
+            normalization,
+            &self.weights,
+            &self.params,
+            &mut out[..out_shape.len()],
+            out_shape,
+            self.activation,
+        );
+        out_shape
+    }
+
+    pub(crate) fn forward(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        in_shape: Shape,
+        out: &mut [f32],
+    ) -> Shape {
         let out_shape = self.output_shape(in_shape);
         conv2d(
             isa,
@@ -111,12 +145,16 @@ impl Conv3x3 {
 
 /// NVlabs' `deconv(cin, cout)`: `ConvTranspose2d(cin, cout, 4, 2, 1)` with bias, no activation.
 #[derive(Clone, Debug)]
-struct Deconv {
+pub(crate) struct Deconv {
     weights: ConvTranspose2dWeights,
 }
 
 impl Deconv {
-    fn load(w: &Weights<'_>, cin: usize, cout: usize) -> Result<Deconv, WeightLoadError> {
+    pub(crate) fn load(
+        w: &Weights<'_>,
+        cin: usize,
+        cout: usize,
+    ) -> Result<Deconv, WeightLoadError> {
         let weight = w.get("weight", &[cin, cout, 4, 4])?;
         let bias = w.get("bias", &[cout])?;
         Ok(Deconv {
@@ -124,7 +162,13 @@ impl Deconv {
         })
     }
 
-    fn forward(&self, isa: Isa, input: &[f32], in_shape: Shape, out: &mut [f32]) -> Shape {
+    pub(crate) fn forward(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        in_shape: Shape,
+        out: &mut [f32],
+    ) -> Shape {
         let out_shape = Shape::new(2 * in_shape.h, 2 * in_shape.w, self.weights.out_channels());
         conv_transpose_4x4_s2(
             isa,
@@ -282,14 +326,24 @@ impl ContextNetwork {
 /// network from `dc_conv*`. `working_scale` is the default. Loading with the result still
 /// checks every tensor.
 pub fn detect_config(file: &WeightFile) -> Result<PwcConfig, ModelLoadError> {
-    let keys = file.keys();
+    detect_config_in(file, "")
+}
+
+/// [`detect_config`] of the PWC-Net whose keys start with `prefix` (e.g. `"flow."` in a dual
+/// model file).
+pub fn detect_config_in(file: &WeightFile, prefix: &str) -> Result<PwcConfig, ModelLoadError> {
+    let keys: Vec<(String, Vec<usize>)> = file
+        .keys()
+        .into_iter()
+        .filter_map(|(k, s)| k.strip_prefix(prefix).map(|k| (k.to_owned(), s)))
+        .collect();
     let shape = |key: &str| -> Result<Vec<usize>, ModelLoadError> {
         keys.iter()
             .find(|(k, _)| k == key)
             .map(|(_, s)| s.clone())
             .ok_or_else(|| {
                 ModelLoadError::Architecture(format!(
-                    "{}: no tensor `{key}`, not an NVlabs PWC-Net",
+                    "{}: no tensor `{prefix}{key}`, not an NVlabs PWC-Net",
                     file.path().display()
                 ))
             })
@@ -322,7 +376,7 @@ pub fn detect_config(file: &WeightFile) -> Result<PwcConfig, ModelLoadError> {
         })
         .ok_or_else(|| {
             ModelLoadError::Architecture(format!(
-                "{}: no `predict_flow{{2..6}}.weight`",
+                "{}: no `{prefix}predict_flow{{2..6}}.weight`",
                 file.path().display()
             ))
         })?;
