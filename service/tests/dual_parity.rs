@@ -307,6 +307,7 @@ fn check_outputs(
             err <= tolerance,
             "{label} {isa:?}: {name} max |Δ| = {err} > {tolerance}"
         );
+        eprintln!("{label} {isa:?}: {name} max |Δ| = {err:.2e}");
         worst = worst.max(err);
     }
     let (w120, h120) = SIZE120;
