@@ -4,6 +4,9 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
+#[path = "semshared/eval.rs"]
+mod eval;
+
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use semshare_service::config::{ConfigOverrides, ServeConfig};
@@ -34,6 +37,9 @@ enum Command {
     Infer(InferArgs),
     /// Serve the rig: frame pairs in, label maps out, over iceoryx2 shared memory.
     Serve(ServeArgs),
+    /// Evaluate a model on an exported split (`semshare sim export`): per-class IoU of CAM-60,
+    /// CAM-120 and CAM-120's overlap, pixel accuracy, flow end-point error, parameters, fps.
+    Eval(eval::EvalArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -110,6 +116,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Infer(args) => infer(&args),
+        Command::Eval(args) => eval::eval(&args),
         Command::Serve(args) => return serve(&args),
     };
     match result {

@@ -1,0 +1,534 @@
+//! `semshared eval`: a model over an exported split (`semshare sim export`), with the columns of
+//! the paper's Table II.
+//!
+//! - Per-class IoU `TP / (TP + FP + FN)` over every pixel of the split, for CAM-60, CAM-120 and
+//!   CAM-120's overlap with CAM-60 ("120-OL": the CAM-120 pixels whose surface point lies inside
+//!   CAM-60's image, `NNNN_120_occlusion.png` ≠ 2); mIoU over the classes that occur in the
+//!   ground truth or the prediction; pixel accuracy.
+//! - Flow end-point error of the model's own flow (dual models with a flow network), upsampled
+//!   to CAM-60's resolution, against the exact `NNNN_flow_60_to_120.flo` over the CAM-60 pixels
+//!   that are visible in CAM-120 (`NNNN_60_occlusion.png` = 0) with a known flow; beside it the
+//!   error of stage I alone (a zero flow), which is what the flow network has to beat.
+//! - Parameters (every tensor of the file but batch-norm statistics), and the median time of a
+//!   pair (both networks, sharing and both label maps, all stages one after the other on one
+//!   pool of `--threads`; the daemon overlaps the branches, see `semshare bench`) as fps.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use semshare_service::config::{ConfigOverrides, ServeConfig};
+use semshare_service::engine::weights::WeightFile;
+use semshare_service::engine::{Isa, Rgb8Image};
+use semshare_service::flo::read_flo;
+use semshare_service::image::{RgbImage, read_rgb_png};
+use semshare_service::model::LrasppMobileNetV3;
+use semshare_service::model::dual::{DualModel, DualWorkspace};
+use semshare_service::model::lraspp::SegmentationWorkspace;
+use semshare_service::model::rig::RigGeometry;
+
+/// The classes of the synthetic rig's labels, in index order.
+pub const CLASSES: [&str; 6] = ["background", "road", "person", "car", "barrier", "cycle"];
+
+/// Middlebury's "unknown flow": components above this.
+const UNKNOWN_FLOW: f32 = 1e9;
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// The model: a dual-model file (any mode) or a plain segmentation file (run as baseline).
+    #[arg(long)]
+    weights: PathBuf,
+    /// An export of `semshare sim export` (`NNNN_120.png`, `NNNN_60.png`, their `_labels.png`,
+    /// `NNNN_flow_60_to_120.flo`, the occlusion PNGs).
+    #[arg(long)]
+    data: PathBuf,
+    /// A daemon config whose rig the export was rendered with (default: the shipped rig).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Evaluate only the first N pairs.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Engine threads.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=256))]
+    threads: u16,
+    /// Also write the numbers as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Also write the markdown table to this file.
+    #[arg(long)]
+    markdown: Option<PathBuf>,
+}
+
+/// A confusion matrix over [`CLASSES`]: `counts[truth][prediction]`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Confusion {
+    counts: [[u64; CLASSES.len()]; CLASSES.len()],
+}
+
+impl Confusion {
+    /// Adds the pixels where `include` is true (all of them without a mask).
+    pub fn add(&mut self, truth: &[u8], prediction: &[u8], include: Option<&[bool]>) {
+        assert_eq!(truth.len(), prediction.len());
+        for (k, (&t, &p)) in truth.iter().zip(prediction).enumerate() {
+            if include.is_none_or(|mask| mask[k]) {
+                self.counts[usize::from(t)][usize::from(p)] += 1;
+            }
+        }
+    }
+
+    /// IoU per class, `None` for a class absent from both truth and prediction.
+    pub fn iou(&self) -> [Option<f64>; CLASSES.len()] {
+        std::array::from_fn(|c| {
+            let tp = self.counts[c][c];
+            let fn_: u64 = self.counts[c].iter().sum::<u64>() - tp;
+            let fp: u64 = self.counts.iter().map(|row| row[c]).sum::<u64>() - tp;
+            let union = tp + fp + fn_;
+            (union > 0).then(|| tp as f64 / union as f64)
+        })
+    }
+
+    /// Mean IoU over the classes that have one.
+    pub fn miou(&self) -> Option<f64> {
+        let ious: Vec<f64> = self.iou().into_iter().flatten().collect();
+        (!ious.is_empty()).then(|| ious.iter().sum::<f64>() / ious.len() as f64)
+    }
+
+    /// Fraction of correctly labelled pixels.
+    pub fn pixel_accuracy(&self) -> Option<f64> {
+        let total: u64 = self.counts.iter().flatten().sum();
+        let correct: u64 = (0..CLASSES.len()).map(|c| self.counts[c][c]).sum();
+        (total > 0).then(|| correct as f64 / total as f64)
+    }
+
+    /// Pixels counted.
+    pub fn pixels(&self) -> u64 {
+        self.counts.iter().flatten().sum()
+    }
+}
+
+/// Sums of the end-point error over the pixels with a known, visible ground truth.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EndPointError {
+    model: f64,
+    stage_one: f64,
+    pixels: u64,
+}
+
+impl EndPointError {
+    /// Adds one pair: `estimate` and `truth` are `(u, v)` per pixel, `visible` the pixels whose
+    /// point CAM-120 sees.
+    pub fn add(&mut self, estimate: &[f32], truth: &[f32], visible: &[bool]) {
+        for (k, &seen) in visible.iter().enumerate() {
+            let (gu, gv) = (truth[2 * k], truth[2 * k + 1]);
+            if !seen || gu.abs() > UNKNOWN_FLOW || gv.abs() > UNKNOWN_FLOW {
+                continue;
+            }
+            let (du, dv) = (estimate[2 * k] - gu, estimate[2 * k + 1] - gv);
+            self.model += f64::from(du.hypot(dv));
+            self.stage_one += f64::from(gu.hypot(gv));
+            self.pixels += 1;
+        }
+    }
+
+    /// Mean EPE of the model and of a zero flow (stage I alone).
+    pub fn means(&self) -> Option<(f64, f64)> {
+        (self.pixels > 0).then(|| {
+            (
+                self.model / self.pixels as f64,
+                self.stage_one / self.pixels as f64,
+            )
+        })
+    }
+}
+
+enum EvalModel {
+    Plain(Box<LrasppMobileNetV3>),
+    Dual(Box<DualModel>),
+}
+
+enum EvalWorkspace {
+    Plain(Box<[SegmentationWorkspace; 2]>),
+    Dual(Box<DualWorkspace>),
+}
+
+struct Sample {
+    stem: String,
+    cam120: RgbImage,
+    cam60: RgbImage,
+    labels120: Vec<u8>,
+    labels60: Vec<u8>,
+    overlap120: Option<Vec<bool>>,
+    flow: Option<(Vec<f32>, Vec<bool>)>,
+}
+
+fn read_gray_png(path: &Path, width: usize, height: usize) -> Result<Vec<u8>> {
+    let file =
+        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    decoder.set_transformations(png::Transformations::IDENTITY);
+    let mut reader = decoder
+        .read_info()
+        .with_context(|| format!("{}: not a PNG", path.display()))?;
+    let info = reader.info();
+    if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Eight {
+        bail!(
+            "{}: {:?} {:?}, expected an 8-bit gray PNG",
+            path.display(),
+            info.color_type,
+            info.bit_depth
+        );
+    }
+    if (info.width as usize, info.height as usize) != (width, height) {
+        bail!(
+            "{}: {}×{}, but its image is {width}×{height}",
+            path.display(),
+            info.width,
+            info.height
+        );
+    }
+    let mut buf = vec![0u8; reader.output_buffer_size().context("PNG too large")?];
+    let frame = reader
+        .next_frame(&mut buf)
+        .with_context(|| format!("{}: corrupt PNG", path.display()))?;
+    buf.truncate(frame.buffer_size());
+    let mut out = Vec::with_capacity(width * height);
+    for row in buf.chunks_exact(frame.line_size) {
+        out.extend_from_slice(&row[..width]);
+    }
+    Ok(out)
+}
+
+fn read_labels(path: &Path, width: usize, height: usize) -> Result<Vec<u8>> {
+    let labels = read_gray_png(path, width, height)?;
+    if let Some(bad) = labels.iter().find(|&&v| usize::from(v) >= CLASSES.len()) {
+        bail!(
+            "{}: class index {bad}, the labels have {} classes",
+            path.display(),
+            CLASSES.len()
+        );
+    }
+    Ok(labels)
+}
+
+/// The stems `NNNN` of every `NNNN_120.png` in `dir`, sorted.
+fn stems(dir: &Path) -> Result<Vec<String>> {
+    let mut stems: Vec<String> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read the export folder {}", dir.display()))?
+        .filter_map(|entry| {
+            let name = entry.ok()?.file_name().into_string().ok()?;
+            name.strip_suffix("_120.png").map(str::to_owned)
+        })
+        .collect();
+    stems.sort();
+    if stems.is_empty() {
+        bail!(
+            "{}: no NNNN_120.png pairs (a `semshare sim export` folder?)",
+            dir.display()
+        );
+    }
+    Ok(stems)
+}
+
+fn load_sample(dir: &Path, stem: &str, with_flow: bool) -> Result<Sample> {
+    let path = |suffix: &str| dir.join(format!("{stem}_{suffix}"));
+    let cam120 = read_rgb_png(path("120.png"))?;
+    let cam60 = read_rgb_png(path("60.png"))?;
+    let labels120 = read_labels(&path("120_labels.png"), cam120.width, cam120.height)?;
+    let labels60 = read_labels(&path("60_labels.png"), cam60.width, cam60.height)?;
+    let occlusion120 = path("120_occlusion.png");
+    let overlap120 = if occlusion120.exists() {
+        let occ = read_gray_png(&occlusion120, cam120.width, cam120.height)?;
+        Some(occ.iter().map(|&v| v != 2).collect())
+    } else {
+        None
+    };
+    let flow = if with_flow {
+        let flo = read_flo(path("flow_60_to_120.flo"))?;
+        if (flo.width, flo.height) != (cam60.width, cam60.height) {
+            bail!(
+                "{}: {}×{}, but CAM-60 is {}×{}",
+                path("flow_60_to_120.flo").display(),
+                flo.width,
+                flo.height,
+                cam60.width,
+                cam60.height
+            );
+        }
+        let occ = read_gray_png(&path("60_occlusion.png"), cam60.width, cam60.height)?;
+        Some((flo.uv, occ.iter().map(|&v| v == 0).collect()))
+    } else {
+        None
+    };
+    Ok(Sample {
+        stem: stem.to_owned(),
+        cam120,
+        cam60,
+        labels120,
+        labels60,
+        overlap120,
+        flow,
+    })
+}
+
+fn fmt_pct(v: Option<f64>) -> String {
+    v.map_or_else(|| "—".into(), |v| format!("{:.1}", 100.0 * v))
+}
+
+fn json_num(v: Option<f64>) -> String {
+    v.map_or_else(|| "null".into(), |v| format!("{v:.6}"))
+}
+
+/// Parameters of a weights file: every tensor but batch-norm statistics.
+fn parameters(file: &WeightFile) -> u64 {
+    file.keys()
+        .iter()
+        .filter(|(k, _)| {
+            !k.ends_with("running_mean")
+                && !k.ends_with("running_var")
+                && !k.ends_with("num_batches_tracked")
+        })
+        .map(|(_, shape)| shape.iter().product::<usize>() as u64)
+        .sum()
+}
+
+pub fn eval(args: &EvalArgs) -> Result<()> {
+    let isa = Isa::from_env()?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads as usize)
+        .build()
+        .context("cannot start the engine's threads")?;
+    let config = ServeConfig::load(args.config.as_deref(), &ConfigOverrides::default())
+        .map_err(|err| anyhow::anyhow!("{err}"))?;
+    let rig: RigGeometry = config.geometry;
+    let file = WeightFile::open(&args.weights)?;
+    let params = parameters(&file);
+    let (model, description) = if file.metadata().contains_key("semshare.mode") {
+        let model = DualModel::from_file(&file)?;
+        let kinds = model
+            .ffm_kinds()
+            .map(|(a, b)| format!(", FFM {a} / {b}"))
+            .unwrap_or_default();
+        let desc = format!("{} (flow {}{kinds})", model.mode(), model.flow().name());
+        (EvalModel::Dual(Box::new(model)), desc)
+    } else {
+        let model = LrasppMobileNetV3::from_file(&file)?;
+        (
+            EvalModel::Plain(Box::new(model)),
+            "segmentation network on both cameras (baseline)".into(),
+        )
+    };
+    drop(file);
+    let classes = match &model {
+        EvalModel::Plain(m) => m.num_classes(),
+        EvalModel::Dual(m) => m.num_classes(),
+    };
+    if classes != CLASSES.len() {
+        bail!(
+            "{}: the model has {classes} classes, the synthetic labels {}",
+            args.weights.display(),
+            CLASSES.len()
+        );
+    }
+    let with_flow = matches!(&model, EvalModel::Dual(m) if m.flow() != semshare_service::model::dual::FlowKind::None);
+    let mut stems = stems(&args.data)?;
+    if let Some(limit) = args.limit {
+        stems.truncate(limit);
+    }
+    let mut conf = [
+        Confusion::default(),
+        Confusion::default(),
+        Confusion::default(),
+    ];
+    let mut epe = EndPointError::default();
+    let mut times_ms = Vec::with_capacity(stems.len());
+    let mut planned: Option<((usize, usize, usize, usize), EvalWorkspace)> = None;
+    let started = Instant::now();
+    for (i, stem) in stems.iter().enumerate() {
+        let sample = load_sample(&args.data, stem, with_flow)?;
+        let (w120, h120, w60, h60) = (
+            sample.cam120.width,
+            sample.cam120.height,
+            sample.cam60.width,
+            sample.cam60.height,
+        );
+        let sizes = (w120, h120, w60, h60);
+        if planned.as_ref().is_none_or(|(s, _)| *s != sizes) {
+            let ws = match &model {
+                EvalModel::Plain(m) => {
+                    EvalWorkspace::Plain(Box::new([m.workspace(h120, w120), m.workspace(h60, w60)]))
+                }
+                EvalModel::Dual(m) => EvalWorkspace::Dual(Box::new(
+                    m.workspace(&rig, (w120 as u32, h120 as u32), (w60 as u32, h60 as u32))
+                        .map_err(|err| anyhow::anyhow!("{err}"))?,
+                )),
+            };
+            planned = Some((sizes, ws));
+        }
+        let ws = &mut planned.as_mut().expect("planned above").1;
+        let mut pred120 = vec![0u8; w120 * h120];
+        let mut pred60 = vec![0u8; w60 * h60];
+        let view120: Rgb8Image<'_> = sample.cam120.view()?;
+        let view60: Rgb8Image<'_> = sample.cam60.view()?;
+        let start = Instant::now();
+        pool.install(|| -> Result<()> {
+            match (&model, &mut *ws) {
+                (EvalModel::Plain(m), EvalWorkspace::Plain(pair)) => {
+                    let [a, b] = &mut **pair;
+                    m.segment(isa, view120, a, &mut pred120, w120)?;
+                    m.segment(isa, view60, b, &mut pred60, w60)?;
+                }
+                (EvalModel::Dual(m), EvalWorkspace::Dual(dw)) => {
+                    m.forward(isa, view120, view60, dw);
+                    m.write_labels(isa, &dw.join, &mut pred120, w120, &mut pred60, w60);
+                }
+                _ => unreachable!("the workspace is planned for its model"),
+            }
+            Ok(())
+        })?;
+        times_ms.push(start.elapsed().as_secs_f64() * 1e3);
+        conf[0].add(&sample.labels60, &pred60, None);
+        conf[1].add(&sample.labels120, &pred120, None);
+        if let Some(overlap) = &sample.overlap120 {
+            conf[2].add(&sample.labels120, &pred120, Some(overlap));
+        }
+        if let (Some((truth, visible)), EvalWorkspace::Dual(dw)) = (&sample.flow, &*ws)
+            && let Some(field) = dw.flow()
+        {
+            let mut estimate = vec![0.0f32; 2 * w60 * h60];
+            field.to_full_resolution((w60 as u32, h60 as u32), &mut estimate);
+            epe.add(&estimate, truth, visible);
+        }
+        let elapsed = started.elapsed().as_secs_f64();
+        let left = elapsed / (i + 1) as f64 * (stems.len() - i - 1) as f64;
+        eprint!(
+            "\r[{}/{}] {}  {:.0} ms/pair  {:.0} s left   ",
+            i + 1,
+            stems.len(),
+            sample.stem,
+            times_ms[times_ms.len() - 1],
+            left
+        );
+    }
+    eprintln!();
+    times_ms.sort_by(f64::total_cmp);
+    let median_ms = times_ms[times_ms.len() / 2];
+
+    let names = ["60", "120", "120-OL"];
+    let mut md = String::new();
+    md.push_str(&format!(
+        "`{}`: {description}; {} pairs of `{}`\n\n",
+        args.weights.display(),
+        stems.len(),
+        args.data.display()
+    ));
+    md.push_str("| camera |");
+    for c in CLASSES {
+        md.push_str(&format!(" {c} |"));
+    }
+    md.push_str(" mIoU | pixel acc. | params | FPS |\n|---|");
+    md.push_str(&"---:|".repeat(CLASSES.len() + 4));
+    md.push('\n');
+    for (name, c) in names.iter().zip(&conf) {
+        if c.pixels() == 0 {
+            continue;
+        }
+        md.push_str(&format!("| {name} |"));
+        for iou in c.iou() {
+            md.push_str(&format!(" {} |", fmt_pct(iou)));
+        }
+        md.push_str(&format!(
+            " {} | {} | {:.2}M | {:.1} |\n",
+            fmt_pct(c.miou()),
+            fmt_pct(c.pixel_accuracy()),
+            params as f64 / 1e6,
+            1000.0 / median_ms
+        ));
+    }
+    md.push_str(&format!(
+        "\nPair time: median {median_ms:.1} ms on {} engine thread(s), all stages in sequence.\n",
+        args.threads
+    ));
+    if let Some((model_epe, stage_one_epe)) = epe.means() {
+        md.push_str(&format!(
+            "Flow end-point error (CAM-60 pixels visible in CAM-120): {model_epe:.3} px; stage I alone (zero flow): {stage_one_epe:.3} px, over {} pixels.\n",
+            epe.pixels
+        ));
+    }
+    print!("{md}");
+    if let Some(path) = &args.markdown {
+        std::fs::write(path, &md).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let Some(path) = &args.json {
+        let mut cams = BTreeMap::new();
+        for (name, c) in names.iter().zip(&conf) {
+            let ious: Vec<String> = c.iou().into_iter().map(json_num).collect();
+            cams.insert(
+                *name,
+                format!(
+                    "{{\"iou\": [{}], \"miou\": {}, \"pixel_accuracy\": {}, \"pixels\": {}}}",
+                    ious.join(", "),
+                    json_num(c.miou()),
+                    json_num(c.pixel_accuracy()),
+                    c.pixels()
+                ),
+            );
+        }
+        let cams: Vec<String> = cams.iter().map(|(k, v)| format!("\"{k}\": {v}")).collect();
+        let (model_epe, stage_one_epe) = epe.means().unzip();
+        let json = format!(
+            "{{\"pairs\": {}, \"classes\": [{}], \"cameras\": {{{}}}, \"params\": {params}, \"pair_ms_median\": {median_ms:.3}, \"fps\": {:.3}, \"flow_epe\": {}, \"stage_one_epe\": {}, \"flow_pixels\": {}}}\n",
+            stems.len(),
+            CLASSES.map(|c| format!("\"{c}\"")).join(", "),
+            cams.join(", "),
+            1000.0 / median_ms,
+            json_num(model_epe),
+            json_num(stage_one_epe),
+            epe.pixels
+        );
+        std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn iou_of_a_known_confusion() {
+        let truth = [0u8, 0, 1, 1, 2, 2];
+        let pred = [0u8, 1, 1, 1, 2, 0];
+        let mut c = Confusion::default();
+        c.add(&truth, &pred, None);
+        let iou = c.iou();
+        // class 0: TP 1, FP 1 (a 2 labelled 0), FN 1 (a 0 labelled 1) → 1/3
+        assert!((iou[0].unwrap() - 1.0 / 3.0).abs() < 1e-12);
+        // class 1: TP 2, FP 1 → 2/3; class 2: TP 1, FN 1 → 1/2; the others absent.
+        assert!((iou[1].unwrap() - 2.0 / 3.0).abs() < 1e-12);
+        assert!((iou[2].unwrap() - 0.5).abs() < 1e-12);
+        assert!(iou[3..].iter().all(Option::is_none));
+        assert!((c.miou().unwrap() - (1.0 / 3.0 + 2.0 / 3.0 + 0.5) / 3.0).abs() < 1e-12);
+        assert!((c.pixel_accuracy().unwrap() - 4.0 / 6.0).abs() < 1e-12);
+        let mut masked = Confusion::default();
+        masked.add(
+            &truth,
+            &pred,
+            Some(&[true, true, false, false, false, false]),
+        );
+        assert_eq!(masked.pixels(), 2);
+        assert_eq!(masked.pixel_accuracy(), Some(0.5));
+    }
+
+    #[test]
+    fn epe_skips_unknown_and_occluded_pixels() {
+        let truth = [3.0f32, 4.0, 1e10, 1e10, 0.0, 1.0, 5.0, 0.0];
+        let estimate = [0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0, 0.0];
+        let mut epe = EndPointError::default();
+        epe.add(&estimate, &truth, &[true, true, true, false]);
+        assert_eq!(epe.pixels, 2);
+        let (model, stage_one) = epe.means().unwrap();
+        assert!((model - (5.0 + 1.0) / 2.0).abs() < 1e-9);
+        assert!((stage_one - (5.0 + 1.0) / 2.0).abs() < 1e-9);
+    }
+}

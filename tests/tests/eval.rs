@@ -1,0 +1,157 @@
+//! `semshared eval` on a small `semshare sim export`: its IoUs, pixel accuracies and the 120-OL
+//! region equal a confusion count made here from `semshared infer`'s label maps of the same
+//! images and the export's own label and occlusion PNGs.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use semshare_system_tests::{semshare_bin, semshared_bin};
+
+const CLASSES: usize = 6;
+
+fn scratch(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("semshare_{test}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn read_gray(path: &Path) -> Vec<u8> {
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!(
+        info.color_type,
+        png::ColorType::Grayscale,
+        "{}",
+        path.display()
+    );
+    buf.truncate(info.buffer_size());
+    buf
+}
+
+fn weights() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../service/tests/fixtures/lraspp/weights.safetensors")
+}
+
+fn run(mut command: Command) {
+    let output = command.output().unwrap();
+    assert!(
+        output.status.success(),
+        "{command:?} failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+#[derive(Default)]
+struct Counts([[u64; CLASSES]; CLASSES]);
+
+impl Counts {
+    fn add(&mut self, truth: &[u8], prediction: &[u8], mask: Option<&[u8]>) {
+        for k in 0..truth.len() {
+            if mask.is_none_or(|m| m[k] != 2) {
+                self.0[truth[k] as usize][prediction[k] as usize] += 1;
+            }
+        }
+    }
+
+    fn iou(&self, c: usize) -> Option<f64> {
+        let tp = self.0[c][c];
+        let fn_: u64 = self.0[c].iter().sum::<u64>() - tp;
+        let fp: u64 = self.0.iter().map(|r| r[c]).sum::<u64>() - tp;
+        (tp + fp + fn_ > 0).then(|| tp as f64 / (tp + fp + fn_) as f64)
+    }
+
+    fn accuracy(&self) -> f64 {
+        let total: u64 = self.0.iter().flatten().sum();
+        (0..CLASSES).map(|c| self.0[c][c]).sum::<u64>() as f64 / total as f64
+    }
+}
+
+#[test]
+fn eval_counts_what_infer_labels() {
+    let dir = scratch("eval");
+    let data = dir.join("export");
+    let mut export = Command::new(semshare_bin());
+    export.args([
+        "sim", "export", "--pairs", "2", "--seed", "5", "--size", "160x100", "--out",
+    ]);
+    export.arg(&data);
+    run(export);
+
+    let json = dir.join("eval.json");
+    let mut eval = Command::new(semshared_bin());
+    eval.args(["eval", "--threads", "1", "--weights"])
+        .arg(weights());
+    eval.arg("--data").arg(&data).arg("--json").arg(&json);
+    run(eval);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["pairs"], 2);
+
+    let mut counts = [Counts::default(), Counts::default(), Counts::default()];
+    for stem in ["0000", "0001"] {
+        for (cam, index) in [("60", 0), ("120", 1)] {
+            let labels = dir.join(format!("{stem}_{cam}_ours.png"));
+            let mut infer = Command::new(semshared_bin());
+            infer
+                .args(["infer", "--threads", "1", "--weights"])
+                .arg(weights());
+            infer
+                .arg("--image")
+                .arg(data.join(format!("{stem}_{cam}.png")));
+            infer.arg("--labels-out").arg(&labels);
+            run(infer);
+            let ours = read_gray(&labels);
+            let truth = read_gray(&data.join(format!("{stem}_{cam}_labels.png")));
+            counts[index].add(&truth, &ours, None);
+            if cam == "120" {
+                let occlusion = read_gray(&data.join(format!("{stem}_120_occlusion.png")));
+                assert!(occlusion.contains(&2) && occlusion.iter().any(|&v| v != 2));
+                counts[2].add(&truth, &ours, Some(&occlusion));
+            }
+        }
+    }
+    for (name, c) in ["60", "120", "120-OL"].iter().zip(&counts) {
+        let camera = &report["cameras"][*name];
+        for class in 0..CLASSES {
+            let theirs = camera["iou"][class].as_f64();
+            match (c.iou(class), theirs) {
+                (Some(a), Some(b)) => {
+                    assert!((a - b).abs() < 1e-5, "{name} class {class}: {a} vs {b}")
+                }
+                (None, None) => {}
+                other => panic!("{name} class {class}: {other:?}"),
+            }
+        }
+        let accuracy = camera["pixel_accuracy"].as_f64().unwrap();
+        assert!(
+            (c.accuracy() - accuracy).abs() < 1e-5,
+            "{name}: {} vs {accuracy}",
+            c.accuracy()
+        );
+        let pixels: u64 = c.0.iter().flatten().sum();
+        assert_eq!(camera["pixels"].as_u64(), Some(pixels), "{name}");
+    }
+    // A plain segmentation file has no flow to score.
+    assert!(report["flow_epe"].is_null());
+    assert!(report["params"].as_u64().unwrap() > 3_000_000);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn eval_names_what_is_wrong_with_its_input() {
+    let dir = scratch("eval_bad");
+    let mut eval = Command::new(semshared_bin());
+    eval.args(["eval", "--weights"])
+        .arg(weights())
+        .arg("--data")
+        .arg(&dir);
+    let output = eval.output().unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("no NNNN_120.png pairs"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
