@@ -203,8 +203,17 @@ pub struct BenchReport {
     pub ipc_in_us: Vec<f64>,
     /// Inference start − daemon receive, per map, µs.
     pub queue_us: Vec<f64>,
-    /// Publish − inference start, per map, µs.
-    pub inference_us: Vec<f64>,
+    /// Branch end − inference start, per CAM-120 map, µs: the segmentation network.
+    pub cam120_branch_us: Vec<f64>,
+    /// Branch end − inference start, per CAM-60 map, µs: the light CNN (the segmentation
+    /// network in the baseline).
+    pub cam60_branch_us: Vec<f64>,
+    /// Join end − the later of the pair's two branch ends, per pair, µs: sharing and fusion,
+    /// with any wait for the join stage (0 in the baseline, which shares nothing).
+    pub join_us: Vec<f64>,
+    /// Publish − join end, per map, µs: the label write (upsample + argmax into the loaned
+    /// sample), waiting for a label loan, and the hand-over to the IPC thread.
+    pub labels_write_us: Vec<f64>,
     /// Client receive − publish, per map, µs.
     pub ipc_out_us: Vec<f64>,
     /// Frame pairs published.
@@ -217,6 +226,9 @@ pub struct BenchReport {
     pub rate_hz: Option<f64>,
     /// `WIDTHxHEIGHT` of the frames.
     pub resolution: String,
+    /// The daemon's inference mode as its label maps name it (`baseline`, `loosely`,
+    /// `tightly`); empty before the first map.
+    pub mode: String,
 }
 
 impl BenchReport {
@@ -234,10 +246,11 @@ impl BenchReport {
         }
     }
 
-    /// The report as JSON: `latency_us`, `fill_us`, `ipc_in_us`, `ipc_out_us` (percentile objects, `null`
-    /// without samples), `latency_by_camera_us`, `stages_ms` (per-stage medians),
-    /// `throughput_fps`, `frames_sent`, `frames_received`, `dropped`, `rate_hz`, `resolution`,
-    /// `elapsed_s`.
+    /// The report as JSON: `latency_us`, `fill_us`, `ipc_in_us`, `ipc_out_us` (percentile
+    /// objects, `null` without samples), `latency_by_camera_us`, `stages_ms` (per-stage
+    /// medians: `fill`, `ipc_in`, `queue`, `cam120_branch`, `cam60_branch`, `join`,
+    /// `labels_write`, `ipc_out`, `total`), `throughput_fps`, `frames_sent`, `frames_received`,
+    /// `dropped`, `rate_hz`, `resolution`, `mode`, `elapsed_s`.
     pub fn to_json(&self) -> Value {
         let percentiles =
             |samples: &[f64]| Percentiles::of(samples).map_or(Value::Null, |p| p.to_json());
@@ -255,7 +268,10 @@ impl BenchReport {
                 "fill": median_ms(&self.fill_us),
                 "ipc_in": median_ms(&self.ipc_in_us),
                 "queue": median_ms(&self.queue_us),
-                "inference": median_ms(&self.inference_us),
+                "cam120_branch": median_ms(&self.cam120_branch_us),
+                "cam60_branch": median_ms(&self.cam60_branch_us),
+                "join": median_ms(&self.join_us),
+                "labels_write": median_ms(&self.labels_write_us),
                 "ipc_out": median_ms(&self.ipc_out_us),
                 "total": median_ms(&self.latency_us),
             },
@@ -265,6 +281,7 @@ impl BenchReport {
             "dropped": self.dropped(),
             "rate_hz": self.rate_hz,
             "resolution": self.resolution,
+            "mode": self.mode,
             "elapsed_s": self.elapsed_s,
         })
     }
@@ -320,13 +337,17 @@ mod tests {
             fill_us: vec![700.0],
             ipc_in_us: vec![1.0, 2.0],
             queue_us: vec![3.0],
-            inference_us: vec![4000.0],
+            cam120_branch_us: vec![4000.0],
+            cam60_branch_us: vec![2000.0, 3000.0, 2500.0],
+            join_us: vec![600.0],
+            labels_write_us: vec![0.0],
             ipc_out_us: vec![5.0],
             frames_sent: 4,
             frames_received: 3,
             elapsed_s: 1.5,
             rate_hz: Some(30.0),
             resolution: "64x32".into(),
+            mode: "loosely".into(),
         };
         let json = report.to_json();
         for key in ["latency_us", "fill_us", "ipc_in_us", "ipc_out_us"] {
@@ -335,11 +356,25 @@ mod tests {
             }
         }
         assert_eq!(json["latency_us"]["p50"], 20.0);
-        assert_eq!(json["stages_ms"]["inference"], 4.0);
+        assert_eq!(json["stages_ms"]["cam120_branch"], 4.0);
+        assert_eq!(json["stages_ms"]["cam60_branch"], 2.5);
+        assert_eq!(json["stages_ms"]["join"], 0.6);
+        assert_eq!(json["stages_ms"]["labels_write"], 0.0);
         assert_eq!(json["stages_ms"]["fill"], 0.7);
-        for stage in ["fill", "ipc_in", "queue", "inference", "ipc_out"] {
+        for stage in [
+            "fill",
+            "ipc_in",
+            "queue",
+            "cam120_branch",
+            "cam60_branch",
+            "join",
+            "labels_write",
+            "ipc_out",
+            "total",
+        ] {
             assert!(json["stages_ms"][stage].is_number(), "{stage}");
         }
+        assert_eq!(json["mode"], "loosely");
         assert_eq!(json["throughput_fps"], 2.0);
         assert_eq!(json["frames_sent"], 4);
         assert_eq!(json["frames_received"], 3);

@@ -11,7 +11,7 @@ use crate::{read_u32, read_u64, write_u32, write_u64};
 /// [`LabelMapHeader::magic`]: the ASCII bytes `SSLM` read as a little-endian `u32`.
 pub const LABEL_MAP_MAGIC: u32 = u32::from_le_bytes(*b"SSLM");
 /// [`LabelMapHeader::version`] of this layout.
-pub const LABEL_MAP_VERSION: u32 = 1;
+pub const LABEL_MAP_VERSION: u32 = 2;
 /// [`LabelMapHeader::class_table_id`] of the six-class table [`CLASSES`].
 pub const CLASS_TABLE_ID: u32 = 1;
 
@@ -144,11 +144,15 @@ impl LabelFlags {
     }
 }
 
-/// The user header of a labels service (80 bytes, align 8); the payload is `[u8]` of
+/// The user header of a labels service (96 bytes, align 8); the payload is `[u8]` of
 /// `width·height` class indices, row-major, row stride = `width`.
+///
+/// The daemon's five stamps are non-decreasing: `receive ≤ inference_start ≤ branch_end ≤
+/// join_end ≤ publish`, and in a sharing mode `join_end` is at or after both cameras'
+/// `branch_end` of the pair.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("semshare.LabelMapHeader.v1")]
+#[type_name("semshare.LabelMapHeader.v2")]
 pub struct LabelMapHeader {
     /// [`LABEL_MAP_MAGIC`].
     pub magic: u32,
@@ -160,7 +164,7 @@ pub struct LabelMapHeader {
     pub capture_timestamp_ns: u64,
     /// When the daemon took the frame pair from the frames service, ns of `CLOCK_MONOTONIC`.
     pub receive_timestamp_ns: u64,
-    /// When the daemon started inference on the frame pair, ns of `CLOCK_MONOTONIC`.
+    /// When this camera's branch started on the frame pair, ns of `CLOCK_MONOTONIC`.
     pub inference_start_timestamp_ns: u64,
     /// When the daemon published this map, ns of `CLOCK_MONOTONIC` (just before `send`).
     pub publish_timestamp_ns: u64,
@@ -178,6 +182,13 @@ pub struct LabelMapHeader {
     pub mode: u32,
     /// [`LabelFlags`] bits.
     pub flags: u32,
+    /// When this camera's branch finished its own network on the frame pair, ns of
+    /// `CLOCK_MONOTONIC`.
+    pub branch_end_timestamp_ns: u64,
+    /// When the join stage finished the pair's sharing and fusion (both final logit maps
+    /// ready, before the label maps are written), ns of `CLOCK_MONOTONIC`; equal to
+    /// `branch_end_timestamp_ns` in the baseline, which shares nothing.
+    pub join_end_timestamp_ns: u64,
 }
 
 impl LabelMapHeader {
@@ -208,6 +219,14 @@ impl LabelMapHeader {
             class_table_id: read_u32(bytes, offset_of!(LabelMapHeader, class_table_id)),
             mode: read_u32(bytes, offset_of!(LabelMapHeader, mode)),
             flags: read_u32(bytes, offset_of!(LabelMapHeader, flags)),
+            branch_end_timestamp_ns: read_u64(
+                bytes,
+                offset_of!(LabelMapHeader, branch_end_timestamp_ns),
+            ),
+            join_end_timestamp_ns: read_u64(
+                bytes,
+                offset_of!(LabelMapHeader, join_end_timestamp_ns),
+            ),
         })
     }
 
@@ -249,6 +268,16 @@ impl LabelMapHeader {
         );
         write_u32(b, offset_of!(LabelMapHeader, mode), self.mode);
         write_u32(b, offset_of!(LabelMapHeader, flags), self.flags);
+        write_u64(
+            b,
+            offset_of!(LabelMapHeader, branch_end_timestamp_ns),
+            self.branch_end_timestamp_ns,
+        );
+        write_u64(
+            b,
+            offset_of!(LabelMapHeader, join_end_timestamp_ns),
+            self.join_end_timestamp_ns,
+        );
         bytes
     }
 
@@ -394,6 +423,8 @@ mod tests {
             class_table_id: CLASS_TABLE_ID,
             mode: InferenceMode::TightlyCoupled.code(),
             flags: LabelFlags::DEGRADED.0,
+            branch_end_timestamp_ns: 35,
+            join_end_timestamp_ns: 38,
         }
     }
 
@@ -425,7 +456,7 @@ mod tests {
     fn accepts_a_good_label_map_and_round_trips_its_bytes() {
         let header = good_header();
         assert_eq!(LabelMapHeader::from_bytes(&header.to_bytes()), Some(header));
-        assert_eq!(LabelMapHeader::from_bytes(&[0; 79]), None);
+        assert_eq!(LabelMapHeader::from_bytes(&[0; 95]), None);
         let geometry = header.validate(32).unwrap();
         assert_eq!(geometry.camera, CameraId::Cam60);
         assert_eq!((geometry.width, geometry.height), (8, 4));
@@ -445,8 +476,8 @@ mod tests {
             LabelMapValidationError::BadMagic { found: 0 }
         ));
         assert!(matches!(
-            check(|h| h.version = 2, 32),
-            LabelMapValidationError::UnsupportedVersion { found: 2, .. }
+            check(|h| h.version = 1, 32),
+            LabelMapValidationError::UnsupportedVersion { found: 1, .. }
         ));
         assert!(matches!(
             check(|h| h.camera_id = 2, 32),

@@ -41,7 +41,7 @@ fn frame_pair_header_layout() {
 fn label_map_header_layout() {
     assert_eq!(
         (size_of::<LabelMapHeader>(), align_of::<LabelMapHeader>()),
-        (80, 8)
+        (96, 8)
     );
     assert_eq!(offset_of!(LabelMapHeader, magic), 0);
     assert_eq!(offset_of!(LabelMapHeader, version), 4);
@@ -57,6 +57,8 @@ fn label_map_header_layout() {
     assert_eq!(offset_of!(LabelMapHeader, class_table_id), 68);
     assert_eq!(offset_of!(LabelMapHeader, mode), 72);
     assert_eq!(offset_of!(LabelMapHeader, flags), 76);
+    assert_eq!(offset_of!(LabelMapHeader, branch_end_timestamp_ns), 80);
+    assert_eq!(offset_of!(LabelMapHeader, join_end_timestamp_ns), 88);
 }
 
 #[test]
@@ -115,7 +117,7 @@ fn type_names_carry_the_version() {
     assert_eq!(type_name_of::<CameraFrame>(), "semshare.CameraFrame.v1");
     assert_eq!(
         type_name_of::<LabelMapHeader>(),
-        "semshare.LabelMapHeader.v1"
+        "semshare.LabelMapHeader.v2"
     );
     assert_eq!(
         type_name_of::<StatusHeartbeat>(),

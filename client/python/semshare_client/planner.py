@@ -70,11 +70,16 @@ class LabelMap:
             "capture_timestamp_ns": h.capture_timestamp_ns,
             "receive_timestamp_ns": h.receive_timestamp_ns,
             "inference_start_timestamp_ns": h.inference_start_timestamp_ns,
+            "branch_end_timestamp_ns": h.branch_end_timestamp_ns,
+            "join_end_timestamp_ns": h.join_end_timestamp_ns,
             "publish_timestamp_ns": h.publish_timestamp_ns,
             "client_received_timestamp_ns": self.received_timestamp_ns,
             "capture_to_publish_ns": h.publish_timestamp_ns - h.capture_timestamp_ns,
             "queueing_ns": h.inference_start_timestamp_ns - h.receive_timestamp_ns,
             "inference_ns": h.publish_timestamp_ns - h.inference_start_timestamp_ns,
+            "branch_ns": h.branch_end_timestamp_ns - h.inference_start_timestamp_ns,
+            "join_ns": h.join_end_timestamp_ns - h.branch_end_timestamp_ns,
+            "labels_write_ns": h.publish_timestamp_ns - h.join_end_timestamp_ns,
             "capture_to_received_ns": self.received_timestamp_ns - h.capture_timestamp_ns,
         }
 

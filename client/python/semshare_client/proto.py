@@ -24,7 +24,7 @@ def _magic(text: bytes) -> int:
 FRAME_PAIR_MAGIC = _magic(b"SSFP")
 FRAME_PAIR_VERSION = 1
 LABEL_MAP_MAGIC = _magic(b"SSLM")
-LABEL_MAP_VERSION = 1
+LABEL_MAP_VERSION = 2
 CLASS_TABLE_ID = 1
 MAX_IMAGE_DIMENSION = 8192
 #: Images start at multiples of this many bytes in a frame pair payload (the recommendation).
@@ -113,7 +113,7 @@ class FramePairHeader(ctypes.Structure):
 
 
 class LabelMapHeader(ctypes.Structure):
-    """The labels services' user header: ``semshare.LabelMapHeader.v1``, 80 bytes, align 8."""
+    """The labels services' user header: ``semshare.LabelMapHeader.v2``, 96 bytes, align 8."""
 
     _fields_ = [
         ("magic", ctypes.c_uint32),
@@ -130,12 +130,14 @@ class LabelMapHeader(ctypes.Structure):
         ("class_table_id", ctypes.c_uint32),
         ("mode", ctypes.c_uint32),
         ("flags", ctypes.c_uint32),
+        ("branch_end_timestamp_ns", ctypes.c_uint64),
+        ("join_end_timestamp_ns", ctypes.c_uint64),
     ]
 
     @staticmethod
     def type_name() -> str:
         """The iceoryx2 type name, equal to the Rust ``#[type_name]``."""
-        return "semshare.LabelMapHeader.v1"
+        return "semshare.LabelMapHeader.v2"
 
 
 class RejectReason(enum.IntEnum):

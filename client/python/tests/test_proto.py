@@ -195,7 +195,7 @@ class Iceoryx2TypeNameTest(unittest.TestCase):
 
         self.assertEqual(iox2.get_type_name(ctypes.c_uint8), "u8")
         self.assertEqual(iox2.get_type_name(proto.FramePairHeader), "semshare.FramePairHeader.v1")
-        self.assertEqual(iox2.get_type_name(proto.LabelMapHeader), "semshare.LabelMapHeader.v1")
+        self.assertEqual(iox2.get_type_name(proto.LabelMapHeader), "semshare.LabelMapHeader.v2")
 
 
 class ValidationTest(unittest.TestCase):
@@ -216,7 +216,7 @@ class ValidationTest(unittest.TestCase):
         proto.validate_label_map(self.valid(), 12)
         for field, value, length in [
             ("magic", 0, 12),
-            ("version", 2, 12),
+            ("version", 1, 12),
             ("camera_id", 2, 12),
             ("width", 0, 0),
             ("height", 8193, 4 * 8193),

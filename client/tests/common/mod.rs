@@ -149,6 +149,8 @@ impl Echo {
             class_table_id: CLASS_TABLE_ID,
             mode: InferenceMode::Baseline.code(),
             flags: 0,
+            branch_end_timestamp_ns: now,
+            join_end_timestamp_ns: now,
         };
         edit(&mut header);
         let mut sample = self.labels[camera.index()]

@@ -16,8 +16,8 @@ use semshare_proto::{
 use super::{DaemonPorts, FrameBytes, FrameSample, Ipc, LabelBuffer, LabelLoan};
 use crate::config::ServeConfig;
 use crate::pipeline::{
-    BranchFailure, BranchJob, ImagePlacement, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm, ServeError,
-    Shutdown,
+    BranchFailure, BranchJob, BranchReport, ImagePlacement, PAIRS_IN_FLIGHT, PairDone,
+    PipelineAlarm, ServeError, Shutdown,
 };
 
 /// How often the loop looks at the shutdown flag when nothing else wakes it.
@@ -393,13 +393,7 @@ impl Daemon<'_> {
                 let camera = report.camera;
                 match report.result {
                     Ok(()) => {
-                        if self.publish_labels(
-                            loan,
-                            &pair,
-                            camera,
-                            receive_ns,
-                            report.inference_start_ns,
-                        ) {
+                        if self.publish_labels(loan, &pair, &report, receive_ns) {
                             published += 1;
                         }
                     }
@@ -432,19 +426,23 @@ impl Daemon<'_> {
         &self,
         mut loan: LabelLoan,
         pair: &ValidatedFramePair,
-        camera: CameraId,
+        report: &BranchReport,
         receive_ns: u64,
-        inference_start_ns: u64,
     ) -> bool {
+        let camera = report.camera;
         let image = pair.image(camera);
+        // Each stamp is clamped to the one before: the contract promises non-decreasing stamps.
+        let inference_start_ns = report.inference_start_ns.max(receive_ns);
+        let branch_end_ns = report.branch_end_ns.max(inference_start_ns);
+        let join_end_ns = branch_end_ns;
         *loan.user_header_mut() = LabelMapHeader {
             magic: LABEL_MAP_MAGIC,
             version: LABEL_MAP_VERSION,
             sequence: pair.sequence(),
             capture_timestamp_ns: image.capture_timestamp_ns(),
             receive_timestamp_ns: receive_ns,
-            inference_start_timestamp_ns: inference_start_ns.max(receive_ns),
-            publish_timestamp_ns: monotonic_now_ns().max(inference_start_ns),
+            inference_start_timestamp_ns: inference_start_ns,
+            publish_timestamp_ns: monotonic_now_ns().max(join_end_ns),
             model_id: self.ctx.model_id,
             camera_id: camera.code(),
             width: image.width() as u32,
@@ -452,6 +450,8 @@ impl Daemon<'_> {
             class_table_id: CLASS_TABLE_ID,
             mode: self.ctx.config.mode.code(),
             flags: 0,
+            branch_end_timestamp_ns: branch_end_ns,
+            join_end_timestamp_ns: join_end_ns,
         };
         // SAFETY: the branch wrote every byte of the payload (`write_labels` covers
         // `width·height` bytes at row stride `width`, exactly the loaned length) before its

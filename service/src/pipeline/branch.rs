@@ -57,8 +57,8 @@ pub struct Branch<'a> {
     setup: BranchSetup<'a>,
     pool: rayon::ThreadPool,
     ws: SegmentationWorkspace,
-    /// The `Forward` result and start time of the pair whose labels are awaited.
-    forwarded: Option<(usize, u64, Result<(), BranchFailure>)>,
+    /// The `Forward` result, start and end time of the pair whose labels are awaited.
+    forwarded: Option<(usize, u64, u64, Result<(), BranchFailure>)>,
     /// Test-only fault injection: the next network call panics.
     #[cfg(test)]
     panic_next: bool,
@@ -130,11 +130,12 @@ impl<'a> Branch<'a> {
                     self.contained(|model, isa, ws| model.forward(isa, view, ws))
                         .and_then(|result| result.map_err(BranchFailure::Segment))
                 });
-                self.forwarded = Some((slot, inference_start_ns, result));
+                let branch_end_ns = monotonic_now_ns();
+                self.forwarded = Some((slot, inference_start_ns, branch_end_ns, result));
                 None
             }
             BranchJob::WriteLabels { slot, mut labels } => {
-                let (inference_start_ns, result) = self.take_forwarded(slot);
+                let (inference_start_ns, branch_end_ns, result) = self.take_forwarded(slot);
                 let width = self.setup.width;
                 let result = result.and_then(|()| {
                     self.contained(|model, isa, ws| {
@@ -146,15 +147,17 @@ impl<'a> Branch<'a> {
                     slot,
                     camera,
                     inference_start_ns,
+                    branch_end_ns,
                     result,
                 })
             }
             BranchJob::Discard { slot } => {
-                let (inference_start_ns, _) = self.take_forwarded(slot);
+                let (inference_start_ns, branch_end_ns, _) = self.take_forwarded(slot);
                 Some(BranchReport {
                     slot,
                     camera,
                     inference_start_ns,
+                    branch_end_ns,
                     result: Err(BranchFailure::Discarded),
                 })
             }
@@ -192,11 +195,11 @@ impl<'a> Branch<'a> {
         })
     }
 
-    fn take_forwarded(&mut self, slot: usize) -> (u64, Result<(), BranchFailure>) {
+    fn take_forwarded(&mut self, slot: usize) -> (u64, u64, Result<(), BranchFailure>) {
         match self.forwarded.take() {
-            Some((forwarded_slot, start, result)) => {
+            Some((forwarded_slot, start, end, result)) => {
                 debug_assert_eq!(forwarded_slot, slot, "jobs alternate Forward, then labels");
-                (start, result)
+                (start, end, result)
             }
             None => unreachable!("the IPC thread sends Forward before the labels of a slot"),
         }

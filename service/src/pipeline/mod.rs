@@ -219,6 +219,8 @@ pub struct BranchReport {
     pub camera: CameraId,
     /// `CLOCK_MONOTONIC` ns when the branch started the network on the pair.
     pub inference_start_ns: u64,
+    /// `CLOCK_MONOTONIC` ns when the branch's network finished on the pair.
+    pub branch_end_ns: u64,
     /// Whether the labels were written.
     pub result: Result<(), BranchFailure>,
 }

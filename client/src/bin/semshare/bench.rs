@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use semshare_client::proto::{CameraId, LabelMapHeader};
+use semshare_client::proto::{CameraId, InferenceMode, LabelMapHeader};
 use semshare_client::stats::{BenchReport, Histogram, Percentiles};
 use semshare_client::{PlannerClient, SensorClient};
 
@@ -25,7 +25,8 @@ pub struct Options {
 #[derive(Debug)]
 struct Pending {
     sent_at: Instant,
-    received_ns: [Option<u64>; 2],
+    /// Per camera: the map's header and when the planner took it.
+    received: [Option<(LabelMapHeader, u64)>; 2],
 }
 
 fn us(later_ns: u64, earlier_ns: u64) -> f64 {
@@ -88,7 +89,7 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()
                 sent.sequence,
                 Pending {
                     sent_at: Instant::now(),
-                    received_ns: [None, None],
+                    received: [None, None],
                 },
             );
             continue;
@@ -123,18 +124,38 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()
             header.inference_start_timestamp_ns,
             header.receive_timestamp_ns,
         ));
-        report.inference_us.push(us(
-            header.publish_timestamp_ns,
+        let branch = us(
+            header.branch_end_timestamp_ns,
             header.inference_start_timestamp_ns,
+        );
+        match camera {
+            CameraId::Cam120 => report.cam120_branch_us.push(branch),
+            CameraId::Cam60 => report.cam60_branch_us.push(branch),
+        }
+        report.labels_write_us.push(us(
+            header.publish_timestamp_ns,
+            header.join_end_timestamp_ns,
         ));
         report
             .ipc_out_us
             .push(us(received_ns, header.publish_timestamp_ns));
-        pair.received_ns[camera.index()] = Some(received_ns);
-        if let [Some(a), Some(b)] = pair.received_ns {
+        if report.mode.is_empty() {
+            report.mode = InferenceMode::from_code(header.mode)
+                .map_or_else(|| format!("code {}", header.mode), |m| m.name().to_owned());
+        }
+        pair.received[camera.index()] = Some((header, received_ns));
+        if let [Some((cam120, received120)), Some((cam60, received60))] = pair.received {
+            // The join starts when the later branch is done.
+            let branches_done = cam120
+                .branch_end_timestamp_ns
+                .max(cam60.branch_end_timestamp_ns);
+            let join_end = cam120
+                .join_end_timestamp_ns
+                .max(cam60.join_end_timestamp_ns);
+            report.join_us.push(us(join_end, branches_done));
             report
                 .latency_us
-                .push(us(a.max(b), header.capture_timestamp_ns));
+                .push(us(received120.max(received60), header.capture_timestamp_ns));
             report.frames_received += 1;
             pending.remove(&header.sequence);
             last_received = Instant::now();
@@ -175,10 +196,18 @@ fn print_report(report: &BenchReport) {
     line("fill (sensor)", &report.fill_us);
     line("ipc in", &report.ipc_in_us);
     line("queue", &report.queue_us);
-    line("inference", &report.inference_us);
+    line("cam120 branch", &report.cam120_branch_us);
+    line("cam60 branch", &report.cam60_branch_us);
+    line("join", &report.join_us);
+    line("labels write", &report.labels_write_us);
     line("ipc out", &report.ipc_out_us);
     println!(
-        "sent {}  received {}  dropped {}  throughput {:.2} pairs/s",
+        "mode {}  sent {}  received {}  dropped {}  throughput {:.2} pairs/s",
+        if report.mode.is_empty() {
+            "?"
+        } else {
+            &report.mode
+        },
         report.frames_sent,
         report.frames_received,
         report.dropped(),
