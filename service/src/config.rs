@@ -30,16 +30,21 @@ pub struct ServeConfig {
     pub cameras: [(u32, u32); 2],
     /// The cameras' intrinsics and relative rotation (checked: finite, invertible, overlapping).
     pub geometry: RigGeometry,
-    /// The segmentation weights (safetensors).
+    /// The weights (safetensors): a plain segmentation network (served as the per-branch
+    /// baseline) or a dual-camera model, whose metadata names its mode.
     pub weights: PathBuf,
-    /// The inference mode; only [`InferenceMode::Baseline`] exists so far.
-    pub mode: InferenceMode,
+    /// `inference.mode`: the mode the weights file must have, when the config states one (the
+    /// mode itself always comes from the file).
+    pub mode: Option<InferenceMode>,
     /// iceoryx2's `global.prefix` for every shared-memory file.
     pub prefix: String,
     /// After this long without a frame pair, the heartbeat reports `sensor_silent`.
     pub sensor_timeout: Duration,
     /// Engine threads of each branch's pool, in [`CameraId`] order.
     pub threads: [usize; 2],
+    /// Engine threads of the join stage's pool (`threads.join`; used by dual-camera models,
+    /// whose join runs the sharing and fusion modules and writes both label maps).
+    pub join_threads: usize,
     /// Whether the two branches overlap (`threads.schedule`).
     pub schedule: Schedule,
 }
@@ -440,15 +445,12 @@ fn from_table(
 
     let inference = root.required_table("inference")?;
     inference.allow_only(&["mode", "cam120", "cam60"])?;
-    let mode = match inference.required_string("mode")? {
-        "baseline" => InferenceMode::Baseline,
-        other @ ("loosely" | "tightly") => {
-            return Err(ConfigLoadError::NotSupportedYet {
-                key: inference.key("mode"),
-                what: format!("mode {other:?}"),
-            });
-        }
-        other => {
+    let mode = match inference.string("mode")? {
+        None => None,
+        Some("baseline") => Some(InferenceMode::Baseline),
+        Some("loosely") => Some(InferenceMode::LooselyCoupled),
+        Some("tightly") => Some(InferenceMode::TightlyCoupled),
+        Some(other) => {
             return Err(ConfigLoadError::Invalid {
                 key: inference.key("mode"),
                 reason: format!("{other:?} is not one of \"baseline\", \"loosely\", \"tightly\""),
@@ -477,7 +479,7 @@ fn from_table(
     let sensor_timeout_ms = ipc.required_integer("sensor_timeout_ms", 1, 3_600_000)?;
 
     let threads = root.required_table("threads")?;
-    threads.allow_only(&["cam120", "cam60", "schedule"])?;
+    threads.allow_only(&["cam120", "cam60", "join", "schedule"])?;
     let schedule = match threads.required_string("schedule")? {
         "pipelined" => Schedule::Pipelined,
         "serial" => Schedule::Serial,
@@ -488,6 +490,7 @@ fn from_table(
             });
         }
     };
+    let join_threads = threads.required_integer("join", 1, MAX_THREADS)? as usize;
     let threads = [
         threads.required_integer("cam120", 1, MAX_THREADS)? as usize,
         threads.required_integer("cam60", 1, MAX_THREADS)? as usize,
@@ -502,6 +505,7 @@ fn from_table(
         prefix,
         sensor_timeout: Duration::from_millis(sensor_timeout_ms as u64),
         threads,
+        join_threads,
         schedule,
     })
 }
@@ -523,7 +527,8 @@ mod tests {
         assert_eq!(config.cameras, [(960, 604), (960, 604)]);
         assert_eq!(config.threads, [1, 1]);
         assert_eq!(config.weights, PathBuf::from(DEFAULT_WEIGHTS));
-        assert_eq!(config.mode, InferenceMode::Baseline);
+        assert_eq!(config.mode, None, "the mode comes from the weights file");
+        assert_eq!(config.join_threads, 1);
         assert_eq!(config.schedule, Schedule::Pipelined);
     }
 
@@ -558,10 +563,10 @@ mod tests {
         );
         assert!(error("[rig.cam60]\nheight = 0").contains("`rig.cam60.height`"));
         assert!(error("[threads]\ncam60 = 0").contains("`threads.cam60`"));
+        assert!(error("[threads]\njoin = 0").contains("`threads.join`"));
         assert!(error("[rig]\nname = \"a/b\"").contains("`rig.name`"));
         assert!(error("[ipc]\nprefix = \"a/b\"").contains("`ipc.prefix`"));
         assert!(error("[inference]\nmode = \"fast\"").contains("`inference.mode`"));
-        assert!(error("[inference]\nmode = \"tightly\"").contains("not supported yet"));
         assert!(error("[rig.calibration]\nk = 1").contains("`rig.calibration` is unknown"));
         assert!(error("[rig.cam60.intrinsics]\nfx = -3.0").contains("`rig.cam60.intrinsics.fx`"));
         assert!(
@@ -581,6 +586,19 @@ mod tests {
             "{backwards}"
         );
         assert!(backwards.contains("does not overlap"), "{backwards}");
+    }
+
+    #[test]
+    fn the_mode_key_states_what_the_weights_must_be() {
+        let config = ServeConfig::from_toml_str("[inference]\nmode = \"loosely\"", None).unwrap();
+        assert_eq!(config.mode, Some(InferenceMode::LooselyCoupled));
+        let config = ServeConfig::from_toml_str("[inference]\nmode = \"tightly\"", None).unwrap();
+        assert_eq!(config.mode, Some(InferenceMode::TightlyCoupled));
+        assert!(
+            error("[inference]\nmode = 3").contains("`inference.mode` must be a string"),
+            "{}",
+            error("[inference]\nmode = 3")
+        );
     }
 
     #[test]

@@ -1,15 +1,21 @@
 //! Zero-copy is proven, not claimed: the daemon, run in-process, makes no allocation as large as
-//! a label map (let alone a frame) while it serves frame pairs after warm-up. A counting global
-//! allocator counts every thread except the test's own (the sensor and planner).
+//! a label map (let alone a frame) while it serves frame pairs after warm-up, with a plain
+//! segmentation file and with a loosely coupled dual-camera file (whose branch workspaces
+//! circulate through the pipeline's channels). A counting global allocator counts every thread
+//! except the tests' own (the sensor and planner); the tests run one at a time.
 
+mod dual_support;
 mod serve_support;
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
+use std::path::Path;
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use semshare_proto::{CameraId, RigName};
+use semshare_proto::{CameraId, InferenceMode, RigName};
 use semshare_service::config::ServeConfig;
+use semshare_service::model::fusion::FfmKind;
 use semshare_service::pipeline::{self, Shutdown};
 use serve_support::*;
 
@@ -58,15 +64,46 @@ unsafe impl GlobalAlloc for CountingAllocator {
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
 
+/// One daemon at a time: the counters count every daemon thread of this process.
+static ONE_DAEMON: Mutex<()> = Mutex::new(());
+
 #[test]
 fn serving_frame_pairs_allocates_no_frame_or_label_sized_buffer() {
+    let _one = ONE_DAEMON
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    serves_without_large_allocations("noalloc", None, InferenceMode::Baseline);
+}
+
+#[test]
+fn serving_a_loosely_coupled_model_allocates_no_frame_or_label_sized_buffer() {
+    let _one = ONE_DAEMON
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let weights = dual_support::write_temp(
+        "noalloc_loosely.safetensors",
+        &dual_support::loosely_bytes(FfmKind::Residual),
+    );
+    serves_without_large_allocations(
+        "noalloc_loosely",
+        Some(&weights),
+        InferenceMode::LooselyCoupled,
+    );
+    let _ = std::fs::remove_file(&weights);
+}
+
+/// Serves 5 pairs to warm up, then counts the daemon threads' allocations over 100 more;
+/// `weights` (default: the plain segmentation fixture) must serve maps of `mode`.
+fn serves_without_large_allocations(rig_name: &str, weights: Option<&Path>, mode: InferenceMode) {
     IS_TEST_THREAD.with(|flag| flag.set(true));
-    let prefix = unique_prefix("noalloc");
+    let prefix = unique_prefix(rig_name);
     remove_shm(&prefix);
-    let rig_name = "noalloc";
+    let model = weights.map_or(String::new(), |path| {
+        format!("[model]\nweights = \"{}\"\n", path.display())
+    });
     let toml = format!(
         "[rig]\nname = \"{rig_name}\"\n[rig.cam120]\nwidth = {}\nheight = {}\n\
-         [rig.cam60]\nwidth = {}\nheight = {}\n[ipc]\nprefix = \"{prefix}\"\n",
+         [rig.cam60]\nwidth = {}\nheight = {}\n[ipc]\nprefix = \"{prefix}\"\n{model}",
         CAM120.0, CAM120.1, CAM60.0, CAM60.1
     );
     let config = ServeConfig::from_toml_str(&toml, None).unwrap();
@@ -88,7 +125,8 @@ fn serving_frame_pairs_allocates_no_frame_or_label_sized_buffer() {
         let (header, payload) = valid_pair(sequence, rng);
         sensor.publish(header, &payload);
         for camera in CameraId::ALL {
-            planner.receive(camera, sequence);
+            let (header, _) = planner.receive(camera, sequence);
+            assert_eq!(header.mode, mode.code(), "{camera} map of pair {sequence}");
         }
     };
 

@@ -10,8 +10,9 @@ use semshare_service::config::{ConfigOverrides, ServeConfig};
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Shape, Tensor};
 use semshare_service::flo::write_flo;
-use semshare_service::image::{read_rgb_png, write_label_png, write_overlay_png};
+use semshare_service::image::{RgbImage, read_rgb_png, write_label_png, write_overlay_png};
 use semshare_service::model::LrasppMobileNetV3;
+use semshare_service::model::dual::{DualModel, FlowKind};
 use semshare_service::model::pwcnet::{self, PwcNet};
 use semshare_service::pipeline::{self, DaemonExitCode, Shutdown};
 use signal_hook::consts::{SIGINT, SIGTERM};
@@ -30,7 +31,9 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run a network offline: segmentation of one PNG (`--model lraspp`: logits, labels,
-    /// overlay) or optical flow between two PNGs (`--model pwcnet`: a `.flo` file).
+    /// overlay), a dual-camera model on a CAM-120 / CAM-60 pair (`--model dual`: both logit
+    /// maps, label maps and overlays) or optical flow between two PNGs (`--model pwcnet`: a
+    /// `.flo` file).
     Infer(InferArgs),
     /// Serve the rig: frame pairs in, label maps out, over iceoryx2 shared memory.
     Serve(ServeArgs),
@@ -38,7 +41,8 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
-    /// Segmentation weights (safetensors); overrides the config's `model.weights`.
+    /// Weights (safetensors): a segmentation network or a dual-camera model file; overrides
+    /// the config's `model.weights`.
     #[arg(long)]
     weights: Option<PathBuf>,
     /// A TOML config laid over the shipped defaults (`models/default.toml`).
@@ -57,39 +61,56 @@ struct ServeArgs {
 enum InferModel {
     /// torchvision's `lraspp_mobilenet_v3_large`: segmentation of `--image`.
     Lraspp,
+    /// A dual-camera model file (`semshare.mode` in its metadata): the pair `--pair CAM120
+    /// CAM60`.
+    Dual,
     /// PWC-Net with NVlabs' names (e.g. ptlflow's `pwcnet` state dict): flow of `--pair`.
     Pwcnet,
 }
 
 #[derive(Debug, clap::Args)]
 struct InferArgs {
-    /// Which network the weights are.
-    #[arg(long, value_enum, default_value_t = InferModel::Lraspp)]
-    model: InferModel,
-    /// Weights as safetensors with the PyTorch state-dict names: torchvision's
-    /// `lraspp_mobilenet_v3_large`, or an NVlabs-layout PWC-Net (its configuration — dense
-    /// connections, context network, channels, finest level — is read from the tensor shapes).
+    /// Which network the weights are; without it, a file with `semshare.mode` in its metadata
+    /// is a dual-camera model and any other a segmentation network (`lraspp`).
+    #[arg(long, value_enum)]
+    model: Option<InferModel>,
+    /// Weights as safetensors: torchvision's `lraspp_mobilenet_v3_large` state dict, a
+    /// dual-camera model file (`seg.`, `ffm60.`, `ffm120.` and its `semshare.*` metadata), or
+    /// an NVlabs-layout PWC-Net (its configuration — dense connections, context network,
+    /// channels, finest level — is read from the tensor shapes).
     #[arg(long)]
     weights: PathBuf,
     /// Input image (lraspp): 8-bit RGB or RGBA PNG.
     #[arg(long)]
     image: Option<PathBuf>,
-    /// Two images of the same size (pwcnet): the flow maps pixels of A to B.
+    /// Two images: CAM-120 then CAM-60 (dual; each at its own size), or A and B of the same
+    /// size (pwcnet: the flow maps pixels of A to B).
     #[arg(long, num_args = 2, value_names = ["A", "B"])]
     pair: Option<Vec<PathBuf>>,
-    /// Write the flow (pwcnet) at the input resolution as a Middlebury `.flo` file.
+    /// The rig a dual model shares semantics on (`semshared serve`'s TOML config; only its
+    /// `rig` tables are used, the intrinsics rescaled to the images' sizes). Default: the
+    /// shipped rig.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Write the flow at the input resolution as a Middlebury `.flo` file (pwcnet; dual models
+    /// with a flow network: CAM-60 → the homography-warped CAM-120 image).
     #[arg(long)]
     flow_out: Option<PathBuf>,
-    /// Write the head's logits (tensor `logits`, NCHW f32, 1/8 resolution) as safetensors.
+    /// Write the logits as safetensors, NCHW f32 at 1/8 resolution: tensor `logits` (lraspp),
+    /// or `logits120` and `logits60`, both cameras' final logits (dual).
     #[arg(long)]
     logits_out: Option<PathBuf>,
-    /// Write the label map (8-bit gray PNG of class indices, input resolution).
+    /// Write the label map as an 8-bit gray PNG of class indices at the input resolution
+    /// (lraspp); dual: a folder that gets `labels120.png`, `labels60.png`, `overlay120.png`
+    /// and `overlay60.png`.
     #[arg(long)]
     labels_out: Option<PathBuf>,
-    /// Write the image with the class colours blended over it (RGB PNG).
+    /// Write the image with the class colours blended over it (RGB PNG; lraspp).
     #[arg(long)]
     overlay_out: Option<PathBuf>,
-    /// After one warm-up pass, time this many more passes and print `forward_ms_median=`.
+    /// After one warm-up pass, time this many more passes and print, as the last line,
+    /// `forward_ms_median=` (lraspp, pwcnet) or `pair_ms_median=` (dual: all stages and
+    /// both label writes).
     #[arg(long, default_value_t = 0)]
     repeat: usize,
     /// Engine threads.
@@ -166,17 +187,30 @@ fn infer(args: &InferArgs) -> Result<()> {
         .num_threads(args.threads as usize)
         .build()
         .context("cannot start the engine's threads")?;
-    match args.model {
-        InferModel::Lraspp => infer_segmentation(args, isa, &pool),
-        InferModel::Pwcnet => infer_flow(args, isa, &pool),
+    let file = WeightFile::open(&args.weights)?;
+    let is_dual = file.metadata().contains_key("semshare.mode");
+    match (args.model, is_dual) {
+        (Some(InferModel::Pwcnet), _) => infer_flow(args, &file, isa, &pool),
+        (Some(InferModel::Dual) | None, true) => infer_dual(args, &file, isa, &pool),
+        (None | Some(InferModel::Lraspp), false) => infer_segmentation(args, &file, isa, &pool),
+        (Some(InferModel::Lraspp), true) => bail!(
+            "{} is a dual-camera model file (it has `semshare.mode` metadata): leave out \
+             --model or give --model dual, with --pair CAM120.png CAM60.png",
+            args.weights.display()
+        ),
+        (Some(InferModel::Dual), false) => bail!(
+            "{}: metadata `semshare.mode` is missing, so it is no dual-camera model file",
+            args.weights.display()
+        ),
     }
 }
 
-/// Runs `run` once, then `repeat` timed times, printing `forward_ms_median=` when timed.
+/// Runs `run` once, then `repeat` timed times, printing `{label}=<median ms>` when timed.
 fn run_timed<E>(
     pool: &rayon::ThreadPool,
     repeat: usize,
     threads: u16,
+    label: &str,
     mut run: impl FnMut() -> std::result::Result<(), E> + Send,
 ) -> std::result::Result<(), E>
 where
@@ -201,14 +235,116 @@ where
             min_ms = times[0],
             max_ms = times[times.len() - 1],
             threads,
-            "timed forward passes"
+            "timed passes"
         );
-        println!("forward_ms_median={median:.3}");
+        println!("{label}={median:.3}");
     }
     Ok(())
 }
 
-fn infer_flow(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> Result<()> {
+/// A PNG as the engine reads it, with the path in any error.
+fn read_image(path: &Path) -> Result<RgbImage> {
+    let image = read_rgb_png(path)?;
+    image
+        .view()
+        .with_context(|| format!("{}", path.display()))?;
+    Ok(image)
+}
+
+fn infer_dual(
+    args: &InferArgs,
+    file: &WeightFile,
+    isa: Isa,
+    pool: &rayon::ThreadPool,
+) -> Result<()> {
+    let Some([path120, path60]) = args.pair.as_deref() else {
+        bail!("a dual-camera model needs --pair CAM120.png CAM60.png");
+    };
+    if args.image.is_some() || args.overlay_out.is_some() {
+        bail!(
+            "--image and --overlay-out are for --model lraspp; a dual model reads --pair and \
+             writes both overlays into the --labels-out folder"
+        );
+    }
+    let model = DualModel::from_file(file)?;
+    if args.flow_out.is_some() {
+        match model.flow() {
+            FlowKind::None => bail!(
+                "--flow-out: {} has no flow network (metadata `semshare.flow` = \"none\", or \
+                 mode {}: stage I alone), so there is no flow to write",
+                args.weights.display(),
+                model.mode()
+            ),
+        }
+    }
+    let rig = ServeConfig::load(args.config.as_deref(), &ConfigOverrides::default())?.geometry;
+    let cam120 = read_image(path120)?;
+    let cam60 = read_image(path60)?;
+    let size = |image: &RgbImage| (image.width as u32, image.height as u32);
+    let mut ws = model
+        .workspace(&rig, size(&cam120), size(&cam60))
+        .context("cannot plan the sharing module for these image sizes on this rig")?;
+    let (view120, view60) = (cam120.view()?, cam60.view()?);
+    let mut labels120 = vec![0u8; cam120.width * cam120.height];
+    let mut labels60 = vec![0u8; cam60.width * cam60.height];
+    tracing::info!(
+        mode = %model.mode(),
+        ffm = ?model.ffm_kinds(),
+        cam120 = format_args!("{}×{}", cam120.width, cam120.height),
+        cam60 = format_args!("{}×{}", cam60.width, cam60.height),
+        "dual-camera model loaded"
+    );
+    run_timed(pool, args.repeat, args.threads, "pair_ms_median", || {
+        model.forward(isa, view120, view60, &mut ws);
+        model.write_labels(
+            isa,
+            &ws.join,
+            &mut labels120,
+            cam120.width,
+            &mut labels60,
+            cam60.width,
+        );
+        Ok::<(), std::convert::Infallible>(())
+    })?;
+
+    if let Some(path) = &args.logits_out {
+        let (logits120, shape120) = ws.logits120();
+        let (logits60, shape60) = ws.logits60();
+        write_logits(
+            path,
+            &[
+                ("logits120", logits120, shape120),
+                ("logits60", logits60, shape60),
+            ],
+        )?;
+    }
+    if let Some(dir) = &args.labels_out {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create the folder {}", dir.display()))?;
+        write_label_png(
+            dir.join("labels120.png"),
+            &labels120,
+            cam120.width,
+            cam120.height,
+        )?;
+        write_label_png(
+            dir.join("labels60.png"),
+            &labels60,
+            cam60.width,
+            cam60.height,
+        )?;
+        write_overlay_png(dir.join("overlay120.png"), &cam120, &labels120)?;
+        write_overlay_png(dir.join("overlay60.png"), &cam60, &labels60)?;
+    }
+    Ok(())
+}
+
+fn infer_flow(
+    args: &InferArgs,
+    file: &WeightFile,
+    isa: Isa,
+    pool: &rayon::ThreadPool,
+) -> Result<()> {
     let Some([path_a, path_b]) = args.pair.as_deref() else {
         bail!("--model pwcnet needs --pair A.png B.png");
     };
@@ -216,13 +352,16 @@ fn infer_flow(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> Result<()
         || args.logits_out.is_some()
         || args.labels_out.is_some()
         || args.overlay_out.is_some()
+        || args.config.is_some()
     {
-        bail!("--image, --logits-out, --labels-out and --overlay-out are for --model lraspp");
+        bail!(
+            "--image, --logits-out, --labels-out, --overlay-out and --config are for a \
+             segmentation or dual-camera model"
+        );
     }
-    let file = WeightFile::open(&args.weights)?;
-    let config = pwcnet::detect_config(&file)?;
+    let config = pwcnet::detect_config(file)?;
     tracing::info!(?config, "PWC-Net configuration read from the weights");
-    let model = PwcNet::from_file(&file, &config)?;
+    let model = PwcNet::from_file(file, &config)?;
     let a = read_rgb_png(path_a)?;
     let b = read_rgb_png(path_b)?;
     let view_a = a.view().with_context(|| format!("{}", path_a.display()))?;
@@ -239,7 +378,7 @@ fn infer_flow(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> Result<()
         );
     }
     let mut ws = model.flow_workspace(a.height, a.width);
-    run_timed(pool, args.repeat, args.threads, || {
+    run_timed(pool, args.repeat, args.threads, "forward_ms_median", || {
         model.flow_rgb8(isa, view_a, view_b, &mut ws).map(|_| ())
     })?;
     if let Some(path) = &args.flow_out {
@@ -248,15 +387,19 @@ fn infer_flow(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> Result<()
     Ok(())
 }
 
-fn infer_segmentation(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> Result<()> {
+fn infer_segmentation(
+    args: &InferArgs,
+    file: &WeightFile,
+    isa: Isa,
+    pool: &rayon::ThreadPool,
+) -> Result<()> {
     let Some(image_path) = &args.image else {
         bail!("--model lraspp needs --image");
     };
-    if args.pair.is_some() || args.flow_out.is_some() {
-        bail!("--pair and --flow-out are for --model pwcnet");
+    if args.pair.is_some() || args.flow_out.is_some() || args.config.is_some() {
+        bail!("--pair, --flow-out and --config are for a dual-camera model file or --model pwcnet");
     }
-    let file = WeightFile::open(&args.weights)?;
-    let model = LrasppMobileNetV3::from_file(&file)?;
+    let model = LrasppMobileNetV3::from_file(file)?;
     let image = read_rgb_png(image_path)?;
     let view = image
         .view()
@@ -264,13 +407,13 @@ fn infer_segmentation(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> R
 
     let mut ws = model.workspace(image.height, image.width);
     let mut labels = vec![0u8; image.width * image.height];
-    run_timed(pool, args.repeat, args.threads, || {
+    run_timed(pool, args.repeat, args.threads, "forward_ms_median", || {
         model.segment(isa, view, &mut ws, &mut labels, image.width)
     })?;
 
     if let Some(path) = &args.logits_out {
         let (logits, shape) = ws.logits();
-        write_logits(path, logits, shape)?;
+        write_logits(path, &[("logits", logits, shape)])?;
     }
     if let Some(path) = &args.labels_out {
         write_label_png(path, &labels, image.width, image.height)?;
@@ -281,18 +424,33 @@ fn infer_segmentation(args: &InferArgs, isa: Isa, pool: &rayon::ThreadPool) -> R
     Ok(())
 }
 
-fn write_logits(path: &Path, logits: &[f32], shape: Shape) -> Result<()> {
-    let nchw = Tensor::from_vec(shape, logits.to_vec()).to_nchw();
-    let bytes: Vec<u8> = nchw.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let view = safetensors::tensor::TensorView::new(
-        safetensors::Dtype::F32,
-        vec![1, shape.c, shape.h, shape.w],
-        &bytes,
-    )?;
+/// Writes each `(name, NHWC logits, shape)` as an NCHW f32 tensor `[1, c, h, w]` of one
+/// safetensors file.
+fn write_logits(path: &Path, tensors: &[(&str, &[f32], Shape)]) -> Result<()> {
     if path.as_os_str().is_empty() {
         bail!("--logits-out is empty");
     }
-    safetensors::serialize_to_file([("logits", view)], None, path)
+    let bytes: Vec<(&str, Shape, Vec<u8>)> = tensors
+        .iter()
+        .map(|&(name, logits, shape)| {
+            let nchw = Tensor::from_vec(shape, logits.to_vec()).to_nchw();
+            (
+                name,
+                shape,
+                nchw.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            )
+        })
+        .collect();
+    let mut views = Vec::with_capacity(bytes.len());
+    for (name, shape, data) in &bytes {
+        let view = safetensors::tensor::TensorView::new(
+            safetensors::Dtype::F32,
+            vec![1, shape.c, shape.h, shape.w],
+            data,
+        )?;
+        views.push((*name, view));
+    }
+    safetensors::serialize_to_file(views, None, path)
         .with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
 }

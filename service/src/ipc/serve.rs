@@ -8,16 +8,16 @@ use crossbeam_channel::{Receiver, Sender};
 use iceoryx2::prelude::*;
 use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 use semshare_proto::{
-    CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, LABEL_MAP_MAGIC, LABEL_MAP_VERSION,
-    LabelMapHeader, RejectedFrameEvent, StatusHeartbeat, ValidatedFramePair, WakeEvent,
-    monotonic_now_ns,
+    CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, InferenceMode, LABEL_MAP_MAGIC,
+    LABEL_MAP_VERSION, LabelMapHeader, RejectedFrameEvent, StatusHeartbeat, ValidatedFramePair,
+    WakeEvent, monotonic_now_ns,
 };
 
 use super::{DaemonPorts, FrameBytes, FrameSample, Ipc, LabelBuffer, LabelLoan};
 use crate::config::ServeConfig;
 use crate::pipeline::{
-    BranchFailure, BranchJob, BranchReport, ImagePlacement, PAIRS_IN_FLIGHT, PairDone,
-    PipelineAlarm, ServeError, Shutdown,
+    BranchJob, BranchReport, ImagePlacement, JoinInput, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm,
+    ServeError, Shutdown,
 };
 
 /// How often the loop looks at the shutdown flag when nothing else wakes it.
@@ -34,12 +34,17 @@ pub struct ServeContext<'a> {
     pub ports: &'a DaemonPorts,
     /// `model_id` of every label map.
     pub model_id: u64,
+    /// The mode of the weights, in every label map and heartbeat.
+    pub mode: InferenceMode,
     /// Stop request.
     pub shutdown: &'a Shutdown,
     /// Readable when the join stage finished a pair.
     pub waker: StreamingSocket,
     /// Jobs for the CAM-120 and CAM-60 branches.
     pub jobs: [Sender<BranchJob>; 2],
+    /// Dual models: the join stage, which gets the label buffers (it writes both maps);
+    /// `None` for a plain segmentation file, whose branches get them.
+    pub labels_to_join: Option<Sender<JoinInput>>,
     /// Pairs the join stage finished.
     pub done: Receiver<PairDone>,
     /// Raised when a pipeline thread panicked.
@@ -89,7 +94,7 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServeError> {
 
     let start_ns = monotonic_now_ns();
     let mut daemon = Daemon {
-        heartbeat: StatusHeartbeat::new(start_ns, ctx.config.mode.code()),
+        heartbeat: StatusHeartbeat::new(start_ns, ctx.mode.code()),
         ctx: &ctx,
         slots: Default::default(),
         awaiting_labels: VecDeque::with_capacity(PAIRS_IN_FLIGHT),
@@ -101,7 +106,7 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServeError> {
     tracing::info!(
         rig = %daemon.ctx.config.rig,
         prefix = %daemon.ctx.config.prefix,
-        mode = daemon.ctx.config.mode.name(),
+        mode = daemon.ctx.mode.name(),
         schedule = daemon.ctx.config.schedule.name(),
         "ready"
     );
@@ -295,6 +300,7 @@ impl Daemon<'_> {
         // holders of the handle) finished with it.
         let frame = unsafe { FrameBytes::new(payload) };
         let images = CameraId::ALL.map(|camera| ImagePlacement::from(pair.image(camera)));
+        let forwards = [images.clone(), images];
         // Stored before the branches get the handle: on a fatal error the sample is abandoned
         // with the slot, never released under a reader.
         self.slots[slot] = Some(InFlight {
@@ -303,8 +309,15 @@ impl Daemon<'_> {
             receive_ns,
             labels: None,
         });
-        for (camera, image) in CameraId::ALL.into_iter().zip(images) {
-            self.send_job(camera, BranchJob::Forward { slot, frame, image })?;
+        for (camera, images) in CameraId::ALL.into_iter().zip(forwards) {
+            self.send_job(
+                camera,
+                BranchJob::Forward {
+                    slot,
+                    frame,
+                    images,
+                },
+            )?;
         }
         if self.labels_holder.is_none() {
             self.hand_out_labels(slot)
@@ -317,14 +330,26 @@ impl Daemon<'_> {
     /// Hands `job` to `camera`'s branch; a branch that is gone stops the daemon.
     fn send_job(&self, camera: CameraId, job: BranchJob) -> Result<(), ServeError> {
         // Never blocks: per branch at most `Forward` + labels of one pair and `Forward` of the
-        // next are queued, within the channel's capacity.
+        // next are queued (dual models: the `Forward`s of both pairs), within the channel's
+        // capacity.
         self.ctx.jobs[camera.index()].send(job).map_err(|_| {
             tracing::error!(%camera, "branch thread is gone");
             ServeError::PipelineStopped("branch")
         })
     }
 
-    /// Loans both label samples of `slot` and hands their buffers to the branches.
+    /// Hands `input` to the join stage; a join that is gone stops the daemon.
+    fn send_to_join(&self, join: &Sender<JoinInput>, input: JoinInput) -> Result<(), ServeError> {
+        // Never blocks: per pair in flight at most two reports and one labels message are
+        // queued, within the channel's capacity of three per pair.
+        join.send(input).map_err(|_| {
+            tracing::error!("the join stage is gone");
+            ServeError::PipelineStopped("join")
+        })
+    }
+
+    /// Loans both label samples of `slot` and hands their buffers to whoever writes them: the
+    /// branches (plain segmentation files) or the join stage (dual models).
     fn hand_out_labels(&mut self, slot: usize) -> Result<(), ServeError> {
         let loan = |camera: CameraId| {
             let publisher = &self.ctx.ports.labels[camera.index()].publisher;
@@ -337,6 +362,9 @@ impl Daemon<'_> {
                 .ok()
         };
         let (Some(cam120), Some(cam60)) = (loan(CameraId::Cam120), loan(CameraId::Cam60)) else {
+            if let Some(join) = &self.ctx.labels_to_join {
+                return self.send_to_join(join, JoinInput::Discard { slot });
+            }
             for camera in CameraId::ALL {
                 self.send_job(camera, BranchJob::Discard { slot })?;
             }
@@ -346,14 +374,23 @@ impl Daemon<'_> {
         let buffers = loans.each_mut().map(|loan| {
             // SAFETY: each loan is stored in `self.slots[slot]` right below (moving the loan
             // does not move its payload, which lives in shared memory) and neither read nor
-            // written by this thread until the pair's `PairDone` shows the branch dropped the
-            // buffer.
+            // written by this thread until the pair's `PairDone` shows the branch or the join
+            // stage dropped the buffer.
             unsafe { LabelBuffer::new(loan.payload_mut()) }
         });
         if let Some(in_flight) = &mut self.slots[slot] {
             in_flight.labels = Some(loans);
         }
         self.labels_holder = Some(slot);
+        if let Some(join) = &self.ctx.labels_to_join {
+            return self.send_to_join(
+                join,
+                JoinInput::Labels {
+                    slot,
+                    labels: buffers,
+                },
+            );
+        }
         for (camera, labels) in CameraId::ALL.into_iter().zip(buffers) {
             self.send_job(camera, BranchJob::WriteLabels { slot, labels })?;
         }
@@ -393,20 +430,12 @@ impl Daemon<'_> {
                 let camera = report.camera;
                 match report.result {
                     Ok(()) => {
-                        if self.publish_labels(loan, &pair, &report, receive_ns) {
+                        if self.publish_labels(loan, &pair, &report, receive_ns, done.join_end_ns) {
                             published += 1;
                         }
                     }
                     Err(failure) => {
-                        let reason = match failure {
-                            BranchFailure::Image(err) => err.to_string(),
-                            BranchFailure::Segment(err) => err.to_string(),
-                            BranchFailure::Discarded => "no label sample".into(),
-                            BranchFailure::Panicked(message) => {
-                                format!("the branch panicked: {message}")
-                            }
-                        };
-                        tracing::error!(%camera, sequence = pair.sequence(), "no labels: {reason}");
+                        tracing::error!(%camera, sequence = pair.sequence(), "no labels: {failure}");
                     }
                 }
             }
@@ -428,13 +457,15 @@ impl Daemon<'_> {
         pair: &ValidatedFramePair,
         report: &BranchReport,
         receive_ns: u64,
+        join_end_ns: Option<u64>,
     ) -> bool {
         let camera = report.camera;
         let image = pair.image(camera);
         // Each stamp is clamped to the one before: the contract promises non-decreasing stamps.
         let inference_start_ns = report.inference_start_ns.max(receive_ns);
         let branch_end_ns = report.branch_end_ns.max(inference_start_ns);
-        let join_end_ns = branch_end_ns;
+        // Plain segmentation files share nothing: their join ends with the branch.
+        let join_end_ns = join_end_ns.unwrap_or(branch_end_ns).max(branch_end_ns);
         *loan.user_header_mut() = LabelMapHeader {
             magic: LABEL_MAP_MAGIC,
             version: LABEL_MAP_VERSION,
@@ -448,14 +479,14 @@ impl Daemon<'_> {
             width: image.width() as u32,
             height: image.height() as u32,
             class_table_id: CLASS_TABLE_ID,
-            mode: self.ctx.config.mode.code(),
+            mode: self.ctx.mode.code(),
             flags: 0,
             branch_end_timestamp_ns: branch_end_ns,
             join_end_timestamp_ns: join_end_ns,
         };
-        // SAFETY: the branch wrote every byte of the payload (`write_labels` covers
-        // `width·height` bytes at row stride `width`, exactly the loaned length) before its
-        // report reached this thread through the join stage.
+        // SAFETY: the branch or the join stage wrote every byte of the payload (the label
+        // writes cover `width·height` bytes at row stride `width`, exactly the loaned length)
+        // before the pair's `PairDone` reached this thread.
         let sample = unsafe { loan.assume_init() };
         let ports = &self.ctx.ports.labels[camera.index()];
         if let Err(err) = sample.send() {

@@ -1,38 +1,51 @@
-//! A branch: the segmentation network on one camera, with its own workspace and its own rayon
-//! pool (the kernels parallelise inside whatever pool is installed). Pipelined, each branch has
-//! a thread; serial, one thread runs both branches in turn.
+//! A branch of a plain segmentation file: the whole network on one camera, with its own
+//! workspace and its own rayon pool (the kernels parallelise inside whatever pool is
+//! installed), writing that camera's labels itself. Pipelined, each branch has a thread;
+//! serial, one thread runs both branches in turn ([`run_branch`] and [`run_serial`] serve the
+//! dual-camera branches of `dual_branch` too).
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use crossbeam_channel::{Receiver, Sender};
 use semshare_proto::{CameraId, monotonic_now_ns};
 
-use super::{BranchFailure, BranchJob, BranchReport};
+use super::{BranchFailure, BranchJob, BranchReport, JoinInput, StageWarmUpError};
 use crate::engine::{CameraImage, Isa, Rgb8Image};
 use crate::model::LrasppMobileNetV3;
-use crate::model::lraspp::{SegmentError, SegmentationWorkspace};
+use crate::model::lraspp::SegmentationWorkspace;
 
-/// A branch could not start.
-#[derive(Debug, thiserror::Error)]
-pub enum BranchWarmUpError {
-    /// Its thread pool could not be built.
-    #[error("{camera} branch: cannot start {threads} engine thread(s): {reason}")]
-    ThreadPool {
-        /// The branch.
-        camera: CameraId,
-        /// Threads asked for.
-        threads: usize,
-        /// rayon's error.
-        reason: String,
-    },
-    /// The warm-up pass failed.
-    #[error("{camera} branch: warm-up pass failed: {source}")]
-    WarmUp {
-        /// The branch.
-        camera: CameraId,
-        /// The engine's error.
-        source: SegmentError,
-    },
+/// A branch thread's work: one camera's part of each pair.
+pub trait BranchWorker {
+    /// The branch's camera.
+    fn camera(&self) -> CameraId;
+
+    /// Runs `job`; returns the report of a finished part of a pair.
+    fn handle(&mut self, job: BranchJob) -> Option<BranchReport>;
+}
+
+/// The stage name of `camera`'s branch, for logs and warm-up errors.
+pub fn stage_name(camera: CameraId) -> &'static str {
+    match camera {
+        CameraId::Cam120 => "cam120 branch",
+        CameraId::Cam60 => "cam60 branch",
+    }
+}
+
+/// Builds a rayon pool of `threads` engine threads for `stage`, its threads named after `tag`.
+pub fn engine_pool(
+    stage: &'static str,
+    tag: &'static str,
+    threads: usize,
+) -> Result<rayon::ThreadPool, StageWarmUpError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(move |i| format!("engine-{tag}-{i}"))
+        .build()
+        .map_err(|err| StageWarmUpError::ThreadPool {
+            stage,
+            threads,
+            reason: err.to_string(),
+        })
 }
 
 /// What a branch runs.
@@ -75,17 +88,9 @@ impl std::fmt::Debug for Branch<'_> {
 
 impl<'a> Branch<'a> {
     /// Builds the pool, plans the workspace and runs one warm-up pass on a black image.
-    pub fn new(setup: BranchSetup<'a>) -> Result<Branch<'a>, BranchWarmUpError> {
+    pub fn new(setup: BranchSetup<'a>) -> Result<Branch<'a>, StageWarmUpError> {
         let camera = setup.camera;
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(setup.threads)
-            .thread_name(move |i| format!("engine-{camera}-{i}"))
-            .build()
-            .map_err(|err| BranchWarmUpError::ThreadPool {
-                camera,
-                threads: setup.threads,
-                reason: err.to_string(),
-            })?;
+        let pool = engine_pool(stage_name(camera), camera.name(), setup.threads)?;
         let (width, height) = (setup.width, setup.height);
         let mut ws = setup.model.workspace(height, width);
         let image = vec![0u8; 3 * width * height];
@@ -96,7 +101,7 @@ impl<'a> Branch<'a> {
                 .model
                 .segment(setup.isa, view, &mut ws, &mut labels, width)
         })
-        .map_err(|source| BranchWarmUpError::WarmUp { camera, source })?;
+        .map_err(|source| StageWarmUpError::WarmUp { camera, source })?;
         Ok(Branch {
             setup,
             pool,
@@ -107,16 +112,16 @@ impl<'a> Branch<'a> {
         })
     }
 
-    /// The branch's camera.
-    pub fn camera(&self) -> CameraId {
-        self.setup.camera
-    }
-
     /// Runs `job`; returns the report of a finished pair (after `WriteLabels` or `Discard`).
-    pub fn handle(&mut self, job: BranchJob) -> Option<BranchReport> {
+    fn handle_job(&mut self, job: BranchJob) -> Option<BranchReport> {
         let camera = self.setup.camera;
         match job {
-            BranchJob::Forward { slot, frame, image } => {
+            BranchJob::Forward {
+                slot,
+                frame,
+                images,
+            } => {
+                let image = &images[camera.index()];
                 let inference_start_ns = monotonic_now_ns();
                 let result = CameraImage::new(
                     image.format,
@@ -149,6 +154,7 @@ impl<'a> Branch<'a> {
                     inference_start_ns,
                     branch_end_ns,
                     result,
+                    workspace: None,
                 })
             }
             BranchJob::Discard { slot } => {
@@ -159,6 +165,7 @@ impl<'a> Branch<'a> {
                     inference_start_ns,
                     branch_end_ns,
                     result: Err(BranchFailure::Discarded),
+                    workspace: None,
                 })
             }
         }
@@ -206,8 +213,18 @@ impl<'a> Branch<'a> {
     }
 }
 
+impl BranchWorker for Branch<'_> {
+    fn camera(&self) -> CameraId {
+        self.setup.camera
+    }
+
+    fn handle(&mut self, job: BranchJob) -> Option<BranchReport> {
+        self.handle_job(job)
+    }
+}
+
 /// The text of a panic payload (`&str` or `String`; anything else is named as such).
-fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
     if let Some(text) = payload.downcast_ref::<&str>() {
         (*text).to_owned()
     } else if let Some(text) = payload.downcast_ref::<String>() {
@@ -217,29 +234,29 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
     }
 }
 
-/// Pipelined: one branch on its own thread. Warms up, reports ready, then serves `jobs` until
-/// the IPC thread drops its sender.
-pub fn run_branch(
-    setup: BranchSetup<'_>,
+/// Pipelined: one branch on its own thread. Builds it from `setup` with `make` (planning and
+/// warm-up), reports ready, then serves `jobs` until the IPC thread drops its sender.
+pub fn run_branch<S, W: BranchWorker>(
+    setup: S,
+    make: impl FnOnce(S) -> Result<W, StageWarmUpError>,
     jobs: Receiver<BranchJob>,
-    reports: Sender<BranchReport>,
-    ready: Sender<Result<CameraId, BranchWarmUpError>>,
+    reports: Sender<JoinInput>,
+    ready: Sender<Result<&'static str, StageWarmUpError>>,
 ) {
-    let camera = setup.camera;
-    let mut branch = match Branch::new(setup) {
+    let mut branch = match make(setup) {
         Ok(branch) => branch,
         Err(err) => {
             let _ = ready.send(Err(err));
             return;
         }
     };
-    if ready.send(Ok(camera)).is_err() {
+    if ready.send(Ok(stage_name(branch.camera()))).is_err() {
         return;
     }
     drop(ready);
     for job in jobs {
         if let Some(report) = branch.handle(job)
-            && reports.send(report).is_err()
+            && reports.send(JoinInput::Report(report)).is_err()
         {
             return;
         }
@@ -250,24 +267,26 @@ pub fn run_branch(
 /// thread sends every job to the CAM-120 branch and then the same kind of job to the CAM-60
 /// branch, so taking one job from each queue in turn runs CAM-120's part of a pair, then
 /// CAM-60's, never both at once. Ends when the IPC thread drops its senders.
-pub fn run_serial(
-    setups: [BranchSetup<'_>; 2],
+pub fn run_serial<S, W: BranchWorker>(
+    setups: [S; 2],
+    make: impl Fn(S) -> Result<W, StageWarmUpError>,
     jobs: [Receiver<BranchJob>; 2],
-    reports: Sender<BranchReport>,
-    ready: Sender<Result<CameraId, BranchWarmUpError>>,
+    reports: Sender<JoinInput>,
+    ready: Sender<Result<&'static str, StageWarmUpError>>,
 ) {
     let mut branches = Vec::with_capacity(2);
     for setup in setups {
-        let camera = setup.camera;
-        match Branch::new(setup) {
-            Ok(branch) => branches.push(branch),
+        match make(setup) {
+            Ok(branch) => {
+                if ready.send(Ok(stage_name(branch.camera()))).is_err() {
+                    return;
+                }
+                branches.push(branch);
+            }
             Err(err) => {
                 let _ = ready.send(Err(err));
                 return;
             }
-        }
-        if ready.send(Ok(camera)).is_err() {
-            return;
         }
     }
     drop(ready);
@@ -277,7 +296,7 @@ pub fn run_serial(
                 return;
             };
             if let Some(report) = branch.handle(job)
-                && reports.send(report).is_err()
+                && reports.send(JoinInput::Report(report)).is_err()
             {
                 return;
             }
@@ -324,7 +343,7 @@ mod tests {
         let forward = BranchJob::Forward {
             slot: 1,
             frame,
-            image: placement,
+            images: [placement.clone(), placement],
         };
         assert!(branch.handle(forward).is_none());
         // SAFETY: as above; nothing else touches `labels` until the report is back.

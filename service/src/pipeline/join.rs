@@ -1,17 +1,52 @@
-//! The join stage: where the two branches of a pair meet. The semantics sharing module will run
-//! here; in baseline mode it only pairs the branches' reports and hands the pair back to the IPC
-//! thread.
+//! The join stage: where the two branches of a pair meet.
+//!
+//! With a plain segmentation file ([`run_join`]) it only pairs the branches' reports (each
+//! branch wrote its own labels) and hands the pair back to the IPC thread. With a dual-camera
+//! model ([`run_dual_join`]) it runs the sharing module and both fusion modules
+//! ([`DualModel::join`]) on the two branch workspaces, returns them to their branches, and
+//! writes both label maps into the loaned samples.
+
+use std::collections::VecDeque;
+use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use crossbeam_channel::{Receiver, Sender};
 use iceoryx2_bb_posix::socket_pair::StreamingSocket;
+use semshare_proto::{CameraId, monotonic_now_ns};
 
-use super::{BranchReport, PAIRS_IN_FLIGHT, PairDone};
+use super::branch::{engine_pool, panic_message};
+use super::{
+    BranchFailure, BranchReport, BranchWorkspace, JoinInput, PAIRS_IN_FLIGHT, PairDone,
+    StageWarmUpError,
+};
+use crate::engine::Isa;
+use crate::ipc::LabelBuffer;
+use crate::model::dual::{Cam60Workspace, Cam120Workspace, DualModel, JoinWorkspace};
+use crate::model::rig::RigGeometry;
 
-/// Pairs reports by slot; for each complete pair sends a [`PairDone`] and writes one byte to
-/// `waker`, which wakes the IPC thread's wait set. Ends when both branches are gone.
-pub fn run_join(reports: Receiver<BranchReport>, done: Sender<PairDone>, waker: StreamingSocket) {
+/// The join stage's name, for logs and warm-up errors.
+const STAGE: &str = "join";
+
+/// Sends `pair` to the IPC thread and writes one byte to `waker`, which wakes its wait set.
+/// `false` once the IPC thread is gone.
+fn hand_back(pair: PairDone, done: &Sender<PairDone>, waker: &StreamingSocket) -> bool {
+    if done.send(pair).is_err() {
+        return false;
+    }
+    if let Err(err) = waker.try_send(&[1]) {
+        tracing::warn!(?err, "cannot wake the IPC thread");
+    }
+    true
+}
+
+/// Plain segmentation files: pairs reports by slot and hands each complete pair back. Ends
+/// when both branches and the IPC thread are gone.
+pub fn run_join(inputs: Receiver<JoinInput>, done: Sender<PairDone>, waker: StreamingSocket) {
     let mut pending: [[Option<BranchReport>; 2]; PAIRS_IN_FLIGHT] = Default::default();
-    for report in reports {
+    for input in inputs {
+        let JoinInput::Report(report) = input else {
+            tracing::error!("the join of a plain segmentation file got labels; ignored");
+            continue;
+        };
         let slot = report.slot;
         let camera = report.camera.index();
         pending[slot][camera] = Some(report);
@@ -23,13 +58,302 @@ pub fn run_join(reports: Receiver<BranchReport>, done: Sender<PairDone>, waker: 
                     cam120.expect("checked above"),
                     cam60.expect("checked above"),
                 ],
+                join_end_ns: None,
             };
-            if done.send(pair).is_err() {
+            if !hand_back(pair, &done, &waker) {
                 return;
             }
-            if let Err(err) = waker.try_send(&[1]) {
-                tracing::warn!(?err, "cannot wake the IPC thread");
+        }
+    }
+}
+
+/// What the join stage of a dual model runs.
+#[derive(Debug)]
+pub struct DualJoinSetup<'a> {
+    /// The model (shared, read-only).
+    pub model: &'a DualModel,
+    /// The kernel path.
+    pub isa: Isa,
+    /// Engine threads of the join's pool.
+    pub threads: usize,
+    /// The rig.
+    pub geometry: &'a RigGeometry,
+    /// `(width, height)` of each camera's images, in [`CameraId`] order.
+    pub sizes: [(u32, u32); 2],
+    /// Where each branch's workspaces go back, in [`CameraId`] order.
+    pub free: [Sender<BranchWorkspace>; 2],
+}
+
+/// The labels of a pair, as the IPC thread sent them.
+#[derive(Debug)]
+enum LabelsJob {
+    Write([LabelBuffer; 2]),
+    Discard,
+}
+
+/// A pair whose join ran: when, and per camera whether its labels can be written.
+#[derive(Debug)]
+struct Joined {
+    slot: usize,
+    join_end_ns: u64,
+    /// `Ok` when both branches and the join succeeded.
+    ok: bool,
+}
+
+/// The join stage of a dual model: its pool, its workspace (one pair at a time) and the pairs
+/// between their reports and their labels.
+pub struct DualJoin<'a> {
+    setup: DualJoinSetup<'a>,
+    pool: rayon::ThreadPool,
+    ws: JoinWorkspace,
+    reports: [[Option<BranchReport>; 2]; PAIRS_IN_FLIGHT],
+    labels: [Option<LabelsJob>; PAIRS_IN_FLIGHT],
+    /// Slots in the order the pairs entered the pipeline (the order of their CAM-120 reports:
+    /// the CAM-120 branch serves its jobs first in, first out, and reports every one).
+    order: VecDeque<usize>,
+    /// The pair whose final logits are in `ws`, waiting for its label buffers.
+    joined: Option<Joined>,
+}
+
+impl std::fmt::Debug for DualJoin<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DualJoin")
+            .field("threads", &self.setup.threads)
+            .field("order", &self.order)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<'a> DualJoin<'a> {
+    /// Builds the pool, plans the join workspace and runs one warm-up join and label write on
+    /// freshly planned (zero) branch workspaces, which are dropped afterwards.
+    pub fn new(setup: DualJoinSetup<'a>) -> Result<DualJoin<'a>, StageWarmUpError> {
+        let pool = engine_pool(STAGE, STAGE, setup.threads)?;
+        let [size120, size60] = setup.sizes;
+        let geometry = |source| StageWarmUpError::Geometry {
+            stage: STAGE,
+            source,
+        };
+        let model = setup.model;
+        let mut ws = model
+            .join_workspace(setup.geometry, size120, size60)
+            .map_err(geometry)?;
+        let cam120 = model.cam120_workspace(size120);
+        let cam60 = model
+            .cam60_workspace(setup.geometry, size120, size60)
+            .map_err(geometry)?;
+        let mut labels120 = vec![0u8; size120.0 as usize * size120.1 as usize];
+        let mut labels60 = vec![0u8; size60.0 as usize * size60.1 as usize];
+        let warm_up = catch_unwind(AssertUnwindSafe(|| {
+            pool.install(|| {
+                model.join(setup.isa, &cam120, &cam60, &mut ws);
+                model.write_labels(
+                    setup.isa,
+                    &ws,
+                    &mut labels120,
+                    size120.0 as usize,
+                    &mut labels60,
+                    size60.0 as usize,
+                );
+            })
+        }));
+        if let Err(payload) = warm_up {
+            return Err(StageWarmUpError::WarmUpPanicked {
+                stage: STAGE,
+                message: panic_message(payload.as_ref()),
+            });
+        }
+        Ok(DualJoin {
+            setup,
+            pool,
+            ws,
+            reports: Default::default(),
+            labels: Default::default(),
+            order: VecDeque::with_capacity(PAIRS_IN_FLIGHT),
+            joined: None,
+        })
+    }
+
+    /// Takes one input; returns the pairs it finished (at most [`PAIRS_IN_FLIGHT`]) through
+    /// `finished`. `false` once a branch's workspace channel or the IPC thread is gone.
+    fn take(&mut self, input: JoinInput, finished: &mut impl FnMut(PairDone) -> bool) -> bool {
+        match input {
+            JoinInput::Report(report) => {
+                let (slot, camera) = (report.slot, report.camera);
+                if camera == CameraId::Cam120 {
+                    self.order.push_back(slot);
+                }
+                self.reports[slot][camera.index()] = Some(report);
             }
+            JoinInput::Labels { slot, labels } => {
+                self.labels[slot] = Some(LabelsJob::Write(labels))
+            }
+            JoinInput::Discard { slot } => self.labels[slot] = Some(LabelsJob::Discard),
+        }
+        self.advance(finished)
+    }
+
+    /// Runs the oldest pair as far as its inputs allow: the join once both reports are in
+    /// (and the workspace is free), the label writes once its buffers are in; repeats while
+    /// pairs finish.
+    fn advance(&mut self, finished: &mut impl FnMut(PairDone) -> bool) -> bool {
+        while let Some(&slot) = self.order.front() {
+            if self.joined.is_none() {
+                if !self.reports[slot].iter().all(Option::is_some) {
+                    return true;
+                }
+                match self.join(slot) {
+                    Some(joined) => self.joined = Some(joined),
+                    None => return false,
+                }
+            }
+            let Some(labels) = self.labels[slot].take() else {
+                return true;
+            };
+            let joined = self.joined.take().expect("joined above");
+            debug_assert_eq!(joined.slot, slot);
+            let pair = self.write(joined, labels);
+            self.order.pop_front();
+            if !finished(pair) {
+                return false;
+            }
+        }
+        true
+    }
+
+    /// Joins the pair in `slot` (both reports are in) and returns both branch workspaces to
+    /// their branches. `None` once a branch is gone.
+    fn join(&mut self, slot: usize) -> Option<Joined> {
+        let [report120, report60] = &mut self.reports[slot];
+        let (report120, report60) = (
+            report120.as_mut().expect("both reports are in"),
+            report60.as_mut().expect("both reports are in"),
+        );
+        let ok = match (&report120.result, &report60.result) {
+            (Ok(()), Ok(())) => true,
+            (Err(_), Ok(())) => {
+                report60.result = Err(BranchFailure::OtherBranchFailed(CameraId::Cam120));
+                false
+            }
+            (Ok(()), Err(_)) => {
+                report120.result = Err(BranchFailure::OtherBranchFailed(CameraId::Cam60));
+                false
+            }
+            (Err(_), Err(_)) => false,
+        };
+        let workspaces = (report120.workspace.take(), report60.workspace.take());
+        let (Some(BranchWorkspace::Cam120(ws120)), Some(BranchWorkspace::Cam60(ws60))) = workspaces
+        else {
+            unreachable!("each dual branch reports with its own camera's workspace");
+        };
+        let ok = ok && self.contained(slot, |join| join.run_join(&ws120, &ws60));
+        let join_end_ns = monotonic_now_ns();
+        // The join read them: they go back to their branches for the next pairs.
+        let returned = self.setup.free[CameraId::Cam120.index()]
+            .send(BranchWorkspace::Cam120(ws120))
+            .is_ok()
+            && self.setup.free[CameraId::Cam60.index()]
+                .send(BranchWorkspace::Cam60(ws60))
+                .is_ok();
+        returned.then_some(Joined {
+            slot,
+            join_end_ns,
+            ok,
+        })
+    }
+
+    fn run_join(&mut self, cam120: &Cam120Workspace, cam60: &Cam60Workspace) {
+        let (model, isa) = (self.setup.model, self.setup.isa);
+        let ws = &mut self.ws;
+        self.pool.install(|| model.join(isa, cam120, cam60, ws));
+    }
+
+    /// Writes (or discards) both label maps of the joined pair and makes its [`PairDone`].
+    fn write(&mut self, joined: Joined, labels: LabelsJob) -> PairDone {
+        let slot = joined.slot;
+        match labels {
+            LabelsJob::Write(mut buffers) if joined.ok => {
+                let [width120, width60] = self.setup.sizes.map(|(width, _)| width as usize);
+                self.contained(slot, |join| {
+                    let (model, isa, ws) = (join.setup.model, join.setup.isa, &join.ws);
+                    let [labels120, labels60] = &mut buffers;
+                    join.pool.install(|| {
+                        model.write_labels_120(isa, ws, labels120.bytes_mut(), width120);
+                        model.write_labels_60(isa, ws, labels60.bytes_mut(), width60);
+                    });
+                });
+            }
+            LabelsJob::Write(_) => {}
+            LabelsJob::Discard => {
+                for report in self.reports[slot].iter_mut().flatten() {
+                    report.result = Err(BranchFailure::Discarded);
+                }
+            }
+        }
+        let [cam120, cam60] = std::mem::take(&mut self.reports[slot]);
+        PairDone {
+            slot,
+            reports: [
+                cam120.expect("both reports are in"),
+                cam60.expect("both reports are in"),
+            ],
+            join_end_ns: Some(joined.join_end_ns),
+        }
+    }
+
+    /// Runs `work` on the join; a panic (an engine bug) is caught and logged, the join
+    /// workspace is planned afresh and both cameras of the pair in `slot` fail. `true` when
+    /// `work` returned.
+    fn contained(&mut self, slot: usize, work: impl FnOnce(&mut DualJoin<'a>)) -> bool {
+        let outcome = catch_unwind(AssertUnwindSafe(|| work(self)));
+        let Err(payload) = outcome else {
+            return true;
+        };
+        let message = panic_message(payload.as_ref());
+        tracing::error!(
+            "join stage panicked: {message}; workspace re-planned, the pair has no labels"
+        );
+        let [size120, size60] = self.setup.sizes;
+        match self
+            .setup
+            .model
+            .join_workspace(self.setup.geometry, size120, size60)
+        {
+            Ok(ws) => self.ws = ws,
+            Err(err) => tracing::error!("cannot re-plan the join workspace: {err}"),
+        }
+        for report in self.reports[slot].iter_mut().flatten() {
+            report.result = Err(BranchFailure::JoinPanicked(message.clone()));
+        }
+        false
+    }
+}
+
+/// Dual models: builds the join stage, reports ready, then joins pairs and hands each back to
+/// the IPC thread. Ends when both branches and the IPC thread are gone, or a branch or the IPC
+/// thread stops taking what the join hands back.
+pub fn run_dual_join(
+    setup: DualJoinSetup<'_>,
+    inputs: Receiver<JoinInput>,
+    done: Sender<PairDone>,
+    waker: StreamingSocket,
+    ready: Sender<Result<&'static str, StageWarmUpError>>,
+) {
+    let mut join = match DualJoin::new(setup) {
+        Ok(join) => join,
+        Err(err) => {
+            let _ = ready.send(Err(err));
+            return;
+        }
+    };
+    if ready.send(Ok(STAGE)).is_err() {
+        return;
+    }
+    drop(ready);
+    let mut finished = |pair: PairDone| hand_back(pair, &done, &waker);
+    for input in inputs {
+        if !join.take(input, &mut finished) {
+            return;
         }
     }
 }

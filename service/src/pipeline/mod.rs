@@ -1,15 +1,26 @@
 //! `semshared serve`: the startup sequence, and the two-branch pipeline it runs.
 //!
 //! ```text
-//! IPC thread ──BranchJob (cap 2)──► CAM-120 branch ──BranchReport──┐
-//!     │      ──BranchJob (cap 2)──► CAM-60 branch  ──BranchReport──┤ (cap 4)
-//!     ▲                                                            ▼
-//!     └──────────── PairDone (cap 2) + one byte on the waker ◄── join stage
+//! IPC thread ──BranchJob (cap 2)──► CAM-120 branch ──JoinInput::Report──┐
+//!     │      ──BranchJob (cap 2)──► CAM-60 branch  ──JoinInput::Report──┤ (cap 6)
+//!     │      ──JoinInput::Labels / Discard (dual models) ───────────────┤
+//!     ▲                                                                 ▼
+//!     └──────────── PairDone (cap 2) + one byte on the waker ◄───── join stage
 //! ```
+//! What runs where depends on the weights file ([`ServedModel`]):
+//! - a plain segmentation file: each branch runs the whole network on its camera and writes
+//!   that camera's labels itself ([`branch::Branch`]); the join only pairs the reports;
+//! - a dual-camera file ([`DualModel`]): the CAM-120 branch runs
+//!   [`DualModel::forward_cam120`], the CAM-60 branch [`DualModel::forward_cam60`] (it reads
+//!   the pair's CAM-120 image too), each into a workspace box it takes from its pool of free
+//!   ones and hands to the join stage inside its report; the join runs [`DualModel::join`],
+//!   sends the boxes back, and writes both label maps into the loaned samples
+//!   ([`dual_branch::DualBranch`], [`join::DualJoin`]).
+//!
 //! With `threads.schedule = "serial"` one thread takes the place of both branches and runs
 //! CAM-120's job, then CAM-60's ([`branch::run_serial`]); queues and join stay as drawn.
 //!
-//! A panic inside a network call is caught in its branch: the pair goes without labels and the
+//! A panic inside a network call is caught in its stage: the pair goes without labels and the
 //! next is served. A pipeline thread that dies anyway raises the [`PipelineAlarm`], and the IPC
 //! thread stops the daemon with [`DaemonExitCode::Runtime`] instead of waiting forever.
 //!
@@ -19,15 +30,18 @@
 //! draws the whole picture.
 
 mod branch;
+mod dual_branch;
 mod join;
 
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use crossbeam_channel::bounded;
+use crossbeam_channel::{Receiver, Sender, bounded};
 use iceoryx2_bb_posix::socket_pair::StreamingSocket;
-use semshare_proto::{CameraId, PixelFormat, ValidatedImage};
+use semshare_proto::{
+    CLASS_TABLE_ID, CLASSES, CameraId, InferenceMode, PixelFormat, ValidatedImage,
+};
 use sha2::{Digest, Sha256};
 
 use crate::config::{Schedule, ServeConfig};
@@ -35,10 +49,12 @@ use crate::engine::Isa;
 use crate::engine::isa::IsaSelectError;
 use crate::engine::weights::{WeightFile, WeightLoadError};
 use crate::ipc::{self, DaemonPorts, FrameBytes, IpcSetupError, LabelBuffer, ShmCheckError};
+use crate::model::dual::{
+    Cam60Workspace, Cam120Workspace, DualMode, DualModel, DualModelLoadError,
+};
 use crate::model::lraspp::SegmentError;
+use crate::model::rig::RigGeometryError;
 use crate::model::{LrasppMobileNetV3, ModelLoadError};
-
-pub use branch::BranchWarmUpError;
 
 /// Frame pairs in the pipeline at once: one in the join stage while the next is in the
 /// branches. Equal to the frames service's `subscriber_max_borrowed_samples`.
@@ -107,6 +123,40 @@ pub enum ServeError {
     /// The weights do not build the segmentation network.
     #[error("cannot load the segmentation network: {0}")]
     Model(#[from] ModelLoadError),
+    /// The weights are a dual-camera model file that does not describe a model this build
+    /// runs (the error names the metadata key or tensor).
+    #[error("cannot load the dual-camera model: {0}")]
+    DualModel(#[from] DualModelLoadError),
+    /// The weights' class count is not that of the label maps' class table.
+    #[error(
+        "{path}: `{key}` gives {classes} classes, but label maps carry class table \
+         {CLASS_TABLE_ID} of {} classes",
+        CLASSES.len()
+    )]
+    ClassTable {
+        /// The weights file.
+        path: String,
+        /// The metadata key or tensor that fixes the class count.
+        key: &'static str,
+        /// Classes the weights have.
+        classes: usize,
+    },
+    /// The config's `inference.mode` is not the mode of the weights file.
+    #[error(
+        "config key `inference.mode` asks for {expected:?}, but the weights {path} are {found:?} \
+         ({source_key})"
+    )]
+    ModeMismatch {
+        /// The weights file.
+        path: String,
+        /// The config's mode.
+        expected: &'static str,
+        /// The file's mode.
+        found: &'static str,
+        /// Where the file's mode comes from: its `semshare.mode` metadata, or a plain
+        /// segmentation file (baseline).
+        source_key: &'static str,
+    },
     /// `/dev/shm` is too small.
     #[error(transparent)]
     SharedMemory(#[from] ShmCheckError),
@@ -116,9 +166,9 @@ pub enum ServeError {
     /// The waker socket pair could not be made.
     #[error("cannot create the pipeline's waker socket pair: {0}")]
     Waker(String),
-    /// A branch failed to start or warm up.
+    /// A branch or the join stage failed to start or warm up.
     #[error(transparent)]
-    BranchWarmUp(#[from] BranchWarmUpError),
+    WarmUp(#[from] StageWarmUpError),
     /// The iceoryx2 wait set failed while serving.
     #[error("the wait set failed: {0}")]
     WaitSet(String),
@@ -170,34 +220,37 @@ impl From<&ValidatedImage> for ImagePlacement {
     }
 }
 
-/// Work for one branch thread. Per branch the jobs alternate `Forward`, then `WriteLabels` or
-/// `Discard`, for the same slot.
+/// Work for one branch thread. With a plain segmentation file the jobs of a branch alternate
+/// `Forward`, then `WriteLabels` or `Discard`, for the same slot; with a dual-camera model a
+/// branch only gets `Forward` (the join stage writes the labels).
 #[derive(Debug)]
 pub enum BranchJob {
-    /// Run the network on this camera's image of the pair in `slot`.
+    /// Run the branch's network on the pair in `slot`.
     Forward {
         /// In-flight slot of the pair.
         slot: usize,
         /// The pair's payload.
         frame: FrameBytes,
-        /// This camera's image in it.
-        image: ImagePlacement,
+        /// Both cameras' images in it, in [`CameraId`] order (the CAM-60 branch of a dual
+        /// model reads the CAM-120 image too).
+        images: [ImagePlacement; 2],
     },
-    /// Write the labels of the last `Forward` into the loaned sample.
+    /// Write the labels of the last `Forward` into the loaned sample (plain segmentation files).
     WriteLabels {
         /// In-flight slot of the pair.
         slot: usize,
         /// The loaned label sample's payload.
         labels: LabelBuffer,
     },
-    /// No label sample could be loaned: report the pair done without labels.
+    /// No label sample could be loaned: report the pair done without labels (plain
+    /// segmentation files).
     Discard {
         /// In-flight slot of the pair.
         slot: usize,
     },
 }
 
-/// Why a branch produced no labels for a pair.
+/// Why a camera's map of a pair was not written.
 #[derive(Debug)]
 pub enum BranchFailure {
     /// The image does not fit its bytes (ruled out by validation).
@@ -208,6 +261,37 @@ pub enum BranchFailure {
     Discarded,
     /// The network call panicked (an engine bug); the branch planned a fresh workspace.
     Panicked(String),
+    /// The other camera's branch failed, so the pair could not be joined.
+    OtherBranchFailed(CameraId),
+    /// The join stage panicked (an engine bug); it planned a fresh workspace.
+    JoinPanicked(String),
+}
+
+impl std::fmt::Display for BranchFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            BranchFailure::Image(err) => write!(f, "{err}"),
+            BranchFailure::Segment(err) => write!(f, "{err}"),
+            BranchFailure::Discarded => f.write_str("no label sample"),
+            BranchFailure::Panicked(message) => write!(f, "the branch panicked: {message}"),
+            BranchFailure::OtherBranchFailed(camera) => {
+                write!(f, "the {camera} branch failed, so the pair was not joined")
+            }
+            BranchFailure::JoinPanicked(message) => {
+                write!(f, "the join stage panicked: {message}")
+            }
+        }
+    }
+}
+
+/// A dual-camera branch's workspace, travelling with its report to the join stage and back to
+/// its branch once the join has read it.
+#[derive(Debug)]
+pub enum BranchWorkspace {
+    /// The CAM-120 branch's.
+    Cam120(Box<Cam120Workspace>),
+    /// The CAM-60 branch's.
+    Cam60(Box<Cam60Workspace>),
 }
 
 /// A branch finished its part of a pair.
@@ -221,8 +305,32 @@ pub struct BranchReport {
     pub inference_start_ns: u64,
     /// `CLOCK_MONOTONIC` ns when the branch's network finished on the pair.
     pub branch_end_ns: u64,
-    /// Whether the labels were written.
+    /// Whether the branch's part succeeded (for plain segmentation files: the labels were
+    /// written; for dual models: the branch's network ran).
     pub result: Result<(), BranchFailure>,
+    /// Dual models: the workspace holding the branch's results, for the join stage (`None`
+    /// for plain segmentation files, and in a [`PairDone`]: the join stage returned it).
+    pub workspace: Option<BranchWorkspace>,
+}
+
+/// What the join stage receives: branch reports, and (dual models) the pair's label buffers.
+#[derive(Debug)]
+pub enum JoinInput {
+    /// A branch finished its part of a pair.
+    Report(BranchReport),
+    /// The loaned label samples of the pair in `slot`, in [`CameraId`] order, for the join
+    /// stage to write (dual models).
+    Labels {
+        /// In-flight slot of the pair.
+        slot: usize,
+        /// The loaned samples' payloads.
+        labels: [LabelBuffer; 2],
+    },
+    /// No label samples could be loaned for the pair in `slot` (dual models).
+    Discard {
+        /// In-flight slot of the pair.
+        slot: usize,
+    },
 }
 
 /// The join stage finished a pair: both branches' reports, in [`CameraId`] order.
@@ -230,8 +338,114 @@ pub struct BranchReport {
 pub struct PairDone {
     /// In-flight slot of the pair.
     pub slot: usize,
-    /// The branches' reports.
+    /// The branches' reports, each `result` saying whether its camera's labels were written.
     pub reports: [BranchReport; 2],
+    /// `CLOCK_MONOTONIC` ns when sharing and fusion were done (dual models; `None` for plain
+    /// segmentation files, whose join shares nothing).
+    pub join_end_ns: Option<u64>,
+}
+
+/// A branch or the join stage could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StageWarmUpError {
+    /// Its thread pool could not be built.
+    #[error("{stage}: cannot start {threads} engine thread(s): {reason}")]
+    ThreadPool {
+        /// The stage (`cam120 branch`, `cam60 branch`, `join`).
+        stage: &'static str,
+        /// Threads asked for.
+        threads: usize,
+        /// rayon's error.
+        reason: String,
+    },
+    /// The warm-up pass failed.
+    #[error("{camera} branch: warm-up pass failed: {source}")]
+    WarmUp {
+        /// The branch.
+        camera: CameraId,
+        /// The engine's error.
+        source: SegmentError,
+    },
+    /// The warm-up pass panicked (an engine bug).
+    #[error("{stage}: warm-up pass panicked: {message}")]
+    WarmUpPanicked {
+        /// The stage.
+        stage: &'static str,
+        /// The panic's message.
+        message: String,
+    },
+    /// The rig's stage I cannot be planned at the camera sizes (ruled out by the config
+    /// loader).
+    #[error("{stage}: cannot plan the rig geometry: {source}")]
+    Geometry {
+        /// The stage.
+        stage: &'static str,
+        /// The geometry's error.
+        source: RigGeometryError,
+    },
+}
+
+/// The network the daemon serves, chosen by the weights file: a dual-camera model file names
+/// its mode in its `semshare.mode` metadata; any other file is a plain segmentation network.
+#[derive(Debug)]
+pub enum ServedModel {
+    /// torchvision's `lraspp_mobilenet_v3_large` state dict: the per-branch baseline.
+    Segmentation(Box<LrasppMobileNetV3>),
+    /// A dual-camera model (any mode; its baseline too).
+    Dual(Box<DualModel>),
+}
+
+impl ServedModel {
+    /// Loads `file` as a dual-camera model when its metadata has `semshare.mode`, else as a
+    /// segmentation network; refuses a class count other than the label class table's.
+    pub fn load(file: &WeightFile) -> Result<ServedModel, ServeError> {
+        let path = || file.path().display().to_string();
+        let (model, key, classes) = if file.metadata().contains_key("semshare.mode") {
+            let model = DualModel::from_file(file)?;
+            let classes = model.num_classes();
+            (
+                ServedModel::Dual(Box::new(model)),
+                "semshare.classes",
+                classes,
+            )
+        } else {
+            let model = LrasppMobileNetV3::from_file(file)?;
+            let classes = model.num_classes();
+            (
+                ServedModel::Segmentation(Box::new(model)),
+                "classifier.low_classifier.weight",
+                classes,
+            )
+        };
+        if classes != CLASSES.len() {
+            return Err(ServeError::ClassTable {
+                path: path(),
+                key,
+                classes,
+            });
+        }
+        Ok(model)
+    }
+
+    /// The mode its label maps carry.
+    pub fn mode(&self) -> InferenceMode {
+        match self {
+            ServedModel::Segmentation(_) => InferenceMode::Baseline,
+            ServedModel::Dual(model) => match model.mode() {
+                DualMode::Baseline => InferenceMode::Baseline,
+                DualMode::Loosely => InferenceMode::LooselyCoupled,
+                DualMode::Tightly => InferenceMode::TightlyCoupled,
+            },
+        }
+    }
+
+    /// Where the mode comes from, for error messages.
+    fn mode_source(&self) -> &'static str {
+        match self {
+            ServedModel::Segmentation(_) => "a plain segmentation file: the per-branch baseline",
+            ServedModel::Dual(_) => "its `semshare.mode` metadata",
+        }
+    }
 }
 
 /// Raised when a pipeline thread unwinds: each thread holds a [`PipelineAlarmGuard`], and the
@@ -304,16 +518,43 @@ fn log_rig_geometry(config: &ServeConfig) {
 
 /// Runs the daemon until `shutdown` is requested, then drains the pairs in flight and returns.
 ///
-/// Startup: kernels, weights, dead-node cleanup, `/dev/shm` capacity check, node and ports,
-/// branch threads with one warm-up pass each, label pages touched; then "ready" is logged.
+/// Startup: kernels, weights (a plain segmentation file or a dual-camera model, checked against
+/// the label class table and `inference.mode`), dead-node cleanup, `/dev/shm` capacity check,
+/// node and ports, branch threads (and, for a dual model, the join stage) with one warm-up pass
+/// each, label pages touched; then "ready" is logged.
 pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> {
     let isa = Isa::from_env()?;
     tracing::info!(kernels = %isa.level(), "kernel path selected");
     log_rig_geometry(config);
     let file = WeightFile::open(&config.weights)?;
-    let model = LrasppMobileNetV3::from_file(&file)?;
+    let model = ServedModel::load(&file)?;
+    let mode = model.mode();
+    if let Some(expected) = config.mode
+        && expected != mode
+    {
+        return Err(ServeError::ModeMismatch {
+            path: config.weights.display().to_string(),
+            expected: expected.name(),
+            found: mode.name(),
+            source_key: model.mode_source(),
+        });
+    }
     let model_id = model_id(file.bytes());
-    tracing::info!(weights = %config.weights.display(), model_id = format_args!("{model_id:#018x}"), "segmentation network loaded");
+    match &model {
+        ServedModel::Segmentation(_) => tracing::info!(
+            weights = %config.weights.display(),
+            model_id = format_args!("{model_id:#018x}"),
+            "segmentation network loaded: serving the per-branch baseline"
+        ),
+        ServedModel::Dual(dual) => tracing::info!(
+            weights = %config.weights.display(),
+            model_id = format_args!("{model_id:#018x}"),
+            mode = mode.name(),
+            ffm = ?dual.ffm_kinds(),
+            flow = ?dual.flow(),
+            "dual-camera model loaded"
+        ),
+    }
     drop(file);
 
     let iceoryx2_config = ipc::iceoryx2_config(&config.prefix)?;
@@ -332,64 +573,75 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
 
     let (job_tx_120, job_rx_120) = bounded::<BranchJob>(PAIRS_IN_FLIGHT);
     let (job_tx_60, job_rx_60) = bounded::<BranchJob>(PAIRS_IN_FLIGHT);
-    let (report_tx, report_rx) = bounded::<BranchReport>(2 * PAIRS_IN_FLIGHT);
+    // Per pair in flight: two reports and (dual models) one labels message.
+    let (join_tx, join_rx) = bounded::<JoinInput>(3 * PAIRS_IN_FLIGHT);
     let (done_tx, done_rx) = bounded::<PairDone>(PAIRS_IN_FLIGHT);
-    let (ready_tx, ready_rx) = bounded::<Result<CameraId, BranchWarmUpError>>(2);
+    let (ready_tx, ready_rx) = bounded::<Result<&'static str, StageWarmUpError>>(3);
 
     let alarm = PipelineAlarm::default();
     std::thread::scope(|scope| {
-        let model = &model;
-        let setup = |camera: CameraId| {
-            let (width, height) = config.camera_size(camera);
-            branch::BranchSetup {
-                camera,
-                model,
-                isa,
-                threads: config.threads[camera.index()],
-                width: width as usize,
-                height: height as usize,
+        let mut threads = Vec::with_capacity(3);
+        let stages = match &model {
+            ServedModel::Segmentation(model) => {
+                spawn_segmentation(
+                    scope,
+                    &alarm,
+                    &mut threads,
+                    SegmentationStages {
+                        config,
+                        model,
+                        isa,
+                        jobs: [job_rx_120, job_rx_60],
+                        reports: join_tx.clone(),
+                        ready: ready_tx.clone(),
+                    },
+                )?;
+                let join_inputs = join_rx;
+                threads.push(spawn(scope, &alarm, "join", move || {
+                    join::run_join(join_inputs, done_tx, waker_tx)
+                })?);
+                2
+            }
+            ServedModel::Dual(model) => {
+                spawn_dual(
+                    scope,
+                    &alarm,
+                    &mut threads,
+                    DualStages {
+                        config,
+                        model,
+                        isa,
+                        jobs: [job_rx_120, job_rx_60],
+                        join_tx: join_tx.clone(),
+                        join_rx,
+                        done: done_tx,
+                        waker: waker_tx,
+                        ready: ready_tx.clone(),
+                    },
+                )?;
+                3
             }
         };
-        let mut threads = Vec::with_capacity(3);
-        match config.schedule {
-            Schedule::Pipelined => {
-                let (reports, ready) = (report_tx.clone(), ready_tx.clone());
-                let cam120 = setup(CameraId::Cam120);
-                threads.push(spawn(scope, &alarm, "branch-cam120", move || {
-                    branch::run_branch(cam120, job_rx_120, reports, ready)
-                })?);
-                let cam60 = setup(CameraId::Cam60);
-                threads.push(spawn(scope, &alarm, "branch-cam60", move || {
-                    branch::run_branch(cam60, job_rx_60, report_tx, ready_tx)
-                })?);
-            }
-            Schedule::Serial => {
-                let setups = [setup(CameraId::Cam120), setup(CameraId::Cam60)];
-                let jobs = [job_rx_120, job_rx_60];
-                threads.push(spawn(scope, &alarm, "branches-serial", move || {
-                    branch::run_serial(setups, jobs, report_tx, ready_tx)
-                })?);
-            }
-        }
-        threads.push(spawn(scope, &alarm, "join", move || {
-            join::run_join(report_rx, done_tx, waker_tx)
-        })?);
+        drop(ready_tx);
         ports.warm_up_label_pages();
-        for _ in CameraId::ALL {
+        for _ in 0..stages {
             match ready_rx.recv() {
-                Ok(Ok(camera)) => tracing::debug!(%camera, "branch warmed up"),
+                Ok(Ok(stage)) => tracing::debug!(stage, "warmed up"),
                 Ok(Err(err)) => return Err(err.into()),
-                Err(_) => return Err(ServeError::PipelineStopped("branch warm-up")),
+                Err(_) => return Err(ServeError::PipelineStopped("warm-up")),
             }
         }
+        let labels_to_join = matches!(model, ServedModel::Dual(_)).then_some(join_tx);
         let result = ipc::serve(ipc::ServeContext {
             config,
             iceoryx2_config: &iceoryx2_config,
             ports: &ports,
             model_id,
+            mode,
             shutdown,
             waker: waker_rx,
             jobs: [job_tx_120, job_tx_60],
+            labels_to_join,
             done: done_rx,
             alarm: &alarm,
         });
@@ -401,6 +653,190 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
         }
         result
     })
+}
+
+/// What the threads of a plain segmentation file run with.
+struct SegmentationStages<'a> {
+    config: &'a ServeConfig,
+    model: &'a LrasppMobileNetV3,
+    isa: Isa,
+    jobs: [Receiver<BranchJob>; 2],
+    reports: Sender<JoinInput>,
+    ready: Sender<Result<&'static str, StageWarmUpError>>,
+}
+
+/// Spawns the branch threads of a plain segmentation file (one per camera, or one serial).
+fn spawn_segmentation<'scope>(
+    scope: &'scope std::thread::Scope<'scope, '_>,
+    alarm: &PipelineAlarm,
+    threads: &mut Vec<std::thread::ScopedJoinHandle<'scope, ()>>,
+    stages: SegmentationStages<'scope>,
+) -> Result<(), ServeError> {
+    let SegmentationStages {
+        config,
+        model,
+        isa,
+        jobs: [jobs_120, jobs_60],
+        reports,
+        ready,
+    } = stages;
+    let setup = |camera: CameraId| {
+        let (width, height) = config.camera_size(camera);
+        branch::BranchSetup {
+            camera,
+            model,
+            isa,
+            threads: config.threads[camera.index()],
+            width: width as usize,
+            height: height as usize,
+        }
+    };
+    match config.schedule {
+        Schedule::Pipelined => {
+            let (reports_120, ready_120) = (reports.clone(), ready.clone());
+            let cam120 = setup(CameraId::Cam120);
+            threads.push(spawn(scope, alarm, "branch-cam120", move || {
+                branch::run_branch(
+                    cam120,
+                    branch::Branch::new,
+                    jobs_120,
+                    reports_120,
+                    ready_120,
+                )
+            })?);
+            let cam60 = setup(CameraId::Cam60);
+            threads.push(spawn(scope, alarm, "branch-cam60", move || {
+                branch::run_branch(cam60, branch::Branch::new, jobs_60, reports, ready)
+            })?);
+        }
+        Schedule::Serial => {
+            let setups = [setup(CameraId::Cam120), setup(CameraId::Cam60)];
+            threads.push(spawn(scope, alarm, "branches-serial", move || {
+                branch::run_serial(
+                    setups,
+                    branch::Branch::new,
+                    [jobs_120, jobs_60],
+                    reports,
+                    ready,
+                )
+            })?);
+        }
+    }
+    Ok(())
+}
+
+/// What the threads of a dual-camera model run with.
+struct DualStages<'a> {
+    config: &'a ServeConfig,
+    model: &'a DualModel,
+    isa: Isa,
+    jobs: [Receiver<BranchJob>; 2],
+    join_tx: Sender<JoinInput>,
+    join_rx: Receiver<JoinInput>,
+    done: Sender<PairDone>,
+    waker: StreamingSocket,
+    ready: Sender<Result<&'static str, StageWarmUpError>>,
+}
+
+/// Spawns the branch threads (one per camera, or one serial) and the join stage of a dual
+/// model, with the channels its branch workspaces circulate through.
+///
+/// Each branch owns a channel of free workspace boxes: pipelined, it is filled with
+/// [`PAIRS_IN_FLIGHT`] boxes, so frame n+1's branches run while the join reads frame n's;
+/// serial, with one, so a branch waits until the join has read the previous pair's (the
+/// same work with no overlap, apart from the label writes).
+fn spawn_dual<'scope>(
+    scope: &'scope std::thread::Scope<'scope, '_>,
+    alarm: &PipelineAlarm,
+    threads: &mut Vec<std::thread::ScopedJoinHandle<'scope, ()>>,
+    stages: DualStages<'scope>,
+) -> Result<(), ServeError> {
+    let DualStages {
+        config,
+        model,
+        isa,
+        jobs: [jobs_120, jobs_60],
+        join_tx,
+        join_rx,
+        done,
+        waker,
+        ready,
+    } = stages;
+    let workspaces = match config.schedule {
+        Schedule::Pipelined => PAIRS_IN_FLIGHT,
+        Schedule::Serial => 1,
+    };
+    let (free_tx_120, free_rx_120) = bounded::<BranchWorkspace>(workspaces);
+    let (free_tx_60, free_rx_60) = bounded::<BranchWorkspace>(workspaces);
+    let setup = |camera: CameraId, free_tx: Sender<BranchWorkspace>, free_rx| {
+        dual_branch::DualBranchSetup {
+            camera,
+            model,
+            isa,
+            threads: config.threads[camera.index()],
+            geometry: &config.geometry,
+            sizes: [
+                config.camera_size(CameraId::Cam120),
+                config.camera_size(CameraId::Cam60),
+            ],
+            workspaces,
+            free_tx,
+            free_rx,
+        }
+    };
+    let cam120 = setup(CameraId::Cam120, free_tx_120.clone(), free_rx_120);
+    let cam60 = setup(CameraId::Cam60, free_tx_60.clone(), free_rx_60);
+    match config.schedule {
+        Schedule::Pipelined => {
+            let (reports_120, ready_120) = (join_tx.clone(), ready.clone());
+            threads.push(spawn(scope, alarm, "branch-cam120", move || {
+                branch::run_branch(
+                    cam120,
+                    dual_branch::DualBranch::new,
+                    jobs_120,
+                    reports_120,
+                    ready_120,
+                )
+            })?);
+            let (reports_60, ready_60) = (join_tx, ready.clone());
+            threads.push(spawn(scope, alarm, "branch-cam60", move || {
+                branch::run_branch(
+                    cam60,
+                    dual_branch::DualBranch::new,
+                    jobs_60,
+                    reports_60,
+                    ready_60,
+                )
+            })?);
+        }
+        Schedule::Serial => {
+            let ready_serial = ready.clone();
+            threads.push(spawn(scope, alarm, "branches-serial", move || {
+                branch::run_serial(
+                    [cam120, cam60],
+                    dual_branch::DualBranch::new,
+                    [jobs_120, jobs_60],
+                    join_tx,
+                    ready_serial,
+                )
+            })?);
+        }
+    }
+    let join = join::DualJoinSetup {
+        model,
+        isa,
+        threads: config.join_threads,
+        geometry: &config.geometry,
+        sizes: [
+            config.camera_size(CameraId::Cam120),
+            config.camera_size(CameraId::Cam60),
+        ],
+        free: [free_tx_120, free_tx_60],
+    };
+    threads.push(spawn(scope, alarm, "join", move || {
+        join::run_dual_join(join, join_rx, done, waker, ready)
+    })?);
+    Ok(())
 }
 
 /// Spawns pipeline thread `name` in `scope`, guarded by `alarm`.

@@ -52,17 +52,70 @@ pub fn fixture_weights() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp/weights.safetensors")
 }
 
-/// A config file for `rig` with the small camera sizes and a sensor timeout of `timeout_ms`.
-pub fn write_config(prefix: &str, rig: &str, timeout_ms: u64) -> PathBuf {
-    let path = std::env::temp_dir().join(format!("{prefix}config.toml"));
-    let text = format!(
+/// The config text of `rig` with the small camera sizes and a sensor timeout of `timeout_ms`.
+pub fn config_text(prefix: &str, rig: &str, timeout_ms: u64) -> String {
+    format!(
         "[rig]\nname = \"{rig}\"\n[rig.cam120]\nwidth = {}\nheight = {}\n\
          [rig.cam60]\nwidth = {}\nheight = {}\n[ipc]\nprefix = \"{prefix}\"\n\
          sensor_timeout_ms = {timeout_ms}\n",
         CAM120.0, CAM120.1, CAM60.0, CAM60.1
-    );
+    )
+}
+
+/// A config file for `rig` with the small camera sizes and a sensor timeout of `timeout_ms`.
+pub fn write_config(prefix: &str, rig: &str, timeout_ms: u64) -> PathBuf {
+    write_config_text(prefix, &config_text(prefix, rig, timeout_ms))
+}
+
+/// Writes `text` as the config file of the daemon on `prefix`.
+pub fn write_config_text(prefix: &str, text: &str) -> PathBuf {
+    let path = std::env::temp_dir().join(format!("{prefix}config.toml"));
     std::fs::write(&path, text).unwrap();
     path
+}
+
+/// `semshared serve --config` on `text` run to its exit, which must come before "ready":
+/// the exit status and everything it wrote to stderr.
+pub fn serve_until_exit(prefix: &str, text: &str) -> (std::process::ExitStatus, String) {
+    remove_shm(prefix);
+    let config = write_config_text(prefix, text);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_semshared"))
+        .arg("serve")
+        .arg("--config")
+        .arg(&config)
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("semshared starts");
+    let stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut text = String::new();
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            eprintln!("[semshared] {line}");
+            text.push_str(&line);
+            text.push('\n');
+        }
+        text
+    });
+    let deadline = Instant::now() + PATIENCE;
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("semshared did not exit");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let stderr = reader.join().unwrap();
+    let _ = std::fs::remove_file(&config);
+    remove_shm(prefix);
+    (status, stderr)
 }
 
 /// A `semshared serve` child process, killed and reaped on drop; its shared memory removed.
@@ -76,8 +129,14 @@ pub struct DaemonProcess {
 impl DaemonProcess {
     /// Starts the daemon on a fresh prefix and waits for its "ready" line.
     pub fn start(prefix: &str, rig: &str, timeout_ms: u64) -> DaemonProcess {
+        DaemonProcess::start_with_config(prefix, &config_text(prefix, rig, timeout_ms))
+    }
+
+    /// Starts the daemon with the config `text` on a fresh `prefix` (which `text` must name)
+    /// and waits for its "ready" line.
+    pub fn start_with_config(prefix: &str, text: &str) -> DaemonProcess {
         remove_shm(prefix);
-        let config = write_config(prefix, rig, timeout_ms);
+        let config = write_config_text(prefix, text);
         let mut child = Command::new(env!("CARGO_BIN_EXE_semshared"))
             .arg("serve")
             .arg("--config")
@@ -303,6 +362,30 @@ impl Planner {
         Planner {
             subscribers: [subscriber(CameraId::Cam120), subscriber(CameraId::Cam60)],
             listeners: [listener(CameraId::Cam120), listener(CameraId::Cam60)],
+        }
+    }
+
+    /// Every label map of `camera` received until the one with sequence `last` (included);
+    /// maps the subscriber's buffer dropped are missing.
+    pub fn receive_through(&self, camera: CameraId, last: u64) -> Vec<(LabelMapHeader, Vec<u8>)> {
+        let deadline = Instant::now() + PATIENCE;
+        let index = camera.index();
+        let mut maps = Vec::new();
+        loop {
+            while let Some(sample) = self.subscribers[index].receive().unwrap() {
+                let header = *sample.user_header();
+                maps.push((header, sample.payload().to_vec()));
+                if header.sequence >= last {
+                    return maps;
+                }
+            }
+            assert!(
+                Instant::now() < deadline,
+                "no {camera} labels for sequence {last}"
+            );
+            self.listeners[index]
+                .timed_wait(|_| {}, Duration::from_millis(50))
+                .unwrap();
         }
     }
 
