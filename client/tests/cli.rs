@@ -309,9 +309,18 @@ fn bench_reports_latency_json_and_svg_against_an_echo() {
             <= report["latency_us"]["max"].as_f64().unwrap()
     );
     assert!(report["throughput_fps"].as_f64().unwrap() > 0.0);
-    for stage in ["ipc_in", "queue", "inference", "ipc_out"] {
+    for stage in [
+        "ipc_in",
+        "queue",
+        "cam120_branch",
+        "cam60_branch",
+        "join",
+        "labels_write",
+        "ipc_out",
+    ] {
         assert!(report["stages_ms"][stage].is_number(), "{stage}");
     }
+    assert_eq!(report["mode"], "baseline");
     assert!(std::fs::read_to_string(&svg).unwrap().starts_with("<svg"));
     let _ = std::fs::remove_dir_all(dir);
     remove_leftovers(&prefix);

@@ -289,6 +289,26 @@ fn python_client_round_trip_equals_semshared_infer() {
     }
     let report = std::fs::read_to_string(out.join("roundtrip.json")).unwrap();
     assert!(report.contains("\"mode\": \"baseline\""), "{report}");
+    // The v2 header's stage stamps reach Python at their offsets: both are there, and every
+    // stage the client derives from them is non-negative (stamps in order).
+    for key in ["branch_end_timestamp_ns", "join_end_timestamp_ns"] {
+        assert_eq!(
+            report.matches(&format!("\"{key}\": ")).count(),
+            2,
+            "{report}"
+        );
+    }
+    for stage in ["branch_ns", "join_ns", "labels_write_ns", "queueing_ns"] {
+        assert!(report.contains(&format!("\"{stage}\": ")), "{report}");
+        assert!(
+            !report.contains(&format!("\"{stage}\": -")),
+            "{stage} is negative: {report}"
+        );
+    }
+    assert!(
+        !report.contains("\"branch_end_timestamp_ns\": 0,"),
+        "{report}"
+    );
     let _ = std::fs::remove_dir_all(dir);
 }
 

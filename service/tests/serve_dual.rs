@@ -279,6 +279,13 @@ fn serves_loosely_coupled_labels_equal_to_the_offline_model(kind: FfmKind, sched
          started before the previous pair's join ended",
         last - first + 1
     );
+    if schedule == "serial" {
+        // One workspace per branch: the next pair's branch gets it back only after the join.
+        assert_eq!(
+            overlapped, 0,
+            "serial: a CAM-120 branch started before the join of the previous pair ended"
+        );
+    }
     drop((sensor, planner, node));
     drop(daemon);
     let _ = std::fs::remove_file(&weights);
