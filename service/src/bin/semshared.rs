@@ -274,15 +274,13 @@ fn infer_dual(
         );
     }
     let model = DualModel::from_file(file)?;
-    if args.flow_out.is_some() {
-        match model.flow() {
-            FlowKind::None => bail!(
-                "--flow-out: {} has no flow network (metadata `semshare.flow` = \"none\", or \
-                 mode {}: stage I alone), so there is no flow to write",
-                args.weights.display(),
-                model.mode()
-            ),
-        }
+    if args.flow_out.is_some() && model.flow() == FlowKind::None {
+        bail!(
+            "--flow-out: {} has no flow network (metadata `semshare.flow` = \"none\", or \
+             mode {}: stage I alone), so there is no flow to write",
+            args.weights.display(),
+            model.mode()
+        );
     }
     let rig = ServeConfig::load(args.config.as_deref(), &ConfigOverrides::default())?.geometry;
     let cam120 = read_image(path120)?;
@@ -342,6 +340,14 @@ fn infer_dual(
         )?;
         write_overlay_png(dir.join("overlay120.png"), &cam120, &labels120)?;
         write_overlay_png(dir.join("overlay60.png"), &cam60, &labels60)?;
+    }
+    if let Some(path) = &args.flow_out {
+        // The flow the sharing module used, from its own grid to every CAM-60 pixel: the map
+        // from CAM-60 to the homography-warped CAM-120 image (service/README.md).
+        let field = ws.flow().context("the model ran without its flow")?;
+        let mut flow = vec![0.0f32; 2 * cam60.width * cam60.height];
+        field.to_full_resolution(size(&cam60), &mut flow);
+        write_flo(path, &flow, cam60.width, cam60.height)?;
     }
     Ok(())
 }
