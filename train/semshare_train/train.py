@@ -1,0 +1,485 @@
+"""The paper's multi-stage training schedule (section IV.B) on a `semshare sim export`.
+
+    python -m semshare_train.train STAGE --data DIR --run RUN_DIR [options]
+
+Stages (each one run directory; a later stage takes the previous one's run with `--init`):
+- `seg`:      LR-ASPP MobileNetV3-large on the images of both cameras; cross-entropy, SGD
+              (momentum 0.9), poly learning rate (power 0.9).
+- `ffm`:      the loosely coupled dual model's fusion modules with the segmentation network (and
+              the flow) frozen: first FFM-60 (CAM-60 loss) for half the steps, then FFM-120
+              (CAM-120 loss) with FFM-60 frozen too, each with its own poly schedule (the paper
+              trains them one after the other "in the same way").
+- `finetune`: the whole dual model (segmentation network and both FFMs) with the flow frozen.
+- `flow`:     see `semshare_train.flow_train` (PWC-Net lite).
+
+The sharing module's correspondence is `--flow none` (stage I only: the homography, which is what
+the daemon's `semshare.flow = none` models run) or `--flow gt` (the export's exact flow: the
+upper bound that a flow network approaches).
+
+Running the same command again resumes from RUN_DIR/last.pt (model, optimiser, step, data
+order), so a run survives being stopped at any moment: it checkpoints every `--ckpt-every` steps,
+at the end of each epoch, and on SIGINT / SIGTERM (then exits with 130 / 143).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn, Tensor
+from torch.utils.data import DataLoader, Subset
+
+from . import data, dual, sharing
+from .ffm import FFM_TYPES, build_ffm
+from .fixtures import build_model
+
+NUM_CLASSES = len(data.CLASSES)
+LIGHT_CHANNELS = 40
+STAGE_DEFAULTS = {  # paper: seg lr 0.015 (batch 16), FFM lr 0.001 (batch 4), fine-tune as seg
+    "seg": {"lr": 0.015, "batch": 8, "epochs": 20},
+    "ffm": {"lr": 0.001, "batch": 4, "epochs": 4},
+    "finetune": {"lr": 0.015, "batch": 4, "epochs": 4},
+}
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def confusion(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """NUM_CLASSES² confusion matrix (rows: target, columns: prediction), ignoring 255."""
+    keep = target != data.IGNORE_INDEX
+    if mask is not None:
+        keep &= mask
+    idx = target[keep].long() * NUM_CLASSES + pred[keep].long()
+    return torch.bincount(idx.cpu(), minlength=NUM_CLASSES**2).view(NUM_CLASSES, NUM_CLASSES)
+
+
+def iou_report(conf: Tensor) -> dict[str, object]:
+    """Per-class IoU (NaN for a class absent from both prediction and target), mIoU over the
+    present classes, pixel accuracy."""
+    conf = conf.double()
+    tp = conf.diag()
+    union = conf.sum(0) + conf.sum(1) - tp
+    iou = torch.where(union > 0, tp / union.clamp(min=1), torch.full_like(tp, float("nan")))
+    present = ~torch.isnan(iou)
+    return {
+        "iou": {name: (None if math.isnan(v) else round(v * 100, 2)) for name, v in zip(data.CLASSES, iou.tolist())},
+        "miou": round(float(iou[present].mean()) * 100, 2) if present.any() else None,
+        "pixel_acc": round(float(tp.sum() / conf.sum().clamp(min=1)) * 100, 2),
+    }
+
+
+def format_report(name: str, rep: dict[str, object]) -> str:
+    ious = " ".join(f"{k}={'-' if v is None else f'{v:.1f}'}" for k, v in rep["iou"].items())
+    return f"{name}: mIoU {rep['miou']} acc {rep['pixel_acc']} | {ious}"
+
+
+# --------------------------------------------------------------------------- dual model, batched
+
+
+class SharingMaps:
+    """The sharing module's maps for a batch, as `grid_sample` grids (cached when they do not
+    depend on the sample: `--flow none`)."""
+
+    def __init__(self, flow_mode: str) -> None:
+        self.flow_mode = flow_mode
+        self.cache: dict[tuple, tuple[Tensor, Tensor]] = {}
+
+    def grid(self, kind: str, h: np.ndarray, size120, size60, flow: Tensor | None, grid_src, grid_dst,
+             device) -> tuple[Tensor, Tensor]:
+        """(normalised grid (1, h, w, 2), valid (1, 1, h, w)) for one sample."""
+        key = (kind, size120, size60, grid_src, grid_dst, h.tobytes())
+        if flow is None and key in self.cache:
+            return self.cache[key]
+        fn = sharing.map_60_to_120 if kind == "60" else sharing.map_120_to_60
+        coords, valid = fn(h, size120, size60, flow, grid_src, grid_dst)
+        src_h, src_w = grid_dst
+        gx = (coords[..., 0] + 0.5) / src_w * 2 - 1
+        gy = (coords[..., 1] + 0.5) / src_h * 2 - 1
+        out = (torch.stack([gx, gy], -1)[None].float().to(device), valid[None, None].float().to(device))
+        if flow is None:
+            self.cache[key] = out
+        return out
+
+    def batch(self, kind: str, hs: Tensor, size120, size60, flows: Tensor | None, grid_src, grid_dst,
+              device) -> tuple[Tensor, Tensor]:
+        grids, valids = [], []
+        for i in range(hs.shape[0]):
+            flow = flows[i:i + 1].cpu() if (flows is not None and self.flow_mode == "gt") else None
+            g, v = self.grid(kind, hs[i].cpu().numpy(), size120, size60, flow, grid_src, grid_dst, device)
+            grids.append(g)
+            valids.append(v)
+        return torch.cat(grids), torch.cat(valids)
+
+
+def warp(src: Tensor, grid: Tensor, valid: Tensor) -> Tensor:
+    """`sharing.warp_features` for a batch: bilinear, border padding, zero where invalid."""
+    out = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out * valid
+
+
+def dual_forward(model: dual.DualLoosely, maps: SharingMaps, batch: dict[str, Tensor], frozen_seg: bool,
+                 detach60: bool) -> dict[str, Tensor]:
+    """`DualLoosely.forward` for a batch (the same computation, maps per sample)."""
+    x120, x60 = batch["img120"], batch["img60"]
+    size120 = (x120.shape[3], x120.shape[2])
+    size60 = (x60.shape[3], x60.shape[2])
+    with torch.set_grad_enabled(not frozen_seg and torch.is_grad_enabled()):
+        logits120 = model.seg.classifier(model.seg.backbone(x120))
+        light60 = model.light(x60)
+    grid120, grid60 = tuple(logits120.shape[2:]), tuple(light60.shape[2:])
+    flows = batch.get("flow")
+    g60, v60 = maps.batch("60", batch["h"], size120, size60, flows, grid60, grid120, x120.device)
+    logits60 = model.ffm60(light60, warp(logits120, g60, v60))
+    g120, v120 = maps.batch("120", batch["h"], size120, size60, flows, grid120, grid60, x120.device)
+    shared120 = warp(logits60.detach() if detach60 else logits60, g120, v120)
+    fused = model.ffm120(logits120, shared120)
+    out120 = torch.where(v120 > 0, fused, logits120)
+    return {"logits120": out120, "logits60": logits60, "seg_logits120": logits120, "overlap120": v120}
+
+
+def up(logits: Tensor, like: Tensor) -> Tensor:
+    return F.interpolate(logits, size=like.shape[-2:], mode="bilinear", align_corners=False)
+
+
+def overlap_full(maps: SharingMaps, batch: dict[str, Tensor]) -> Tensor:
+    """CAM-120's overlap region at full resolution (B, H, W) bool, as the daemon's map defines it."""
+    x120, x60 = batch["img120"], batch["img60"]
+    size120 = (x120.shape[3], x120.shape[2])
+    size60 = (x60.shape[3], x60.shape[2])
+    _, v = maps.batch("120", batch["h"], size120, size60, batch.get("flow"), tuple(x120.shape[2:]),
+                      tuple(x60.shape[2:]), x120.device)
+    return v[:, 0] > 0
+
+
+# --------------------------------------------------------------------------- run directory
+
+
+class Stop:
+    """SIGINT / SIGTERM set a flag; the loop checkpoints after the current step and exits."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        signal.signal(signal.SIGINT, self.handler)
+        signal.signal(signal.SIGTERM, self.handler)
+
+    def handler(self, signum, _frame) -> None:
+        if self.signum is not None:  # a second signal: exit at once
+            sys.exit(128 + signum)
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: checkpointing after this step", flush=True)
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def log_json(run: Path, record: dict) -> None:
+    with open(run / "log.jsonl", "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def load_init(path: Path) -> tuple[dict[str, Tensor], dict]:
+    """A run directory (its last.pt) or a checkpoint file → (model state dict, its config)."""
+    if path.is_dir():
+        path = path / "last.pt"
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    return ckpt["model"], ckpt["config"]
+
+
+class Progress:
+    """One updating line on a terminal; a line every `every` steps otherwise (e.g. under nohup)."""
+
+    def __init__(self, total: int, every: int) -> None:
+        self.total = total
+        self.every = every
+        self.tty = sys.stdout.isatty()
+        self.t0 = time.time()
+        self.s0 = 0
+
+    def start(self, step: int) -> None:
+        """The rate counts from here (a resumed run's first step)."""
+        self.s0, self.t0 = step, time.time()
+
+    def update(self, step: int, loss: float, lr: float) -> None:
+        done = step - self.s0
+        rate = done / max(time.time() - self.t0, 1e-9)
+        eta = (self.total - step) / max(rate, 1e-9)
+        line = (f"step {step}/{self.total}  loss {loss:.4f}  lr {lr:.2e}  {rate:.3f} it/s  "
+                f"{1 / max(rate, 1e-9):.2f} s/it  ETA {eta / 3600:.0f}h{(eta % 3600) / 60:02.0f}m")
+        if self.tty:
+            print("\r" + line + "   ", end="", flush=True)
+        elif step % self.every == 0 or step == self.total:
+            print(line, flush=True)
+
+    def newline(self) -> None:
+        if self.tty:
+            print(flush=True)
+
+
+# --------------------------------------------------------------------------- stages
+
+
+def build_stage(args, device) -> tuple[nn.Module, object, object]:
+    """(model, train dataset, val dataset) for the stage."""
+    export = data.SimExport(args.data)
+    size120 = data.parse_size(args.size)
+    size60 = data.parse_size(args.size60) or size120
+    if args.stage == "seg":
+        model = build_model().train()
+        if args.init:
+            sd, _ = load_init(Path(args.init))
+            model.load_state_dict(sd, strict=True)
+        train_set = data.SegDataset(export, "train", args.val_fraction, size120, augment=True,
+                                    jitter=args.jitter, seed=args.seed)
+        val_set = data.SegDataset(export, "val", args.val_fraction, size120)
+        return model.to(device), train_set, val_set
+    seg = build_model()
+    ffm60 = build_ffm(args.ffm60, LIGHT_CHANNELS, NUM_CLASSES, args.ffm_mid)
+    ffm120 = build_ffm(args.ffm120, NUM_CLASSES, NUM_CLASSES, args.ffm_mid)
+    model = dual.DualLoosely(seg, ffm60, ffm120)
+    if not args.init:
+        raise SystemExit(f"stage {args.stage} needs --init (a seg run for ffm, an ffm run for finetune)")
+    sd, cfg = load_init(Path(args.init))
+    if cfg["stage"] == "seg":
+        if args.stage == "finetune":
+            raise SystemExit("finetune starts from an ffm run (--init), not a seg run")
+        seg.load_state_dict(sd, strict=True)
+    else:
+        if (cfg["ffm60"], cfg["ffm120"], cfg["ffm_mid"]) != (args.ffm60, args.ffm120, args.ffm_mid):
+            raise SystemExit(f"--init has FFMs {cfg['ffm60']}/{cfg['ffm120']} mid {cfg['ffm_mid']}")
+        model.load_state_dict(sd, strict=True)
+    with_flow = args.flow == "gt"
+    train_set = data.PairDataset(export, "train", args.val_fraction, size120, size60, augment=True,
+                                 jitter=args.jitter, seed=args.seed, with_flow=with_flow)
+    val_set = data.PairDataset(export, "val", args.val_fraction, size120, size60, with_flow=with_flow)
+    return model.to(device), train_set, val_set
+
+
+def trainable(model: nn.Module, args, step: int, steps: int) -> tuple[list[nn.Parameter], str]:
+    """The parameters this step trains and the phase name; sets train / eval modes."""
+    if args.stage == "seg":
+        model.train()
+        return list(model.parameters()), "seg"
+    if args.stage == "finetune":
+        model.train()
+        return list(model.seg.parameters()) + list(model.ffm60.parameters()) + list(model.ffm120.parameters()), "all"
+    model.eval()  # frozen BN statistics everywhere but the module being trained
+    if step < steps // 2:
+        model.ffm60.train()
+        return list(model.ffm60.parameters()), "ffm60"
+    model.ffm120.train()
+    return list(model.ffm120.parameters()), "ffm120"
+
+
+def phase_lr(args, step: int, steps: int) -> float:
+    """Poly (power 0.9); the ffm stage restarts the schedule for its second module."""
+    if args.stage == "ffm":
+        half = steps // 2
+        start, length = (0, half) if step < half else (half, steps - half)
+        return args.lr * (1 - (step - start) / max(length, 1)) ** 0.9
+    return args.lr * (1 - step / max(steps, 1)) ** 0.9
+
+
+def loss_for(model, maps, batch, args, phase: str) -> Tensor:
+    if args.stage == "seg":
+        x, y = batch
+        return F.cross_entropy(model(x)["out"], y, ignore_index=data.IGNORE_INDEX)
+    out = dual_forward(model, maps, batch, frozen_seg=args.stage == "ffm", detach60=phase == "ffm120")
+    loss60 = F.cross_entropy(up(out["logits60"], batch["lab60"]), batch["lab60"], ignore_index=data.IGNORE_INDEX)
+    loss120 = F.cross_entropy(up(out["logits120"], batch["lab120"]), batch["lab120"], ignore_index=data.IGNORE_INDEX)
+    if phase == "ffm60":
+        return loss60
+    if phase == "ffm120":
+        return loss120
+    return loss60 + loss120
+
+
+@torch.no_grad()
+def evaluate(model, maps, val_set, args, device) -> dict[str, dict]:
+    model.eval()
+    loader = DataLoader(val_set, batch_size=1, shuffle=False, num_workers=args.workers)
+    confs: dict[str, Tensor] = {}
+
+    def add(name: str, pred: Tensor, target: Tensor, mask: Tensor | None = None) -> None:
+        c = confusion(pred, target, mask)
+        confs[name] = confs.get(name, 0) + c
+
+    for i, batch in enumerate(loader):
+        if args.val_limit and i >= args.val_limit:
+            break
+        if args.stage == "seg":
+            x, y = batch
+            pred = model(x.to(device))["out"].argmax(1).cpu()
+            add("cam120" if val_set.items[i][1] == "120" else "cam60", pred, y)
+            add("all", pred, y)
+            continue
+        batch = {k: v.to(device) for k, v in batch.items()}
+        out = dual_forward(model, maps, batch, frozen_seg=True, detach60=False)
+        lab60, lab120 = batch["lab60"], batch["lab120"]
+        ol = overlap_full(maps, batch)
+        pred60 = up(out["logits60"], lab60).argmax(1)
+        pred120 = up(out["logits120"], lab120).argmax(1)
+        base120 = up(out["seg_logits120"], lab120).argmax(1)
+        base60 = model.seg(batch["img60"])["out"].argmax(1)
+        add("cam60", pred60, lab60)
+        add("cam120", pred120, lab120)
+        add("cam120_ol", pred120, lab120, ol)
+        add("baseline_cam60", base60, lab60)
+        add("baseline_cam120_ol", base120, lab120, ol)
+    return {name: iou_report(c) for name, c in confs.items()}
+
+
+def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
+    return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 100_003 + epoch)).tolist()
+
+
+def run(args) -> int:
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    device = torch.device(args.device)
+    run_dir = Path(args.run)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    last = run_dir / "last.pt"
+    config = {k: v for k, v in vars(args).items() if k not in ("threads", "device", "workers", "log_every")}
+
+    model, train_set, val_set = build_stage(args, device)
+    maps = SharingMaps(args.flow)
+    steps_per_epoch = len(train_set) // args.batch
+    if steps_per_epoch == 0:
+        raise SystemExit(f"{len(train_set)} training items is less than one batch of {args.batch}")
+    steps = args.steps or args.epochs * steps_per_epoch
+    config["steps"] = steps
+    optimizer = torch.optim.SGD([p for p in model.parameters()], lr=args.lr, momentum=0.9,
+                                weight_decay=args.weight_decay)
+    step, history = 0, []
+    if last.exists():
+        ckpt = torch.load(last, map_location=device, weights_only=False)
+        old = {k: v for k, v in ckpt["config"].items() if k not in ("steps",)}
+        new = {k: v for k, v in config.items() if k not in ("steps",)}
+        if old != new:
+            diff = {k: (old.get(k), new.get(k)) for k in set(old) | set(new) if old.get(k) != new.get(k)}
+            raise SystemExit(f"{last} was made by another command: {diff}; use a new --run")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step, history = ckpt["step"], ckpt["history"]
+        print(f"resumed {last} at step {step}/{steps}", flush=True)
+    else:
+        (run_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    print(f"stage {args.stage}: {len(train_set)} train / {len(val_set)} val items, batch {args.batch}, "
+          f"{steps_per_epoch} steps/epoch, {steps} steps, device {device}, {args.threads} thread(s)", flush=True)
+
+    def checkpoint(reason: str) -> None:
+        save_checkpoint(last, {"config": config, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                               "step": step, "history": history, "saved": time.time(), "reason": reason,
+                               "stage": args.stage})
+
+    stop = Stop()
+    progress = Progress(steps, args.log_every)
+    progress.start(step)
+    while step < steps:
+        epoch, offset = divmod(step, steps_per_epoch)
+        train_set.epoch = epoch
+        order = epoch_order(len(train_set), args.seed, epoch)[offset * args.batch:steps_per_epoch * args.batch]
+        loader = DataLoader(Subset(train_set, order), batch_size=args.batch, shuffle=False,
+                            num_workers=args.workers, drop_last=True)
+        for batch in loader:
+            params, phase = trainable(model, args, step, steps)
+            active = {id(p) for p in params}
+            for p in model.parameters():
+                p.requires_grad_(id(p) in active)
+            lr = phase_lr(args, step, steps)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            if args.stage == "seg":
+                batch = [t.to(device) for t in batch]
+            else:
+                batch = {k: v.to(device) for k, v in batch.items()}
+            loss = loss_for(model, maps, batch, args, phase)
+            if not torch.isfinite(loss):
+                raise SystemExit(f"loss is {loss.item()} at step {step}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            progress.update(step, loss.item(), lr)
+            if step % args.log_every == 0:
+                log_json(run_dir, {"step": step, "loss": loss.item(), "lr": lr, "phase": phase, "time": time.time()})
+            if stop.signum is not None:
+                checkpoint(f"signal {stop.signum}")
+                progress.newline()
+                print(f"checkpointed step {step} to {last}", flush=True)
+                return 128 + stop.signum
+            if step % args.ckpt_every == 0:
+                checkpoint("periodic")
+            if step >= steps or step % steps_per_epoch == 0:
+                break
+        progress.newline()
+        reports = evaluate(model, maps, val_set, args, device)
+        record = {"step": step, "epoch": step / steps_per_epoch, "val": reports}
+        history.append(record)
+        log_json(run_dir, record)
+        for name, rep in reports.items():
+            print(f"[epoch {step / steps_per_epoch:.2f}] {format_report(name, rep)}", flush=True)
+        checkpoint("epoch")
+    (run_dir / "final.json").write_text(json.dumps(history[-1] if history else {}, indent=2) + "\n")
+    print(f"done: {steps} steps; checkpoint {last}", flush=True)
+    return 0
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("stage", choices=("seg", "ffm", "finetune"))
+    p.add_argument("--data", required=True, help="a `semshare sim export` folder")
+    p.add_argument("--run", required=True, help="run directory (checkpoints, log.jsonl); rerun to resume")
+    p.add_argument("--init", help="previous stage's run directory or checkpoint (ffm: a seg run; finetune: an ffm run)")
+    p.add_argument("--size", help="CAM-120 training size WxH (default: the export's)")
+    p.add_argument("--size60", help="CAM-60 training size WxH (default: --size, or the export's)")
+    p.add_argument("--epochs", type=int, help="epochs (default per stage)")
+    p.add_argument("--steps", type=int, help="total steps (overrides --epochs)")
+    p.add_argument("--batch", type=int)
+    p.add_argument("--lr", type=float, help="initial learning rate (poly schedule, power 0.9)")
+    p.add_argument("--weight-decay", type=float, default=4e-5)
+    p.add_argument("--jitter", type=float, default=0.2, help="colour jitter strength")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="share of scenes held out for validation")
+    p.add_argument("--val-limit", type=int, default=0, help="validate on at most this many items (0: all)")
+    p.add_argument("--ffm60", choices=FFM_TYPES, default="bottleneck")
+    p.add_argument("--ffm120", choices=FFM_TYPES, default="bottleneck")
+    p.add_argument("--ffm-mid", type=int, default=32, help="hidden channels of residual / bottleneck FFMs")
+    p.add_argument("--flow", choices=("none", "gt"), default="none",
+                   help="correspondence after the homography: none (stage I only, what the daemon runs) or the exact gt flow")
+    p.add_argument("--ckpt-every", type=int, default=50, help="checkpoint every N steps")
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    args = p.parse_args(argv)
+    defaults = STAGE_DEFAULTS[args.stage]
+    args.lr = args.lr if args.lr is not None else defaults["lr"]
+    args.batch = args.batch or defaults["batch"]
+    args.epochs = args.epochs or defaults["epochs"]
+    if args.stage == "seg":
+        args.ffm60 = args.ffm120 = None
+        args.ffm_mid = None
+        args.flow = "none"
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    sys.exit(run(parse_args(argv)))
+
+
+if __name__ == "__main__":
+    main()
