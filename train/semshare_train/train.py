@@ -217,7 +217,7 @@ class Progress:
         rate = done / max(time.time() - self.t0, 1e-9)
         eta = (self.total - step) / max(rate, 1e-9)
         line = (f"step {step}/{self.total}  loss {loss:.4f}  lr {lr:.2e}  {rate:.3f} it/s  "
-                f"{1 / max(rate, 1e-9):.2f} s/it  ETA {eta / 3600:.0f}h{(eta % 3600) / 60:02.0f}m")
+                f"{1 / max(rate, 1e-9):.2f} s/it  ETA {int(eta // 3600)}h{int(eta % 3600 // 60):02d}m")
         if self.tty:
             print("\r" + line + "   ", end="", flush=True)
         elif step % self.every == 0 or step == self.total:
