@@ -1,0 +1,129 @@
+"""Training checkpoint → the daemon's safetensors files.
+
+    python -m semshare_train.export RUN_DIR_OR_CKPT --seg-out seg.safetensors [--dual-out dual.safetensors]
+    python -m semshare_train.export RUN --seg-out seg.safetensors --check-image IMG.png --semshared PATH
+
+- `--seg-out`: the plain segmentation network, laid out exactly like
+  `service/tests/fixtures/lraspp/weights.safetensors` (torchvision `lraspp_mobilenet_v3_large`
+  state-dict names, f16 floats, i64 `num_batches_tracked`, the same metadata), which
+  `semshared infer --weights` and `semshared serve --weights` load.
+- `--dual-out` (an `ffm` or `finetune` run): the loosely coupled dual model, prefixes `seg.`,
+  `ffm60.`, `ffm120.`, metadata `semshare.mode = loosely`, `semshare.flow = none`,
+  `semshare.classes`, `semshare.ffm60`, `semshare.ffm120` (`service/src/model/dual.rs`).
+- `--check-image`: runs `semshared infer` on the exported seg file and compares its labels with
+  PyTorch's on the same image (the f16-rounded weights, f32 compute).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+
+from . import data
+from .fixtures import NUM_CLASSES, build_model, load_weights, read_rgb, to_input
+from .train import load_init
+
+SEG_METADATA = {"format": "pt", "arch": "torchvision lraspp_mobilenet_v3_large", "num_classes": str(NUM_CLASSES)}
+
+
+def f16_state(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    out = {}
+    for k, v in sd.items():
+        v = v.detach().cpu()
+        if v.is_floating_point():
+            h = v.half()
+            if not torch.isfinite(h).all():
+                raise ValueError(f"{k}: does not fit float16 (|max| {v.abs().max():.3g})")
+            v = h
+        out[k] = v.contiguous()
+    return out
+
+
+def split_prefix(sd: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+
+
+def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None) -> dict:
+    sd, cfg = load_init(ckpt)
+    if cfg["stage"] == "seg":
+        seg_sd = sd
+        if dual_out:
+            raise SystemExit("--dual-out needs an ffm or finetune run (a seg run has no fusion modules)")
+    else:
+        seg_sd = split_prefix(sd, "seg.")
+    build_model().load_state_dict(seg_sd, strict=True)  # every key present and shaped as torchvision's
+    if seg_out:
+        save_file(f16_state(seg_sd), str(seg_out), metadata=SEG_METADATA)
+        print(f"wrote {seg_out} ({len(seg_sd)} tensors)")
+    if dual_out:
+        unknown = [k for k in sd if not k.startswith(("seg.", "ffm60.", "ffm120."))]
+        if unknown:
+            raise SystemExit(f"unexpected keys in the checkpoint: {unknown[:5]}")
+        metadata = {
+            "semshare.mode": "loosely",
+            "semshare.flow": "none",
+            "semshare.classes": str(NUM_CLASSES),
+            "semshare.ffm60": cfg["ffm60"],
+            "semshare.ffm120": cfg["ffm120"],
+        }
+        if cfg.get("flow", "none") != "none":
+            print(f"note: trained with --flow {cfg['flow']}; the file runs stage I only (semshare.flow = none)")
+        save_file(f16_state(sd), str(dual_out), metadata=metadata)
+        print(f"wrote {dual_out} ({len(sd)} tensors, {metadata})")
+    return cfg
+
+
+@torch.no_grad()
+def check_against_semshared(seg_file: Path, image: Path, semshared: str, threads: int) -> float:
+    """Share of pixels where `semshared infer`'s labels equal PyTorch's on the exported file."""
+    torch.set_num_threads(threads)
+    model = load_weights(seg_file).eval()
+    rgb = read_rgb(image)
+    ours = model(to_input(rgb, torch.float32))["out"][0]
+    labels_pt = ours.argmax(0).numpy().astype(np.uint8)
+    top2 = ours.topk(2, dim=0).values
+    margin = (top2[0] - top2[1]).numpy()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "labels.png"
+        subprocess.run([semshared, "infer", "--weights", str(seg_file), "--image", str(image),
+                        "--labels-out", str(out), "--threads", str(threads)], check=True)
+        labels_rs = data.read_png(out)
+    assert labels_rs.shape == labels_pt.shape, (labels_rs.shape, labels_pt.shape)
+    agree = labels_rs == labels_pt
+    share = float(agree.mean())
+    near_tie = margin < 1e-3
+    print(f"{image.name}: semshared vs PyTorch labels agree on {share:.4%} of {agree.size} pixels; "
+          f"{int((~agree).sum())} differ, {int((~agree & near_tie).sum())} of them within 1e-3 of a tie; "
+          f"PyTorch class histogram {np.bincount(labels_pt.ravel(), minlength=NUM_CLASSES).tolist()}")
+    return share
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("ckpt", type=Path, help="a run directory (its last.pt) or a checkpoint file")
+    p.add_argument("--seg-out", type=Path)
+    p.add_argument("--dual-out", type=Path)
+    p.add_argument("--check-image", type=Path, action="append", default=[],
+                   help="compare semshared infer with PyTorch on this PNG (repeatable)")
+    p.add_argument("--semshared", default="semshared", help="the semshared binary")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    if not (args.seg_out or args.dual_out):
+        p.error("nothing to do: give --seg-out and/or --dual-out")
+    seg_out = args.seg_out
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.check_image and not seg_out:
+            seg_out = Path(tmp) / "seg.safetensors"
+        export(args.ckpt, seg_out, args.dual_out)
+        for image in args.check_image:
+            check_against_semshared(seg_out, image, args.semshared, args.threads)
+
+
+if __name__ == "__main__":
+    main()
