@@ -10,7 +10,9 @@ Stages (each one run directory; a later stage takes the previous one's run with 
               (CAM-120 loss) with FFM-60 frozen too, each with its own poly schedule (the paper
               trains them one after the other "in the same way").
 - `finetune`: the whole dual model (segmentation network and both FFMs) with the flow frozen.
-- `flow`:     see `semshare_train.flow_train` (PWC-Net lite).
+- `flow`:     PWC-Net (lite) for the sharing module: supervised multi-scale EPE on the sim pairs'
+              exact flow and on Data_Sim, then the unsupervised and the semantic loss
+              (`--flow-loss`, see `semshare_train.flow_train`); Adam, step schedule.
 
 The sharing module's correspondence is `--flow none` (stage I only: the homography, which is what
 the daemon's `semshare.flow = none` models run) or `--flow gt` (the export's exact flow: the
@@ -38,7 +40,7 @@ import torch.nn.functional as F
 from torch import nn, Tensor
 from torch.utils.data import DataLoader, Subset
 
-from . import data, dual, sharing
+from . import data, dual, flow_train, sharing
 from .ffm import FFM_TYPES, build_ffm
 from .fixtures import build_model
 
@@ -48,7 +50,9 @@ STAGE_DEFAULTS = {  # paper: seg lr 0.015 (batch 16), FFM lr 0.001 (batch 4), fi
     "seg": {"lr": 0.015, "batch": 8, "epochs": 20},
     "ffm": {"lr": 0.001, "batch": 4, "epochs": 4},
     "finetune": {"lr": 0.015, "batch": 4, "epochs": 4},
+    "flow": {"lr": 0.0005, "batch": 4, "epochs": 10},  # paper: 0.0005, batch 8
 }
+FLOW_ONLY = ("pwc", "flow_loss", "flow_data", "crop")
 
 
 # --------------------------------------------------------------------------- metrics
@@ -236,6 +240,17 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
     export = data.SimExport(args.data)
     size120 = data.parse_size(args.size)
     size60 = data.parse_size(args.size60) or size120
+    if args.stage == "flow":
+        model = flow_train.build_pwc(args.pwc)
+        if args.init:
+            sd, cfg = load_init(Path(args.init))
+            if cfg["stage"] != "flow" or cfg["pwc"] != args.pwc:
+                raise SystemExit(f"--init {args.init} is not a PWC-Net {args.pwc} flow run")
+            model.load_state_dict(sd, strict=True)
+        if size120 or size60:
+            raise SystemExit("the flow stage trains on crops (--crop) of the export's full-size images")
+        train_set, val_sets = flow_train.build_datasets(args, export)
+        return model.to(device), train_set, val_sets
     if args.stage == "seg":
         model = build_model().train()
         if args.init:
@@ -269,9 +284,9 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
 
 def trainable(model: nn.Module, args, step: int, steps: int) -> tuple[list[nn.Parameter], str]:
     """The parameters this step trains and the phase name; sets train / eval modes."""
-    if args.stage == "seg":
+    if args.stage in ("seg", "flow"):
         model.train()
-        return list(model.parameters()), "seg"
+        return list(model.parameters()), args.stage
     if args.stage == "finetune":
         model.train()
         return list(model.seg.parameters()) + list(model.ffm60.parameters()) + list(model.ffm120.parameters()), "all"
@@ -285,6 +300,8 @@ def trainable(model: nn.Module, args, step: int, steps: int) -> tuple[list[nn.Pa
 
 def phase_lr(args, step: int, steps: int) -> float:
     """Poly (power 0.9); the ffm stage restarts the schedule for its second module."""
+    if args.stage == "flow":  # halved at 1/3, 2/3 and 5/6 (the paper's 100K, 200K, 250K of 300K)
+        return args.lr * 0.5 ** sum(step >= steps * f for f in (1 / 3, 2 / 3, 5 / 6))
     if args.stage == "ffm":
         half = steps // 2
         start, length = (0, half) if step < half else (half, steps - half)
@@ -293,6 +310,8 @@ def phase_lr(args, step: int, steps: int) -> float:
 
 
 def loss_for(model, maps, batch, args, phase: str) -> Tensor:
+    if args.stage == "flow":
+        return flow_train.loss(model, batch, args.flow_loss)
     if args.stage == "seg":
         x, y = batch
         return F.cross_entropy(model(x)["out"], y, ignore_index=data.IGNORE_INDEX)
@@ -308,6 +327,8 @@ def loss_for(model, maps, batch, args, phase: str) -> Tensor:
 
 @torch.no_grad()
 def evaluate(model, maps, val_set, args, device) -> dict[str, dict]:
+    if args.stage == "flow":
+        return flow_train.evaluate(model, val_set, args.val_limit, device)
     model.eval()
     loader = DataLoader(val_set, batch_size=1, shuffle=False, num_workers=args.workers)
     confs: dict[str, Tensor] = {}
@@ -361,13 +382,16 @@ def run(args) -> int:
         raise SystemExit(f"{len(train_set)} training items is less than one batch of {args.batch}")
     steps = args.steps or args.epochs * steps_per_epoch
     config["steps"] = steps
-    optimizer = torch.optim.SGD([p for p in model.parameters()], lr=args.lr, momentum=0.9,
-                                weight_decay=args.weight_decay)
+    if args.stage == "flow":
+        optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    else:
+        optimizer = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
     step, history = 0, []
     if last.exists():
         ckpt = torch.load(last, map_location=device, weights_only=False)
-        old = {k: v for k, v in ckpt["config"].items() if k not in ("steps",)}
-        new = {k: v for k, v in config.items() if k not in ("steps",)}
+        keys = (set(ckpt["config"]) | set(config)) - {"steps"}
+        old = {k: ckpt["config"].get(k) for k in keys}  # a key an older version did not write is None
+        new = {k: config.get(k) for k in keys}
         if old != new:
             diff = {k: (old.get(k), new.get(k)) for k in set(old) | set(new) if old.get(k) != new.get(k)}
             raise SystemExit(f"{last} was made by another command: {diff}; use a new --run")
@@ -377,7 +401,8 @@ def run(args) -> int:
         print(f"resumed {last} at step {step}/{steps}", flush=True)
     else:
         (run_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
-    print(f"stage {args.stage}: {len(train_set)} train / {len(val_set)} val items, batch {args.batch}, "
+    n_val = sum(len(v) for v in val_set.values()) if isinstance(val_set, dict) else len(val_set)
+    print(f"stage {args.stage}: {len(train_set)} train / {n_val} val items, batch {args.batch}, "
           f"{steps_per_epoch} steps/epoch, {steps} steps, device {device}, {args.threads} thread(s)", flush=True)
 
     def checkpoint(reason: str) -> None:
@@ -431,7 +456,8 @@ def run(args) -> int:
         history.append(record)
         log_json(run_dir, record)
         for name, rep in reports.items():
-            print(f"[epoch {step / steps_per_epoch:.2f}] {format_report(name, rep)}", flush=True)
+            text = format_report(name, rep) if "iou" in rep else f"{name}: {rep}"
+            print(f"[epoch {step / steps_per_epoch:.2f}] {text}", flush=True)
         checkpoint("epoch")
     (run_dir / "final.json").write_text(json.dumps(history[-1] if history else {}, indent=2) + "\n")
     print(f"done: {steps} steps; checkpoint {last}", flush=True)
@@ -440,7 +466,7 @@ def run(args) -> int:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=("seg", "ffm", "finetune"))
+    p.add_argument("stage", choices=("seg", "ffm", "finetune", "flow"))
     p.add_argument("--data", required=True, help="a `semshare sim export` folder")
     p.add_argument("--run", required=True, help="run directory (checkpoints, log.jsonl); rerun to resume")
     p.add_argument("--init", help="previous stage's run directory or checkpoint (ffm: a seg run; finetune: an ffm run)")
@@ -459,6 +485,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ffm-mid", type=int, default=32, help="hidden channels of residual / bottleneck FFMs")
     p.add_argument("--flow", choices=("none", "gt"), default="none",
                    help="correspondence after the homography: none (stage I only, what the daemon runs) or the exact gt flow")
+    p.add_argument("--pwc", choices=("lite", "nvlabs"), default="lite", help="flow: the PWC-Net configuration")
+    p.add_argument("--flow-loss", choices=("sup", "unsup", "semantic"), default="sup",
+                   help="flow: multi-scale EPE, then (--init) the unsupervised, then the semantic loss")
+    p.add_argument("--flow-data", default="sim,datasim", help="flow: sim (the export's pairs) and/or datasim")
+    p.add_argument("--crop", default="448x256", help="flow: training crop WxH (multiples of 64)")
     p.add_argument("--ckpt-every", type=int, default=50, help="checkpoint every N steps")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
@@ -474,6 +505,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.ffm60 = args.ffm120 = None
         args.ffm_mid = None
         args.flow = "none"
+    if args.stage == "flow":
+        args.ffm60 = args.ffm120 = args.ffm_mid = None
+        args.flow = None
+    else:
+        for key in FLOW_ONLY:
+            setattr(args, key, None)
     return args
 
 
