@@ -10,6 +10,9 @@
 - `--dual-out` (an `ffm` or `finetune` run): the loosely coupled dual model, prefixes `seg.`,
   `ffm60.`, `ffm120.`, metadata `semshare.mode = loosely`, `semshare.flow = none`,
   `semshare.classes`, `semshare.ffm60`, `semshare.ffm120` (`service/src/model/dual.rs`).
+- `--flow-out` (a `flow` run): the PWC-Net with NVlabs names, f16, as `semshared infer --model
+  pwcnet --weights` loads it (the configuration is read from the shapes); `--check-pair A B`
+  compares `semshared infer --model pwcnet` with PyTorch's `ptlflow_pipeline` on two PNGs.
 - `--check-image`: runs `semshared infer` on the exported seg file and compares its labels with
   PyTorch's on the same image (the f16-rounded weights, f32 compute).
 """
@@ -23,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
-from . import data
+from . import data, flow_train
 from .fixtures import NUM_CLASSES, build_model, load_weights, read_rgb, to_input
 from .train import load_init
 
@@ -49,8 +52,17 @@ def split_prefix(sd: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Te
     return {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
 
 
-def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None) -> dict:
+def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None, flow_out: Path | None = None) -> dict:
     sd, cfg = load_init(ckpt)
+    if cfg["stage"] == "flow":
+        if seg_out or dual_out or not flow_out:
+            raise SystemExit("a flow run exports --flow-out only")
+        flow_train.build_pwc(cfg["pwc"]).load_state_dict(sd, strict=True)
+        save_file(f16_state(sd), str(flow_out), metadata={"format": "pt", "arch": f"pwcnet {cfg['pwc']}"})
+        print(f"wrote {flow_out} ({len(sd)} tensors, PWC-Net {cfg['pwc']})")
+        return cfg
+    if flow_out:
+        raise SystemExit("--flow-out needs a flow run")
     if cfg["stage"] == "seg":
         seg_sd = sd
         if dual_out:
@@ -104,23 +116,49 @@ def check_against_semshared(seg_file: Path, image: Path, semshared: str, threads
     return share
 
 
+@torch.no_grad()
+def check_flow_against_semshared(flow_file: Path, pwc: str, a: Path, b: Path, semshared: str, threads: int) -> float:
+    """Mean end-point difference (px) between `semshared infer --model pwcnet` and PyTorch."""
+    torch.set_num_threads(threads)
+    model = flow_train.build_pwc(pwc)
+    model.load_state_dict({k: v.float() for k, v in load_file(str(flow_file)).items()}, strict=True)
+    model.eval()
+    img1 = torch.from_numpy(read_rgb(a)).permute(2, 0, 1)[None].float() / 255
+    img2 = torch.from_numpy(read_rgb(b)).permute(2, 0, 1)[None].float() / 255
+    ours = flow_train.full_flow(model, img1, img2)[0].permute(1, 2, 0).numpy()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "flow.flo"
+        subprocess.run([semshared, "infer", "--model", "pwcnet", "--weights", str(flow_file), "--pair", str(a), str(b),
+                        "--flow-out", str(out), "--threads", str(threads)], check=True)
+        theirs = data.read_flo(out)
+    diff = np.linalg.norm(ours - theirs, axis=2)
+    print(f"{a.name} → {b.name}: semshared vs PyTorch flow: mean |Δ| {diff.mean():.2e} px, max {diff.max():.2e} px; "
+          f"mean |flow| {np.linalg.norm(ours, axis=2).mean():.3f} px")
+    return float(diff.mean())
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("ckpt", type=Path, help="a run directory (its last.pt) or a checkpoint file")
     p.add_argument("--seg-out", type=Path)
     p.add_argument("--dual-out", type=Path)
+    p.add_argument("--flow-out", type=Path)
+    p.add_argument("--check-pair", type=Path, nargs=2, metavar=("A", "B"),
+                   help="compare semshared infer --model pwcnet with PyTorch on two PNGs (with --flow-out)")
     p.add_argument("--check-image", type=Path, action="append", default=[],
                    help="compare semshared infer with PyTorch on this PNG (repeatable)")
     p.add_argument("--semshared", default="semshared", help="the semshared binary")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
-    if not (args.seg_out or args.dual_out):
-        p.error("nothing to do: give --seg-out and/or --dual-out")
+    if not (args.seg_out or args.dual_out or args.flow_out):
+        p.error("nothing to do: give --seg-out, --dual-out or --flow-out")
     seg_out = args.seg_out
     with tempfile.TemporaryDirectory() as tmp:
         if args.check_image and not seg_out:
             seg_out = Path(tmp) / "seg.safetensors"
-        export(args.ckpt, seg_out, args.dual_out)
+        cfg = export(args.ckpt, seg_out, args.dual_out, args.flow_out)
+        if args.check_pair:
+            check_flow_against_semshared(args.flow_out, cfg["pwc"], *args.check_pair, args.semshared, args.threads)
         for image in args.check_image:
             check_against_semshared(seg_out, image, args.semshared, args.threads)
 
