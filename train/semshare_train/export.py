@@ -85,7 +85,8 @@ def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None, flow_out: Pa
             "semshare.ffm120": cfg["ffm120"],
         }
         if cfg.get("flow", "none") != "none":
-            print(f"note: trained with --flow {cfg['flow']}; the file runs stage I only (semshare.flow = none)")
+            raise SystemExit(f"trained with --flow {cfg['flow']}, but a dual file runs stage I only "
+                             "(semshare.flow = none, the only kind model/dual.rs loads); export a --flow none run")
         save_file(f16_state(sd), str(dual_out), metadata=metadata)
         print(f"wrote {dual_out} ({len(sd)} tensors, {metadata})")
     return cfg
