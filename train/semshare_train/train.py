@@ -53,6 +53,7 @@ STAGE_DEFAULTS = {  # paper: seg lr 0.015 (batch 16), FFM lr 0.001 (batch 4), fi
     "flow": {"lr": 0.0005, "batch": 4, "epochs": 10},  # paper: 0.0005, batch 8
 }
 FLOW_ONLY = ("pwc", "flow_loss", "flow_data", "crop")
+RESUMABLE_CHANGES = ("bn_recal", "val_limit", "ckpt_every")  # options a resumed run may change
 
 
 # --------------------------------------------------------------------------- metrics
@@ -362,6 +363,31 @@ def evaluate(model, maps, val_set, args, device) -> dict[str, dict]:
     return {name: iou_report(c) for name, c in confs.items()}
 
 
+@torch.no_grad()
+def recalibrate_bn(model: nn.Module, train_set, maps: SharingMaps, args, device, epoch: int) -> None:
+    """Precise batch norm: the running statistics become the plain average over `--bn-recal`
+    training batches with the current weights. torchvision's MobileNetV3 tracks them with momentum
+    0.01, which lags far behind weights trained from scratch (all-background predictions in eval
+    mode after 300 steps, 11 % → 45 % mIoU after recalibration). Only the stages that train the
+    segmentation network do it (`ffm` keeps the frozen network's statistics)."""
+    bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
+    if not bns or not args.bn_recal or args.stage not in ("seg", "finetune"):
+        return
+    momenta = [b.momentum for b in bns]
+    for b in bns:
+        b.reset_running_stats()
+        b.momentum = None  # cumulative average
+    model.train()
+    order = epoch_order(len(train_set), args.seed + 1, epoch)[:args.bn_recal * args.batch]
+    for batch in DataLoader(Subset(train_set, order), batch_size=args.batch, num_workers=args.workers):
+        if args.stage == "seg":
+            model(batch[0].to(device))
+        else:
+            dual_forward(model, maps, {k: v.to(device) for k, v in batch.items()}, frozen_seg=False, detach60=False)
+    for b, m in zip(bns, momenta):
+        b.momentum = m
+
+
 def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
     return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 100_003 + epoch)).tolist()
 
@@ -389,7 +415,7 @@ def run(args) -> int:
     step, history = 0, []
     if last.exists():
         ckpt = torch.load(last, map_location=device, weights_only=False)
-        keys = (set(ckpt["config"]) | set(config)) - {"steps"}
+        keys = (set(ckpt["config"]) | set(config)) - {"steps", *RESUMABLE_CHANGES}
         old = {k: ckpt["config"].get(k) for k in keys}  # a key an older version did not write is None
         new = {k: config.get(k) for k in keys}
         if old != new:
@@ -451,6 +477,7 @@ def run(args) -> int:
             if step >= steps or step % steps_per_epoch == 0:
                 break
         progress.newline()
+        recalibrate_bn(model, train_set, maps, args, device, epoch)
         reports = evaluate(model, maps, val_set, args, device)
         record = {"step": step, "epoch": step / steps_per_epoch, "val": reports}
         history.append(record)
@@ -490,6 +517,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="flow: multi-scale EPE, then (--init) the unsupervised, then the semantic loss")
     p.add_argument("--flow-data", default="sim,datasim", help="flow: sim (the export's pairs) and/or datasim")
     p.add_argument("--crop", default="448x256", help="flow: training crop WxH (multiples of 64)")
+    p.add_argument("--bn-recal", type=int, default=16,
+                   help="seg / finetune: recompute the batch-norm statistics over this many training batches "
+                        "before each validation and checkpoint at an epoch's end (0: off)")
     p.add_argument("--ckpt-every", type=int, default=50, help="checkpoint every N steps")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
