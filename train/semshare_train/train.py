@@ -29,6 +29,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import time
@@ -200,6 +201,9 @@ def load_init(path: Path) -> tuple[dict[str, Tensor], dict]:
     if path.is_dir():
         path = path / "last.pt"
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if ckpt.get("reason") != "epoch" or ckpt["step"] < ckpt["config"]["steps"]:
+        print(f"note: {path} is step {ckpt['step']}/{ckpt['config']['steps']} ({ckpt.get('reason')}), "
+              "not a finished run; RUN/epoch.pt is the last validated state", flush=True)
     return ckpt["model"], ckpt["config"]
 
 
@@ -486,6 +490,7 @@ def run(args) -> int:
             text = format_report(name, rep) if "iou" in rep else f"{name}: {rep}"
             print(f"[epoch {step / steps_per_epoch:.2f}] {text}", flush=True)
         checkpoint("epoch")
+        shutil.copyfile(last, run_dir / "epoch.pt")  # the latest validated state, e.g. for --init mid-run
     (run_dir / "final.json").write_text(json.dumps(history[-1] if history else {}, indent=2) + "\n")
     print(f"done: {steps} steps; checkpoint {last}", flush=True)
     return 0
