@@ -156,6 +156,13 @@ class SimExport:
     def path(self, stem: str, suffix: str) -> Path:
         return self.root / f"{stem}_{suffix}"
 
+    def intrinsics(self, cam: str, size: tuple[int, int]) -> np.ndarray:
+        """K of `cam` ("cam120" / "cam60") for its image resized to size (w, h)."""
+        k = self.manifest["intrinsics"][cam]
+        full = (int(k["width"]), int(k["height"]))
+        m = np.array([[k["fx"], 0.0, k["cx"]], [0.0, k["fy"], k["cy"]], [0.0, 0.0, 1.0]])
+        return scale_matrix(full, size) @ m
+
     def homography(self, size120: tuple[int, int], size60: tuple[int, int]) -> np.ndarray:
         """H(120→60) for images resized to size120 / size60 (each (w, h))."""
         return scale_matrix(self.size60, size60) @ self.h @ np.linalg.inv(scale_matrix(self.size120, size120))
@@ -203,7 +210,7 @@ class PairDataset(Dataset):
     """Aligned pairs. Item (a dict): `img120`, `img60` (normalised CHW), `lab120`, `lab60` (long),
     `flow` (2, h60, w60: CAM-60 → warped CAM-120, 0 where unknown), `flow_valid` (known and visible
     in CAM-120), `map120` (2, h120, w120: absolute CAM-60 coordinates, 0 where unknown),
-    `map_valid`, `h` (3×3 float64 H(120→60) for these sizes)."""
+    `map_valid`, `h` (3×3 float64 H(120→60) for these sizes), `k120`, `k60` (their intrinsics)."""
 
     def __init__(self, export: SimExport, part: str, val_fraction: float = 0.1,
                  size120: tuple[int, int] | None = None, size60: tuple[int, int] | None = None,
@@ -218,6 +225,8 @@ class PairDataset(Dataset):
         self.with_flow = with_flow
         self.epoch = 0
         self.h = export.homography(self.size120, self.size60)
+        self.k120 = export.intrinsics("cam120", self.size120)
+        self.k60 = export.intrinsics("cam60", self.size60)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -235,6 +244,8 @@ class PairDataset(Dataset):
             "lab120": torch.from_numpy(resize_nearest(read_png(ex.path(stem, "120_labels.png")), self.size120)).long(),
             "lab60": torch.from_numpy(resize_nearest(read_png(ex.path(stem, "60_labels.png")), self.size60)).long(),
             "h": torch.from_numpy(self.h),
+            "k120": torch.from_numpy(self.k120),
+            "k60": torch.from_numpy(self.k60),
         }
         if self.with_flow:
             item.update(self.flow_items(stem))

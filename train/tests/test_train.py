@@ -128,6 +128,11 @@ class ExportedDataTest(unittest.TestCase):
         s60 = data.scale_matrix(ex.size60, (64, 40))
         np.testing.assert_allclose(half["h"].numpy(), s60 @ full["h"].numpy() @ np.linalg.inv(s120))
         self.assertEqual(tuple(half["flow"].shape), (2, 40, 64))
+        # H = K60 · R(120←60)ᵀ · K120⁻¹ with the rescaled intrinsics, at both sizes
+        r = sharing.rotation_60_in_120(tuple(ex.manifest["rig"]["euler_xyz_rad"]))
+        for item in (full, half):
+            h = item["k60"].numpy() @ r.T @ np.linalg.inv(item["k120"].numpy())
+            np.testing.assert_allclose(h / h[2, 2], item["h"].numpy() / item["h"].numpy()[2, 2], rtol=1e-6, atol=1e-6)
         self.assertEqual(tuple(half["lab60"].shape), (40, 64))
         # flow values scale with the image: nearest-centre sample of the full-res flow, halved
         idx_y, idx_x = data.nearest_index(40, 80), data.nearest_index(64, 128)
