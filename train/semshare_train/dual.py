@@ -127,6 +127,10 @@ class DualLoosely(nn.Module):
         self.flow = flow
         self.flow_scale = flow_scale
 
+    def light(self, x60: Tensor) -> Tensor:
+        """The light CNN on an ImageNet-normalised CAM-60 image (what training batches hold)."""
+        return light_loosely(self.seg, x60)
+
     def estimate_flow(self, img120: Tensor, img60: Tensor, h: np.ndarray) -> Tensor:
         size60 = (img60.shape[3], img60.shape[2])
         net60, warped120 = stage_one_images(img120, img60, h, flow_net_size(size60, self.flow_scale))

@@ -85,8 +85,9 @@ def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None, flow_out: Pa
             "semshare.ffm120": cfg["ffm120"],
         }
         if cfg.get("flow", "none") != "none":
-            raise SystemExit(f"trained with --flow {cfg['flow']}, but a dual file runs stage I only "
-                             "(semshare.flow = none, the only kind model/dual.rs loads); export a --flow none run")
+            raise SystemExit(f"trained with --flow {cfg['flow']} (ground-truth flow, which the daemon does not "
+                             "have at run time); this exporter writes stage-I files (semshare.flow = none): "
+                             "export a --flow none run")
         save_file(f16_state(sd), str(dual_out), metadata=metadata)
         print(f"wrote {dual_out} ({len(sd)} tensors, {metadata})")
     return cfg

@@ -17,7 +17,7 @@ import torch
 
 from semshare_train import data, dual, sharing, train
 from semshare_train.ffm import FFM_TYPES, build_ffm
-from semshare_train.fixtures import build_model
+from semshare_train.fixtures import IMAGENET_MEAN, IMAGENET_STD, build_model
 
 REPO = Path(__file__).resolve().parents[2]
 SEMSHARE = os.environ.get("SEMSHARE", str(REPO / "target/release/semshare"))
@@ -29,6 +29,12 @@ def randomise_bn(model: torch.nn.Module, gen: torch.Generator) -> None:
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.copy_(0.1 * torch.randn(m.num_features, generator=gen))
             m.running_var.copy_(0.5 + torch.rand(m.num_features, generator=gen))
+
+
+def unnormalize(x: torch.Tensor) -> torch.Tensor:
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    return x * std + mean
 
 
 class DualForwardTest(unittest.TestCase):
@@ -50,7 +56,10 @@ class DualForwardTest(unittest.TestCase):
                     batch["flow"] = flow
                 out = train.dual_forward(model, train.SharingMaps(mode), batch, frozen_seg=True, detach60=False)
                 for i in range(2):
-                    ref = model(x120[i:i + 1], x60[i:i + 1], h, flow[i:i + 1] if mode == "gt" else None)
+                    # The reference takes RGB in [0, 1] and normalises it itself; the batches hold
+                    # normalised images.
+                    ref = model(unnormalize(x120[i:i + 1]), unnormalize(x60[i:i + 1]), h,
+                                flow[i:i + 1] if mode == "gt" else None)
                     for key in ("logits120", "logits60", "seg_logits120"):
                         torch.testing.assert_close(out[key][i:i + 1], ref[key], rtol=1e-5, atol=1e-5,
                                                    msg=f"{kind}/{mode}/{key}")
