@@ -181,6 +181,34 @@ fn workspace_bin(override_var: &str, bin: &str) -> PathBuf {
     path
 }
 
+/// An empty scratch folder for `test`, unique to this process.
+pub fn scratch(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("semshare_{test}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("the temp folder is writable");
+    dir
+}
+
+/// The pixels of an 8-bit gray PNG (a label map), row after row.
+///
+/// # Panics
+/// If the file is not one.
+pub fn read_gray(path: &Path) -> Vec<u8> {
+    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let decoder = png::Decoder::new(std::io::BufReader::new(file));
+    let mut reader = decoder.read_info().expect("a PNG");
+    let mut buf = vec![0; reader.output_buffer_size().expect("a sane size")];
+    let info = reader.next_frame(&mut buf).expect("a decodable PNG");
+    assert_eq!(
+        info.color_type,
+        png::ColorType::Grayscale,
+        "{}",
+        path.display()
+    );
+    buf.truncate(info.buffer_size());
+    buf
+}
+
 /// A line a child wrote, with the stream it came from.
 #[derive(Clone, Debug)]
 pub struct Line {

@@ -2,20 +2,13 @@
 //! the sensor and `system-planner` as the planner. The label maps the planner receives equal,
 //! byte for byte, what `semshared infer` writes for the same PNGs.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use semshare_system_tests::{
-    CAM60, CAM120, Daemon, DaemonConfig, Process, ShmPrefix, fnv1a, semshare_bin, semshared_bin,
-    start_planner, wait_for_pair,
+    CAM60, CAM120, Daemon, DaemonConfig, Process, ShmPrefix, fnv1a, read_gray, scratch,
+    semshare_bin, semshared_bin, start_planner, wait_for_pair,
 };
-
-fn scratch(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("semshare_{test}_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// A textured RGB PNG of `size` (different per `seed`), so the network's labels vary.
 fn write_image(path: &Path, (width, height): (u32, u32), seed: u32) {
@@ -37,21 +30,6 @@ fn write_image(path: &Path, (width, height): (u32, u32), seed: u32) {
         .unwrap()
         .write_image_data(&data)
         .unwrap();
-}
-
-fn read_gray(path: &Path) -> Vec<u8> {
-    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
-    let mut reader = decoder.read_info().unwrap();
-    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
-    let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!(
-        info.color_type,
-        png::ColorType::Grayscale,
-        "{}",
-        path.display()
-    );
-    buf.truncate(info.buffer_size());
-    buf
 }
 
 /// FNV-1a (as the planner prints it) of `semshared infer`'s labels for `image`.

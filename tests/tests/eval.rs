@@ -5,31 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use semshare_system_tests::{semshare_bin, semshared_bin};
+use semshare_system_tests::{read_gray, scratch, semshare_bin, semshared_bin};
 
 const CLASSES: usize = 6;
-
-fn scratch(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("semshare_{test}_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn read_gray(path: &Path) -> Vec<u8> {
-    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
-    let mut reader = decoder.read_info().unwrap();
-    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
-    let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!(
-        info.color_type,
-        png::ColorType::Grayscale,
-        "{}",
-        path.display()
-    );
-    buf.truncate(info.buffer_size());
-    buf
-}
 
 fn weights() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
