@@ -8,10 +8,10 @@
 //! Tolerances: logits max |Δ| ≤ 1e-3 (the segmentation network's own parity bound); labels
 //! identical except where PyTorch's top-two margin is within twice the largest logit error.
 
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+mod dual_support;
 
-use safetensors::tensor::TensorView;
+use std::path::PathBuf;
+
 use safetensors::{Dtype, SafeTensors};
 use semshare_service::engine::Isa;
 use semshare_service::engine::weights::WeightFile;
@@ -24,39 +24,11 @@ const MAX_ABS: f32 = 1e-3;
 /// The CAM-120 fixture image's `(width, height)`.
 const SIZE120: (usize, usize) = (240, 152);
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
-}
+use dual_support::fixtures;
 
 /// A dual-model file: every tensor of `parts` under its prefix, plus `metadata`.
 fn assemble(parts: &[(&str, PathBuf, &str)], metadata: &[(&str, &str)]) -> Vec<u8> {
-    let files: Vec<(String, Vec<u8>, String)> = parts
-        .iter()
-        .map(|(prefix, path, only)| {
-            (
-                prefix.to_string(),
-                std::fs::read(path).unwrap(),
-                only.to_string(),
-            )
-        })
-        .collect();
-    let mut views = Vec::new();
-    for (prefix, bytes, only) in &files {
-        let tensors = SafeTensors::deserialize(bytes).unwrap();
-        for (name, view) in tensors.tensors() {
-            if !name.starts_with(only.as_str()) {
-                continue;
-            }
-            let name = format!("{prefix}{}", &name[only.len()..]);
-            let view = TensorView::new(view.dtype(), view.shape().to_vec(), view.data()).unwrap();
-            views.push((name, view));
-        }
-    }
-    let metadata: HashMap<String, String> = metadata
-        .iter()
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .collect();
-    safetensors::serialize(views, Some(metadata)).unwrap()
+    dual_support::serialize(&dual_support::tensors(parts, |_| {}), metadata)
 }
 
 fn dual_file(kind: FfmKind, metadata: &[(&str, &str)]) -> WeightFile {
