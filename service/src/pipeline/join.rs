@@ -357,3 +357,265 @@ pub fn run_dual_join(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+    use std::mem::MaybeUninit;
+
+    use crossbeam_channel::bounded;
+    use safetensors::SafeTensors;
+    use safetensors::tensor::TensorView;
+    use semshare_proto::PixelFormat;
+
+    use super::*;
+    use crate::engine::CameraImage;
+    use crate::engine::weights::WeightFile;
+
+    const SIZES: [(u32, u32); 2] = [(64, 48), (48, 32)];
+
+    /// A loosely coupled file (basic FFMs) assembled from the committed fixtures.
+    fn loosely_model() -> DualModel {
+        let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures");
+        let seg = std::fs::read(format!("{fixtures}/lraspp/weights.safetensors")).unwrap();
+        let ffm = std::fs::read(format!("{fixtures}/fusion/weights_basic.safetensors")).unwrap();
+        let (seg, ffm) = (
+            SafeTensors::deserialize(&seg).unwrap(),
+            SafeTensors::deserialize(&ffm).unwrap(),
+        );
+        let mut views = Vec::new();
+        for (name, view) in seg.tensors() {
+            let view = TensorView::new(view.dtype(), view.shape().to_vec(), view.data()).unwrap();
+            views.push((format!("seg.{name}"), view));
+        }
+        for (name, view) in ffm.tensors() {
+            if name.starts_with("ffm60.") || name.starts_with("ffm120.") {
+                let view =
+                    TensorView::new(view.dtype(), view.shape().to_vec(), view.data()).unwrap();
+                views.push((name, view));
+            }
+        }
+        let metadata: HashMap<String, String> = [
+            ("semshare.mode", "loosely"),
+            ("semshare.flow", "none"),
+            ("semshare.classes", "6"),
+            ("semshare.ffm60", "basic"),
+            ("semshare.ffm120", "basic"),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_owned(), v.to_owned()))
+        .collect();
+        let bytes = safetensors::serialize(views, Some(metadata)).unwrap();
+        DualModel::from_file(&WeightFile::from_bytes("loosely.safetensors", bytes).unwrap())
+            .unwrap()
+    }
+
+    /// A pool of one engine thread, as the join's own.
+    fn one_thread() -> rayon::ThreadPool {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+    }
+
+    /// Deterministic RGB bytes of camera `camera`'s size, different per `seed`.
+    fn image(camera: CameraId, seed: usize) -> Vec<u8> {
+        let (w, h) = SIZES[camera.index()];
+        (0..3 * (w * h) as usize)
+            .map(|i| ((i * 37 + seed * 101) % 251) as u8)
+            .collect()
+    }
+
+    fn view(camera: CameraId, bytes: &[u8]) -> CameraImage<'_> {
+        let (w, h) = SIZES[camera.index()];
+        let (w, h) = (w as usize, h as usize);
+        CameraImage::new(PixelFormat::Rgb8, bytes, w, h, 3 * w).unwrap()
+    }
+
+    /// Both branches' reports of pair `seed` in `slot`, their networks run for real.
+    fn reports(model: &DualModel, isa: Isa, slot: usize, seed: usize) -> [BranchReport; 2] {
+        let (cam120, cam60) = (image(CameraId::Cam120, seed), image(CameraId::Cam60, seed));
+        let (cam120, cam60) = (
+            view(CameraId::Cam120, &cam120),
+            view(CameraId::Cam60, &cam60),
+        );
+        let mut ws120 = Box::new(model.cam120_workspace(SIZES[0]));
+        let mut ws60 = Box::new(
+            model
+                .cam60_workspace(&RigGeometry::AUTHORS, SIZES[0], SIZES[1])
+                .unwrap(),
+        );
+        one_thread().install(|| {
+            model.forward_cam120(isa, &cam120, &mut ws120);
+            model.forward_cam60(isa, &cam120, &cam60, &mut ws60);
+        });
+        let report = |camera, workspace| BranchReport {
+            slot,
+            camera,
+            inference_start_ns: 1,
+            branch_end_ns: 2,
+            result: Ok(()),
+            workspace: Some(workspace),
+        };
+        [
+            report(CameraId::Cam120, BranchWorkspace::Cam120(ws120)),
+            report(CameraId::Cam60, BranchWorkspace::Cam60(ws60)),
+        ]
+    }
+
+    /// Both label maps of pair `seed` from the offline path.
+    fn offline_labels(model: &DualModel, isa: Isa, seed: usize) -> [Vec<u8>; 2] {
+        let mut ws = model
+            .workspace(&RigGeometry::AUTHORS, SIZES[0], SIZES[1])
+            .unwrap();
+        let (cam120, cam60) = (image(CameraId::Cam120, seed), image(CameraId::Cam60, seed));
+        let mut labels = SIZES.map(|(w, h)| vec![0u8; (w * h) as usize]);
+        let [labels120, labels60] = &mut labels;
+        one_thread().install(|| {
+            model.forward(
+                isa,
+                view(CameraId::Cam120, &cam120),
+                view(CameraId::Cam60, &cam60),
+                &mut ws,
+            );
+            model.write_labels(
+                isa,
+                &ws.join,
+                labels120,
+                SIZES[0].0 as usize,
+                labels60,
+                SIZES[1].0 as usize,
+            );
+        });
+        labels
+    }
+
+    fn buffers(storage: &mut [Vec<MaybeUninit<u8>>; 2]) -> [LabelBuffer; 2] {
+        storage.each_mut().map(|bytes| {
+            // SAFETY: the test keeps `storage` alive and untouched until the pair is done.
+            unsafe { LabelBuffer::new(bytes) }
+        })
+    }
+
+    fn written(storage: &[Vec<MaybeUninit<u8>>; 2]) -> [Vec<u8>; 2] {
+        storage.each_ref().map(|bytes| {
+            bytes
+                .iter()
+                .map(|b| {
+                    // SAFETY: initialised with 0xFF on creation, then written by the join.
+                    unsafe { b.assume_init() }
+                })
+                .collect()
+        })
+    }
+
+    #[test]
+    fn pairs_finish_in_order_with_their_labels_and_failures_spread_to_both_maps() {
+        let model = loosely_model();
+        let isa = Isa::from_env().unwrap();
+        // Room for every workspace the test makes: it never hands them back to a branch.
+        let (free120_tx, free120_rx) = bounded(8);
+        let (free60_tx, free60_rx) = bounded(8);
+        let mut join = DualJoin::new(DualJoinSetup {
+            model: &model,
+            isa,
+            threads: 1,
+            geometry: &RigGeometry::AUTHORS,
+            sizes: SIZES,
+            free: [free120_tx, free60_tx],
+        })
+        .unwrap();
+        let (done_tx, done) = bounded::<PairDone>(2 * PAIRS_IN_FLIGHT);
+        let mut finished = |pair: PairDone| done_tx.send(pair).is_ok();
+        let fresh = || SIZES.map(|(w, h)| vec![MaybeUninit::new(0xFF); (w * h) as usize]);
+
+        // Pair A in slot 0, pair B in slot 1 behind it (CAM-120 reports come in pair order,
+        // as the CAM-120 branch serves its jobs in order); A's labels come before its CAM-60.
+        let [a120, a60] = reports(&model, isa, 0, 1);
+        let [b120, b60] = reports(&model, isa, 1, 2);
+        let mut labels_a = fresh();
+        assert!(join.take(JoinInput::Report(a120), &mut finished));
+        assert!(join.take(
+            JoinInput::Labels {
+                slot: 0,
+                labels: buffers(&mut labels_a),
+            },
+            &mut finished
+        ));
+        assert!(join.take(JoinInput::Report(b60), &mut finished));
+        assert!(join.take(JoinInput::Report(b120), &mut finished));
+        // B's reports are all in, but A (entered first) is not: nothing is done yet.
+        assert!(done.is_empty() && free120_rx.is_empty());
+        assert!(join.take(JoinInput::Report(a60), &mut finished));
+        // A joined and written; B joined too (the workspace was free), waiting for its labels.
+        assert_eq!(done.len(), 1);
+        assert_eq!((free120_rx.len(), free60_rx.len()), (2, 2));
+        let pair = done.try_recv().unwrap();
+        assert_eq!(pair.slot, 0);
+        assert!(pair.join_end_ns.is_some());
+        assert!(
+            pair.reports
+                .iter()
+                .all(|r| r.result.is_ok() && r.workspace.is_none())
+        );
+        assert_eq!(written(&labels_a), offline_labels(&model, isa, 1));
+
+        let mut labels_b = fresh();
+        assert!(join.take(
+            JoinInput::Labels {
+                slot: 1,
+                labels: buffers(&mut labels_b),
+            },
+            &mut finished
+        ));
+        assert_eq!(done.len(), 1);
+        assert_eq!(done.try_recv().unwrap().slot, 1);
+        assert_eq!(written(&labels_b), offline_labels(&model, isa, 2));
+
+        // A failed CAM-120 branch: no join, both maps fail, the workspaces still go back.
+        let [mut c120, c60] = reports(&model, isa, 0, 3);
+        c120.result = Err(BranchFailure::Panicked("injected".into()));
+        let mut labels_c = fresh();
+        for input in [
+            JoinInput::Report(c120),
+            JoinInput::Report(c60),
+            JoinInput::Labels {
+                slot: 0,
+                labels: buffers(&mut labels_c),
+            },
+        ] {
+            assert!(join.take(input, &mut finished));
+        }
+        let pair = done.try_recv().unwrap();
+        assert!(
+            matches!(&pair.reports[0].result, Err(BranchFailure::Panicked(m)) if m == "injected")
+        );
+        assert!(matches!(
+            pair.reports[1].result,
+            Err(BranchFailure::OtherBranchFailed(CameraId::Cam120))
+        ));
+        assert_eq!((free120_rx.len(), free60_rx.len()), (3, 3));
+        assert!(
+            written(&labels_c).iter().flatten().all(|&b| b == 0xFF),
+            "nothing written"
+        );
+
+        // No label samples: the pair is done without labels.
+        let [d120, d60] = reports(&model, isa, 1, 4);
+        for input in [
+            JoinInput::Discard { slot: 1 },
+            JoinInput::Report(d120),
+            JoinInput::Report(d60),
+        ] {
+            assert!(join.take(input, &mut finished));
+        }
+        let pair = done.try_recv().unwrap();
+        assert_eq!(pair.slot, 1);
+        assert!(
+            pair.reports
+                .iter()
+                .all(|r| matches!(r.result, Err(BranchFailure::Discarded)))
+        );
+        assert!(done.is_empty());
+    }
+}
