@@ -201,7 +201,7 @@ pub struct BenchReport {
     pub fill_us: Vec<f64>,
     /// Daemon receive − capture, per map, µs: header, send, notify and the daemon's wake-up.
     pub ipc_in_us: Vec<f64>,
-    /// Inference start − daemon receive, per map, µs.
+    /// The earlier of the pair's two branch starts − daemon receive, per pair, µs.
     pub queue_us: Vec<f64>,
     /// Branch end − inference start, per CAM-120 map, µs: the segmentation network.
     pub cam120_branch_us: Vec<f64>,

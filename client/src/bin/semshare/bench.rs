@@ -120,10 +120,6 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()
         report
             .ipc_in_us
             .push(us(header.receive_timestamp_ns, header.capture_timestamp_ns));
-        report.queue_us.push(us(
-            header.inference_start_timestamp_ns,
-            header.receive_timestamp_ns,
-        ));
         let branch = us(
             header.branch_end_timestamp_ns,
             header.inference_start_timestamp_ns,
@@ -153,6 +149,14 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()
                 .join_end_timestamp_ns
                 .max(cam60.join_end_timestamp_ns);
             report.join_us.push(us(join_end, branches_done));
+            // The pair waits until its first branch starts (serial, CAM-60's later start is
+            // CAM-120's branch, not a wait).
+            let first_start = cam120
+                .inference_start_timestamp_ns
+                .min(cam60.inference_start_timestamp_ns);
+            report
+                .queue_us
+                .push(us(first_start, header.receive_timestamp_ns));
             report
                 .latency_us
                 .push(us(received120.max(received60), header.capture_timestamp_ns));
