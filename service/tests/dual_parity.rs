@@ -190,7 +190,10 @@ fn a_baseline_file_runs_the_segmentation_network_on_each_camera() {
             .forward(isa, image.view().unwrap(), &mut alone)
             .unwrap();
         let err = max_abs(alone.logits().0, ours);
-        assert!(err <= 1e-5, "baseline logits differ from the network alone by {err}");
+        assert!(
+            err <= 1e-5,
+            "baseline logits differ from the network alone by {err}"
+        );
     }
 
     // A baseline file may not carry fusion modules it would not use.
