@@ -109,10 +109,14 @@ fn node(prefix: &str) -> Result<Node<ipc::Service>, String> {
         .map_err(|e| format!("{e:?}"))
 }
 
-fn iceoryx2_floor(count: usize, period_ms: u64) -> Result<Vec<f64>, String> {
-    let prefix = format!("ipcfloor_{}_", std::process::id());
-    let node = node(&prefix)?;
-    let service = node
+type Services = (
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, u64, ()>,
+    iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+);
+
+/// The stamps service (latest-sample-wins, like the daemon's frames) and the wake-up event.
+fn open_services(node: &Node<ipc::Service>) -> Result<Services, String> {
+    let stamps = node
         .service_builder(&ServiceName::new(SERVICE).map_err(|e| format!("{e:?}"))?)
         .publish_subscribe::<u64>()
         .subscriber_max_buffer_size(1)
@@ -120,15 +124,22 @@ fn iceoryx2_floor(count: usize, period_ms: u64) -> Result<Vec<f64>, String> {
         .enable_safe_overflow(true)
         .open_or_create()
         .map_err(|e| format!("{e:?}"))?;
-    let subscriber = service
-        .subscriber_builder()
-        .buffer_size(1)
-        .create()
-        .map_err(|e| format!("{e:?}"))?;
     let event = node
         .service_builder(&ServiceName::new(EVENT).map_err(|e| format!("{e:?}"))?)
         .event()
         .open_or_create()
+        .map_err(|e| format!("{e:?}"))?;
+    Ok((stamps, event))
+}
+
+fn iceoryx2_floor(count: usize, period_ms: u64) -> Result<Vec<f64>, String> {
+    let prefix = format!("ipcfloor_{}_", std::process::id());
+    let node = node(&prefix)?;
+    let (service, event) = open_services(&node)?;
+    let subscriber = service
+        .subscriber_builder()
+        .buffer_size(1)
+        .create()
         .map_err(|e| format!("{e:?}"))?;
     let listener = event
         .listener_builder()
@@ -186,22 +197,10 @@ fn iceoryx2_floor(count: usize, period_ms: u64) -> Result<Vec<f64>, String> {
 fn child_iceoryx2(prefix: &str, count: usize, period_ms: u64) -> ExitCode {
     let run = || -> Result<(), String> {
         let node = node(prefix)?;
-        let service = node
-            .service_builder(&ServiceName::new(SERVICE).map_err(|e| format!("{e:?}"))?)
-            .publish_subscribe::<u64>()
-            .subscriber_max_buffer_size(1)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| format!("{e:?}"))?;
+        let (service, event) = open_services(&node)?;
         let publisher = service
             .publisher_builder()
             .create()
-            .map_err(|e| format!("{e:?}"))?;
-        let event = node
-            .service_builder(&ServiceName::new(EVENT).map_err(|e| format!("{e:?}"))?)
-            .event()
-            .open_or_create()
             .map_err(|e| format!("{e:?}"))?;
         let notifier = event
             .notifier_builder()

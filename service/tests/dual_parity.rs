@@ -21,8 +21,6 @@ use semshare_service::model::fusion::FfmKind;
 use semshare_service::model::rig::RigGeometry;
 
 const MAX_ABS: f32 = 1e-3;
-/// The CAM-120 fixture image's `(width, height)`.
-const SIZE120: (usize, usize) = (240, 152);
 
 use dual_support::fixtures;
 
@@ -100,61 +98,21 @@ fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
                 .workspace(&RigGeometry::AUTHORS, size120, size60)
                 .unwrap();
             model.forward(isa, cam120.view().unwrap(), cam60.view().unwrap(), &mut ws);
-            let overlap: Vec<f32> = ws
-                .join
-                .overlap120()
-                .unwrap()
-                .iter()
-                .map(|&v| f32::from(u8::from(v)))
-                .collect();
-            assert_eq!(
-                overlap,
-                read(&expected, "overlap120"),
-                "{kind} {isa:?}: overlap"
-            );
-            let mut worst = 0.0f32;
-            for (name, ours) in [
-                ("seg_logits120", ws.seg_logits120().0),
-                ("shared60", ws.join.shared60().unwrap()),
-                ("logits60", ws.logits60().0),
-                ("shared120", ws.join.shared120().unwrap()),
-                ("logits120", ws.logits120().0),
-            ] {
-                let err = max_abs(ours, &read(&expected, name));
-                assert!(err <= MAX_ABS, "{kind} {isa:?}: {name} max |Δ| = {err}");
-                worst = worst.max(err);
-            }
-            let mut labels120 = vec![0u8; (size120.0 * size120.1) as usize];
-            let mut labels60 = vec![0u8; (size60.0 * size60.1) as usize];
-            model.write_labels(
+            check_outputs(
+                kind.name(),
+                &model,
                 isa,
-                &ws.join,
-                &mut labels120,
-                size120.0 as usize,
-                &mut labels60,
-                size60.0 as usize,
+                &ws,
+                &expected,
+                &[
+                    ("seg_logits120", ws.seg_logits120().0, MAX_ABS),
+                    ("shared60", ws.join.shared60().unwrap(), MAX_ABS),
+                    ("logits60", ws.logits60().0, MAX_ABS),
+                    ("shared120", ws.join.shared120().unwrap(), MAX_ABS),
+                    ("logits120", ws.logits120().0, MAX_ABS),
+                ],
+                Slack::STAGE_ONE,
             );
-            for (cam, ours) in [("120", &labels120), ("60", &labels60)] {
-                let theirs = read(&expected, &format!("labels{cam}"));
-                let margin = read(&expected, &format!("margin{cam}"));
-                let mut differing = 0;
-                for k in 0..ours.len() {
-                    if f32::from(ours[k]) != theirs[k] {
-                        assert!(
-                            margin[k] <= 2.0 * worst.max(1e-6),
-                            "{kind} {isa:?}: CAM-{cam} pixel {k} is {} but PyTorch says {} with margin {}",
-                            ours[k],
-                            theirs[k],
-                            margin[k]
-                        );
-                        differing += 1;
-                    }
-                }
-                assert!(
-                    differing * 1000 <= ours.len(),
-                    "{kind}: {differing} CAM-{cam} labels differ"
-                );
-            }
         }
     }
 }
@@ -256,7 +214,31 @@ fn coupled_file(
     WeightFile::from_bytes(name, assemble(&parts, metadata)).unwrap()
 }
 
-/// Compares every named output (NHWC f32) of the last pass and both label maps with the fixture.
+/// How far a pass may stray from the fixture besides each output's own tolerance.
+#[derive(Clone, Copy)]
+struct Slack {
+    /// Overlap pixels that may differ, per 1000.
+    overlap_per_mille: usize,
+    /// A differing label is allowed where PyTorch's top-two margin is within this many times
+    /// the largest logit error.
+    margin_factor: f32,
+}
+
+impl Slack {
+    /// Stage I alone: the overlap is exact geometry.
+    const STAGE_ONE: Slack = Slack {
+        overlap_per_mille: 0,
+        margin_factor: 2.0,
+    };
+    /// With a flow, a pixel right on the border of the other image may flip: 0.5 %.
+    const WITH_FLOW: Slack = Slack {
+        overlap_per_mille: 5,
+        margin_factor: 4.0,
+    };
+}
+
+/// Compares the overlap, every named output (NHWC f32) of the last pass and both label maps
+/// with the fixture.
 fn check_outputs(
     label: &str,
     model: &DualModel,
@@ -264,6 +246,7 @@ fn check_outputs(
     ws: &semshare_service::model::dual::DualWorkspace,
     expected: &[u8],
     ours: &[(&str, &[f32], f32)],
+    slack: Slack,
 ) {
     let overlap: Vec<f32> = ws
         .join
@@ -274,10 +257,9 @@ fn check_outputs(
         .collect();
     let theirs = read(expected, "overlap120");
     let overlap_diff = overlap.iter().zip(&theirs).filter(|(a, b)| a != b).count();
-    // With a flow, a pixel right on the border of the other image may flip: allow 0.5 %.
     assert!(
-        overlap_diff * 200 <= overlap.len(),
-        "{label}: {overlap_diff} overlap pixels differ"
+        overlap_diff * 1000 <= slack.overlap_per_mille * overlap.len(),
+        "{label} {isa:?}: {overlap_diff} overlap pixels differ"
     );
     let mut worst = 0.0f32;
     for &(name, values, tolerance) in ours {
@@ -289,7 +271,7 @@ fn check_outputs(
         eprintln!("{label} {isa:?}: {name} max |Δ| = {err:.2e}");
         worst = worst.max(err);
     }
-    let (w120, h120) = SIZE120;
+    let (w120, h120) = (ws.size120().0 as usize, ws.size120().1 as usize);
     let (w60, h60) = (ws.size60().0 as usize, ws.size60().1 as usize);
     let mut labels120 = vec![0u8; w120 * h120];
     let mut labels60 = vec![0u8; w60 * h60];
@@ -301,7 +283,7 @@ fn check_outputs(
         for k in 0..ours.len() {
             if f32::from(ours[k]) != theirs[k] {
                 assert!(
-                    margin[k] <= 4.0 * worst.max(1e-6),
+                    margin[k] <= slack.margin_factor * worst.max(1e-6),
                     "{label} {isa:?}: CAM-{cam} pixel {k} is {} but PyTorch says {} with margin {}",
                     ours[k],
                     theirs[k],
@@ -372,6 +354,7 @@ fn loosely_coupled_with_a_pwc_net_matches_pytorch() {
                 ("shared120", ws.join.shared120().unwrap(), MAX_ABS),
                 ("logits120", ws.logits120().0, MAX_ABS),
             ],
+            Slack::WITH_FLOW,
         );
     }
 }
@@ -426,6 +409,7 @@ fn tightly_coupled_matches_pytorch() {
                 ("logits60", ws.logits60().0, MAX_ABS),
                 ("logits120", ws.logits120().0, MAX_ABS),
             ],
+            Slack::WITH_FLOW,
         );
     }
 }

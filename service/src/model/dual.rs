@@ -842,4 +842,9 @@ impl DualWorkspace {
     pub fn size60(&self) -> (u32, u32) {
         self.join.stage_one.size60
     }
+
+    /// CAM-120's image size `(width, height)` the workspace was planned for.
+    pub fn size120(&self) -> (u32, u32) {
+        self.join.stage_one.size120
+    }
 }

@@ -4,7 +4,7 @@
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -74,22 +74,27 @@ pub fn write_config_text(prefix: &str, text: &str) -> PathBuf {
     path
 }
 
-/// `semshared serve --config` on `text` run to its exit, which must come before "ready":
-/// the exit status and everything it wrote to stderr.
-pub fn serve_until_exit(prefix: &str, text: &str) -> (std::process::ExitStatus, String) {
-    remove_shm(prefix);
-    let config = write_config_text(prefix, text);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_semshared"))
+/// `semshared serve --config CONFIG` with info logs on a piped stderr.
+fn spawn_serve(config: &Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_semshared"))
         .arg("serve")
         .arg("--config")
-        .arg(&config)
+        .arg(config)
         .env("RUST_LOG", "info")
         .env("NO_COLOR", "1")
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("semshared starts");
+        .expect("semshared starts")
+}
+
+/// `semshared serve --config` on `text` run to its exit, which must come before "ready":
+/// the exit status and everything it wrote to stderr.
+pub fn serve_until_exit(prefix: &str, text: &str) -> (std::process::ExitStatus, String) {
+    remove_shm(prefix);
+    let config = write_config_text(prefix, text);
+    let mut child = spawn_serve(&config);
     let stderr = child.stderr.take().unwrap();
     let reader = std::thread::spawn(move || {
         let mut text = String::new();
@@ -137,17 +142,7 @@ impl DaemonProcess {
     pub fn start_with_config(prefix: &str, text: &str) -> DaemonProcess {
         remove_shm(prefix);
         let config = write_config_text(prefix, text);
-        let mut child = Command::new(env!("CARGO_BIN_EXE_semshared"))
-            .arg("serve")
-            .arg("--config")
-            .arg(&config)
-            .env("RUST_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("semshared starts");
+        let mut child = spawn_serve(&config);
         let stderr = child.stderr.take().unwrap();
         let (tx, lines) = mpsc::channel();
         std::thread::spawn(move || {

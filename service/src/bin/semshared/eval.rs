@@ -12,6 +12,15 @@
 //! - Parameters (every tensor of the file but batch-norm statistics), and the median time of a
 //!   pair (both networks, sharing and both label maps, all stages one after the other on one
 //!   pool of `--threads`; the daemon overlaps the branches, see `semshare bench`) as fps.
+//! - The warping ablation of the paper's Table V (semantics propagated without fusion): CAM-60
+//!   labelled by CAM-120's segmentation alone (the network's own CAM-120 logits, before any
+//!   fusion module), its logits sampled bilinearly at `m(p) = H⁻¹(p + f(p))` for every CAM-60
+//!   pixel `p` (the map of `model::sharing`) and arg-maxed: with `f = 0` (stage I, the
+//!   homography alone), with the model's own flow (models with a flow network), and with the
+//!   exact flow of the export (where it is unknown, i.e. the point is outside CAM-120, `f = 0`):
+//!   what a perfect flow network would give. Counted over the CAM-60 pixels whose surface point
+//!   lies inside CAM-120's image (`NNNN_60_occlusion.png` ≠ 2; occluded pixels count, no warp can
+//!   label them right), next to the model's own CAM-60 labels on the same pixels.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -19,6 +28,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use semshare_service::config::{ConfigOverrides, ServeConfig};
+use semshare_service::engine::tensor::Shape;
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Rgb8Image};
 use semshare_service::flo::read_flo;
@@ -26,7 +36,8 @@ use semshare_service::image::{RgbImage, read_rgb_png};
 use semshare_service::model::LrasppMobileNetV3;
 use semshare_service::model::dual::{DualModel, DualWorkspace};
 use semshare_service::model::lraspp::SegmentationWorkspace;
-use semshare_service::model::rig::RigGeometry;
+use semshare_service::model::rig::{RigGeometry, StageOneHomography};
+use semshare_service::model::sharing::{Correspondence, FlowField, map_60_to_120, warp_features};
 
 /// The classes of the synthetic rig's labels, in index order.
 pub const CLASSES: [&str; 6] = ["background", "road", "person", "car", "barrier", "cycle"];
@@ -142,6 +153,129 @@ impl EndPointError {
     }
 }
 
+/// The rows of the warping ablation (see the module doc), each a confusion over the CAM-60
+/// pixels inside CAM-120.
+#[derive(Debug, Default)]
+struct WarpAblation {
+    homography: Confusion,
+    model_flow: Option<Confusion>,
+    exact_flow: Confusion,
+    own: Confusion,
+    /// CAM-120's ground-truth labels (one-hot) warped by H and by H + the exact flow: how much
+    /// the geometry alone loses, whatever the network.
+    truth_homography: Confusion,
+    truth_exact_flow: Confusion,
+}
+
+/// Per image size: stage I and the buffers the ablation reuses.
+struct WarpPlan {
+    stage_one: StageOneHomography,
+    map: Correspondence,
+    warped: Vec<f32>,
+    labels: Vec<u8>,
+    exact: Vec<f32>,
+    one_hot: Vec<f32>,
+}
+
+impl WarpPlan {
+    fn new(
+        rig: &RigGeometry,
+        size120: (u32, u32),
+        size60: (u32, u32),
+        classes: usize,
+    ) -> Result<WarpPlan> {
+        let stage_one = rig
+            .homography_120_to_60(size120, size60)
+            .map_err(|err| anyhow::anyhow!("{err}"))?;
+        let (w60, h60) = (size60.0 as usize, size60.1 as usize);
+        Ok(WarpPlan {
+            stage_one,
+            map: Correspondence::new(h60, w60),
+            warped: vec![0.0; h60 * w60 * classes],
+            labels: vec![0; h60 * w60],
+            exact: vec![0.0; 2 * h60 * w60],
+            one_hot: vec![0.0; size120.0 as usize * size120.1 as usize * classes],
+        })
+    }
+
+    /// CAM-60's labels from CAM-120's `logits` (NHWC over CAM-120) warped along
+    /// `m(p) = H⁻¹(p + f(p))`, into `self.labels` (class 0 where the map leaves CAM-120).
+    fn warp_labels(&mut self, logits: &[f32], shape: Shape, flow: Option<FlowField<'_>>) {
+        map_60_to_120(&self.stage_one, flow, (shape.h, shape.w), &mut self.map);
+        warp_features(logits, shape, &self.map, &mut self.warped);
+        argmax_labels(&self.warped, shape.c, &mut self.labels);
+    }
+
+    /// [`Self::warp_labels`] along the export's exact flow `uv`, with `f = 0` where it is
+    /// unknown.
+    fn warp_labels_exact(&mut self, logits: &[f32], shape: Shape, uv: &[f32]) {
+        for (dst, &v) in self.exact.iter_mut().zip(uv) {
+            *dst = if v.abs() > UNKNOWN_FLOW { 0.0 } else { v };
+        }
+        let (w60, h60) = self.stage_one.size60;
+        let field = FlowField {
+            data: &self.exact,
+            height: h60 as usize,
+            width: w60 as usize,
+        };
+        map_60_to_120(
+            &self.stage_one,
+            Some(field),
+            (shape.h, shape.w),
+            &mut self.map,
+        );
+        warp_features(logits, shape, &self.map, &mut self.warped);
+        argmax_labels(&self.warped, shape.c, &mut self.labels);
+    }
+}
+
+/// `labels` as a one-hot NHWC map of `classes` channels.
+fn one_hot(labels: &[u8], classes: usize, out: &mut [f32]) {
+    out.fill(0.0);
+    for (pixel, &label) in out.chunks_exact_mut(classes).zip(labels) {
+        pixel[usize::from(label)] = 1.0;
+    }
+}
+
+/// Arg-max over the channels of an NHWC map of `classes` channels (the first of equal maxima).
+fn argmax_labels(logits: &[f32], classes: usize, out: &mut [u8]) {
+    for (label, pixel) in out.iter_mut().zip(logits.chunks_exact(classes)) {
+        let mut best = 0;
+        for (c, &v) in pixel.iter().enumerate() {
+            if v > pixel[best] {
+                best = c;
+            }
+        }
+        *label = best as u8;
+    }
+}
+
+/// A markdown table row per confusion: per-class IoU, mIoU, pixel accuracy.
+fn iou_row(name: &str, c: &Confusion) -> String {
+    let mut row = format!("| {name} |");
+    for iou in c.iou() {
+        row.push_str(&format!(" {} |", fmt_pct(iou)));
+    }
+    row.push_str(&format!(
+        " {} | {} |\n",
+        fmt_pct(c.miou()),
+        fmt_pct(c.pixel_accuracy())
+    ));
+    row
+}
+
+/// A confusion's figures as a JSON object.
+fn iou_json(c: &Confusion) -> String {
+    let ious: Vec<String> = c.iou().into_iter().map(json_num).collect();
+    format!(
+        "{{\"iou\": [{}], \"miou\": {}, \"pixel_accuracy\": {}, \"pixels\": {}}}",
+        ious.join(", "),
+        json_num(c.miou()),
+        json_num(c.pixel_accuracy()),
+        c.pixels()
+    )
+}
+
 enum EvalModel {
     Plain(Box<LrasppMobileNetV3>),
     Dual(Box<DualModel>),
@@ -159,7 +293,17 @@ struct Sample {
     labels120: Vec<u8>,
     labels60: Vec<u8>,
     overlap120: Option<Vec<bool>>,
-    flow: Option<(Vec<f32>, Vec<bool>)>,
+    flow: Option<ExactFlow>,
+}
+
+/// The export's exact flow CAM-60 → warped CAM-120 and what the CAM-60 occlusion mask says.
+struct ExactFlow {
+    /// `(u, v)` per CAM-60 pixel, Middlebury "unknown" (> 1e9) where the point has no match.
+    uv: Vec<f32>,
+    /// The CAM-60 pixels CAM-120 sees (occlusion 0).
+    visible: Vec<bool>,
+    /// The CAM-60 pixels whose point lies inside CAM-120's image (occlusion ≠ 2).
+    inside120: Vec<bool>,
 }
 
 fn read_gray_png(path: &Path, width: usize, height: usize) -> Result<Vec<u8>> {
@@ -243,12 +387,13 @@ fn load_sample(dir: &Path, stem: &str, with_flow: bool) -> Result<Sample> {
     } else {
         None
     };
-    let flow = if with_flow {
-        let flo = read_flo(path("flow_60_to_120.flo"))?;
+    let flo_path = path("flow_60_to_120.flo");
+    let flow = if with_flow || flo_path.exists() {
+        let flo = read_flo(&flo_path)?;
         if (flo.width, flo.height) != (cam60.width, cam60.height) {
             bail!(
                 "{}: {}×{}, but CAM-60 is {}×{}",
-                path("flow_60_to_120.flo").display(),
+                flo_path.display(),
                 flo.width,
                 flo.height,
                 cam60.width,
@@ -256,7 +401,11 @@ fn load_sample(dir: &Path, stem: &str, with_flow: bool) -> Result<Sample> {
             );
         }
         let occ = read_gray_png(&path("60_occlusion.png"), cam60.width, cam60.height)?;
-        Some((flo.uv, occ.iter().map(|&v| v == 0).collect()))
+        Some(ExactFlow {
+            uv: flo.uv,
+            visible: occ.iter().map(|&v| v == 0).collect(),
+            inside120: occ.iter().map(|&v| v != 2).collect(),
+        })
     } else {
         None
     };
@@ -341,6 +490,11 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         Confusion::default(),
     ];
     let mut epe = EndPointError::default();
+    let mut ablation = WarpAblation {
+        model_flow: with_flow.then(Confusion::default),
+        ..WarpAblation::default()
+    };
+    let mut warp_plan: Option<WarpPlan> = None;
     let mut times_ms = Vec::with_capacity(stems.len());
     let mut planned: Option<((usize, usize, usize, usize), EvalWorkspace)> = None;
     let started = Instant::now();
@@ -364,6 +518,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
                 )),
             };
             planned = Some((sizes, ws));
+            warp_plan = None;
         }
         let ws = &mut planned.as_mut().expect("planned above").1;
         let mut pred120 = vec![0u8; w120 * h120];
@@ -392,12 +547,55 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         if let Some(overlap) = &sample.overlap120 {
             conf[2].add(&sample.labels120, &pred120, Some(overlap));
         }
-        if let (Some((truth, visible)), EvalWorkspace::Dual(dw)) = (&sample.flow, &*ws)
+        if let (Some(exact), EvalWorkspace::Dual(dw)) = (&sample.flow, &*ws)
             && let Some(field) = dw.flow()
         {
             let mut estimate = vec![0.0f32; 2 * w60 * h60];
             field.to_full_resolution((w60 as u32, h60 as u32), &mut estimate);
-            epe.add(&estimate, truth, visible);
+            epe.add(&estimate, &exact.uv, &exact.visible);
+        }
+        if let Some(exact) = &sample.flow {
+            if warp_plan.is_none() {
+                warp_plan = Some(WarpPlan::new(
+                    &rig,
+                    (w120 as u32, h120 as u32),
+                    (w60 as u32, h60 as u32),
+                    classes,
+                )?);
+            }
+            let plan = warp_plan.as_mut().expect("planned above");
+            let (logits, shape) = match &*ws {
+                EvalWorkspace::Plain(pair) => pair[0].logits(),
+                EvalWorkspace::Dual(dw) => dw.seg_logits120(),
+            };
+            let inside = Some(exact.inside120.as_slice());
+            plan.warp_labels(logits, shape, None);
+            ablation
+                .homography
+                .add(&sample.labels60, &plan.labels, inside);
+            if let (Some(conf), EvalWorkspace::Dual(dw)) = (&mut ablation.model_flow, &*ws)
+                && let Some(field) = dw.flow()
+            {
+                plan.warp_labels(logits, shape, Some(field));
+                conf.add(&sample.labels60, &plan.labels, inside);
+            }
+            plan.warp_labels_exact(logits, shape, &exact.uv);
+            ablation
+                .exact_flow
+                .add(&sample.labels60, &plan.labels, inside);
+            ablation.own.add(&sample.labels60, &pred60, inside);
+            let mut one_hot_map = std::mem::take(&mut plan.one_hot);
+            one_hot(&sample.labels120, classes, &mut one_hot_map);
+            let shape120 = Shape::new(h120, w120, classes);
+            plan.warp_labels(&one_hot_map, shape120, None);
+            ablation
+                .truth_homography
+                .add(&sample.labels60, &plan.labels, inside);
+            plan.warp_labels_exact(&one_hot_map, shape120, &exact.uv);
+            ablation
+                .truth_exact_flow
+                .add(&sample.labels60, &plan.labels, inside);
+            plan.one_hot = one_hot_map;
         }
         let elapsed = started.elapsed().as_secs_f64();
         let left = elapsed / (i + 1) as f64 * (stems.len() - i - 1) as f64;
@@ -455,6 +653,38 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
             epe.pixels
         ));
     }
+    if ablation.own.pixels() > 0 {
+        md.push_str(&format!(
+            "\nCAM-60 from CAM-120's segmentation alone, warped into CAM-60's view without fusion (the paper's Table V), over the {} CAM-60 pixels inside CAM-120:\n\n| CAM-60 labels |",
+            ablation.own.pixels()
+        ));
+        for c in CLASSES {
+            md.push_str(&format!(" {c} |"));
+        }
+        md.push_str(" mIoU | pixel acc. |\n|---|");
+        md.push_str(&"---:|".repeat(CLASSES.len() + 2));
+        md.push('\n');
+        md.push_str(&iou_row(
+            "CAM-120 warped by H (stage I)",
+            &ablation.homography,
+        ));
+        if let Some(conf) = &ablation.model_flow {
+            md.push_str(&iou_row("CAM-120 warped by H + the model's flow", conf));
+        }
+        md.push_str(&iou_row(
+            "CAM-120 warped by H + the exact flow",
+            &ablation.exact_flow,
+        ));
+        md.push_str(&iou_row("the model's CAM-60 output", &ablation.own));
+        md.push_str(&iou_row(
+            "CAM-120 ground truth warped by H",
+            &ablation.truth_homography,
+        ));
+        md.push_str(&iou_row(
+            "CAM-120 ground truth warped by H + the exact flow",
+            &ablation.truth_exact_flow,
+        ));
+    }
     print!("{md}");
     if let Some(path) = &args.markdown {
         std::fs::write(path, &md).with_context(|| format!("cannot write {}", path.display()))?;
@@ -462,22 +692,28 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     if let Some(path) = &args.json {
         let mut cams = BTreeMap::new();
         for (name, c) in names.iter().zip(&conf) {
-            let ious: Vec<String> = c.iou().into_iter().map(json_num).collect();
-            cams.insert(
-                *name,
-                format!(
-                    "{{\"iou\": [{}], \"miou\": {}, \"pixel_accuracy\": {}, \"pixels\": {}}}",
-                    ious.join(", "),
-                    json_num(c.miou()),
-                    json_num(c.pixel_accuracy()),
-                    c.pixels()
-                ),
-            );
+            cams.insert(*name, iou_json(c));
         }
         let cams: Vec<String> = cams.iter().map(|(k, v)| format!("\"{k}\": {v}")).collect();
         let (model_epe, stage_one_epe) = epe.means().unzip();
+        let warp = if ablation.own.pixels() > 0 {
+            format!(
+                "{{\"homography\": {}, \"model_flow\": {}, \"exact_flow\": {}, \"model\": {}, \"truth_homography\": {}, \"truth_exact_flow\": {}}}",
+                iou_json(&ablation.homography),
+                ablation
+                    .model_flow
+                    .as_ref()
+                    .map_or_else(|| "null".into(), iou_json),
+                iou_json(&ablation.exact_flow),
+                iou_json(&ablation.own),
+                iou_json(&ablation.truth_homography),
+                iou_json(&ablation.truth_exact_flow)
+            )
+        } else {
+            "null".into()
+        };
         let json = format!(
-            "{{\"pairs\": {}, \"classes\": [{}], \"cameras\": {{{}}}, \"params\": {params}, \"pair_ms_median\": {median_ms:.3}, \"fps\": {:.3}, \"flow_epe\": {}, \"stage_one_epe\": {}, \"flow_pixels\": {}}}\n",
+            "{{\"pairs\": {}, \"classes\": [{}], \"cameras\": {{{}}}, \"params\": {params}, \"pair_ms_median\": {median_ms:.3}, \"fps\": {:.3}, \"flow_epe\": {}, \"stage_one_epe\": {}, \"flow_pixels\": {}, \"warp_ablation\": {warp}}}\n",
             stems.len(),
             CLASSES.map(|c| format!("\"{c}\"")).join(", "),
             cams.join(", "),
@@ -518,6 +754,40 @@ mod tests {
         );
         assert_eq!(masked.pixels(), 2);
         assert_eq!(masked.pixel_accuracy(), Some(0.5));
+    }
+
+    #[test]
+    fn argmax_takes_the_first_of_equal_maxima() {
+        let logits = [0.0f32, 2.0, 2.0, 5.0, -1.0, 0.0, 1.0, 1.0, 1.0];
+        let mut labels = [9u8; 3];
+        argmax_labels(&logits, 3, &mut labels);
+        assert_eq!(labels, [1, 0, 0]);
+        let mut map = [7.0f32; 6];
+        one_hot(&[2, 0], 3, &mut map);
+        assert_eq!(map, [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn an_unknown_exact_flow_warps_like_the_homography_and_a_known_one_moves_labels() {
+        let rig = ServeConfig::load(None, &ConfigOverrides::default())
+            .unwrap()
+            .geometry;
+        let (size120, size60) = ((64u32, 40u32), (48u32, 30u32));
+        let mut plan = WarpPlan::new(&rig, size120, size60, 3).unwrap();
+        let shape = Shape::new(40, 64, 3);
+        // Stripes of classes 0, 1, 2 along x, 8 CAM-120 pixels wide.
+        let labels120: Vec<u8> = (0..40 * 64).map(|k| ((k % 64) / 8 % 3) as u8).collect();
+        let mut logits = vec![0.0f32; shape.len()];
+        one_hot(&labels120, 3, &mut logits);
+        plan.warp_labels(&logits, shape, None);
+        let homography = plan.labels.clone();
+        let unknown = vec![1e10f32; 2 * 48 * 30];
+        plan.warp_labels_exact(&logits, shape, &unknown);
+        assert_eq!(plan.labels, homography);
+        // A flow of +40 px in x samples CAM-120 further right: the labels change.
+        let shifted: Vec<f32> = (0..48 * 30).flat_map(|_| [40.0f32, 0.0]).collect();
+        plan.warp_labels_exact(&logits, shape, &shifted);
+        assert_ne!(plan.labels, homography);
     }
 
     #[test]
