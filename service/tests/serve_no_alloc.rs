@@ -98,9 +98,8 @@ fn serves_without_large_allocations(rig_name: &str, weights: Option<&Path>, mode
     IS_TEST_THREAD.with(|flag| flag.set(true));
     let prefix = unique_prefix(rig_name);
     remove_shm(&prefix);
-    let model = weights.map_or(String::new(), |path| {
-        format!("[model]\nweights = \"{}\"\n", path.display())
-    });
+    let weights = weights.map_or_else(fixture_weights, Path::to_path_buf);
+    let model = format!("[model]\nweights = {:?}\n", weights);
     let toml = format!(
         "[rig]\nname = \"{rig_name}\"\n[rig.cam120]\nwidth = {}\nheight = {}\n\
          [rig.cam60]\nwidth = {}\nheight = {}\n[ipc]\nprefix = \"{prefix}\"\n{model}",

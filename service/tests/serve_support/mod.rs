@@ -52,13 +52,18 @@ pub fn fixture_weights() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp/weights.safetensors")
 }
 
-/// The config text of `rig` with the small camera sizes and a sensor timeout of `timeout_ms`.
+/// The config text of `rig` with the small camera sizes, a sensor timeout of `timeout_ms` and
+/// the random-weight parity network ([`fixture_weights`], which the tests compare against).
 pub fn config_text(prefix: &str, rig: &str, timeout_ms: u64) -> String {
     format!(
         "[rig]\nname = \"{rig}\"\n[rig.cam120]\nwidth = {}\nheight = {}\n\
          [rig.cam60]\nwidth = {}\nheight = {}\n[ipc]\nprefix = \"{prefix}\"\n\
-         sensor_timeout_ms = {timeout_ms}\n",
-        CAM120.0, CAM120.1, CAM60.0, CAM60.1
+         sensor_timeout_ms = {timeout_ms}\n[model]\nweights = {:?}\n",
+        CAM120.0,
+        CAM120.1,
+        CAM60.0,
+        CAM60.1,
+        fixture_weights()
     )
 }
 
