@@ -11,11 +11,11 @@ use crate::model::rig::{Intrinsics, RigGeometry};
 /// The shipped defaults, embedded so the binary works from any folder.
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../models/default.toml");
 
-/// The weights used when neither the config nor the command line names a file: the random-weight
-/// fixture of this source tree, until a trained model ships.
+/// The weights used when neither the config nor the command line names a file: the shipped
+/// trained model of `models/` (its README says how it was made and what it scores).
 pub const DEFAULT_WEIGHTS: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/tests/fixtures/lraspp/weights.safetensors"
+    "/../models/loosely_bottleneck.safetensors"
 );
 
 /// The most engine threads one branch may ask for.
