@@ -16,7 +16,7 @@ use safetensors::{Dtype, SafeTensors};
 use semshare_service::engine::Isa;
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::image::read_rgb_png;
-use semshare_service::model::dual::{DualMode, DualModel, FlowKind};
+use semshare_service::model::dual::{DualMode, DualModel, DualWorkspace, FlowKind};
 use semshare_service::model::fusion::FfmKind;
 use semshare_service::model::rig::RigGeometry;
 
@@ -104,13 +104,7 @@ fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
                 isa,
                 &ws,
                 &expected,
-                &[
-                    ("seg_logits120", ws.seg_logits120().0, MAX_ABS),
-                    ("shared60", ws.join.shared60().unwrap(), MAX_ABS),
-                    ("logits60", ws.logits60().0, MAX_ABS),
-                    ("shared120", ws.join.shared120().unwrap(), MAX_ABS),
-                    ("logits120", ws.logits120().0, MAX_ABS),
-                ],
+                &fused_outputs(&ws),
                 Slack::STAGE_ONE,
             );
         }
@@ -239,11 +233,23 @@ impl Slack {
 
 /// Compares the overlap, every named output (NHWC f32) of the last pass and both label maps
 /// with the fixture.
+/// The outputs every loosely coupled parity test compares: the segmentation network's CAM-120
+/// logits, both shared maps and both fused logit maps, each within [`MAX_ABS`].
+fn fused_outputs(ws: &DualWorkspace) -> [(&'static str, &[f32], f32); 5] {
+    [
+        ("seg_logits120", ws.seg_logits120().0, MAX_ABS),
+        ("shared60", ws.join.shared60().unwrap(), MAX_ABS),
+        ("logits60", ws.logits60().0, MAX_ABS),
+        ("shared120", ws.join.shared120().unwrap(), MAX_ABS),
+        ("logits120", ws.logits120().0, MAX_ABS),
+    ]
+}
+
 fn check_outputs(
     label: &str,
     model: &DualModel,
     isa: Isa,
-    ws: &semshare_service::model::dual::DualWorkspace,
+    ws: &DualWorkspace,
     expected: &[u8],
     ours: &[(&str, &[f32], f32)],
     slack: Slack,
@@ -345,15 +351,15 @@ fn loosely_coupled_with_a_pwc_net_matches_pytorch() {
             &ws,
             &expected,
             &[
-                ("net60", stage_one.cam60, 1e-6),
-                ("warped120", stage_one.warped120, 1e-5),
-                ("flow", flow.data, 1e-4),
-                ("seg_logits120", ws.seg_logits120().0, MAX_ABS),
-                ("shared60", ws.join.shared60().unwrap(), MAX_ABS),
-                ("logits60", ws.logits60().0, MAX_ABS),
-                ("shared120", ws.join.shared120().unwrap(), MAX_ABS),
-                ("logits120", ws.logits120().0, MAX_ABS),
-            ],
+                [
+                    ("net60", stage_one.cam60, 1e-6),
+                    ("warped120", stage_one.warped120, 1e-5),
+                    ("flow", flow.data, 1e-4),
+                ]
+                .as_slice(),
+                &fused_outputs(&ws),
+            ]
+            .concat(),
             Slack::WITH_FLOW,
         );
     }

@@ -198,35 +198,29 @@ impl WarpPlan {
         })
     }
 
-    /// CAM-60's labels from CAM-120's `logits` (NHWC over CAM-120) warped along
-    /// `m(p) = H⁻¹(p + f(p))`, into `self.labels` (class 0 where the map leaves CAM-120).
-    fn warp_labels(&mut self, logits: &[f32], shape: Shape, flow: Option<FlowField<'_>>) {
-        map_60_to_120(&self.stage_one, flow, (shape.h, shape.w), &mut self.map);
-        warp_features(logits, shape, &self.map, &mut self.warped);
-        argmax_labels(&self.warped, shape.c, &mut self.labels);
-    }
-
-    /// [`Self::warp_labels`] along the export's exact flow `uv`, with `f = 0` where it is
-    /// unknown.
-    fn warp_labels_exact(&mut self, logits: &[f32], shape: Shape, uv: &[f32]) {
+    /// Fills `self.exact` with the export's exact flow `uv`, `f = 0` where it is unknown.
+    fn set_exact_flow(&mut self, uv: &[f32]) {
         for (dst, &v) in self.exact.iter_mut().zip(uv) {
             *dst = if v.abs() > UNKNOWN_FLOW { 0.0 } else { v };
         }
-        let (w60, h60) = self.stage_one.size60;
-        let field = FlowField {
-            data: &self.exact,
-            height: h60 as usize,
-            width: w60 as usize,
-        };
-        map_60_to_120(
-            &self.stage_one,
-            Some(field),
-            (shape.h, shape.w),
-            &mut self.map,
-        );
-        warp_features(logits, shape, &self.map, &mut self.warped);
-        argmax_labels(&self.warped, shape.c, &mut self.labels);
     }
+}
+
+/// CAM-60's labels from CAM-120's `logits` (NHWC over CAM-120) warped along
+/// `m(p) = H⁻¹(p + f(p))`, into `labels` (class 0 where the map leaves CAM-120); `map` and
+/// `warped` are the plan's scratch.
+fn warp_labels(
+    stage_one: &StageOneHomography,
+    flow: Option<FlowField<'_>>,
+    logits: &[f32],
+    shape: Shape,
+    map: &mut Correspondence,
+    warped: &mut [f32],
+    labels: &mut [u8],
+) {
+    map_60_to_120(stage_one, flow, (shape.h, shape.w), map);
+    warp_features(logits, shape, map, warped);
+    argmax_labels(warped, shape.c, labels);
 }
 
 /// `labels` as a one-hot NHWC map of `classes` channels.
@@ -568,34 +562,43 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
                 EvalWorkspace::Plain(pair) => pair[0].logits(),
                 EvalWorkspace::Dual(dw) => dw.seg_logits120(),
             };
+            let model_flow = match &*ws {
+                EvalWorkspace::Dual(dw) => dw.flow(),
+                EvalWorkspace::Plain(_) => None,
+            };
+            one_hot(&sample.labels120, classes, &mut plan.one_hot);
+            plan.set_exact_flow(&exact.uv);
+            let exact_flow = FlowField {
+                data: &plan.exact,
+                height: h60,
+                width: w60,
+            };
+            let net = (logits, shape);
+            let truth = (&plan.one_hot[..], Shape::new(h120, w120, classes));
             let inside = Some(exact.inside120.as_slice());
-            plan.warp_labels(logits, shape, None);
-            ablation
-                .homography
-                .add(&sample.labels60, &plan.labels, inside);
-            if let (Some(conf), EvalWorkspace::Dual(dw)) = (&mut ablation.model_flow, &*ws)
-                && let Some(field) = dw.flow()
-            {
-                plan.warp_labels(logits, shape, Some(field));
+            let rows = [
+                (&mut ablation.homography, net, None),
+                (&mut ablation.exact_flow, net, Some(exact_flow)),
+                (&mut ablation.truth_homography, truth, None),
+                (&mut ablation.truth_exact_flow, truth, Some(exact_flow)),
+            ];
+            let model_row = match (&mut ablation.model_flow, model_flow) {
+                (Some(conf), Some(field)) => Some((conf, net, Some(field))),
+                _ => None,
+            };
+            for (conf, (source, source_shape), flow) in rows.into_iter().chain(model_row) {
+                warp_labels(
+                    &plan.stage_one,
+                    flow,
+                    source,
+                    source_shape,
+                    &mut plan.map,
+                    &mut plan.warped,
+                    &mut plan.labels,
+                );
                 conf.add(&sample.labels60, &plan.labels, inside);
             }
-            plan.warp_labels_exact(logits, shape, &exact.uv);
-            ablation
-                .exact_flow
-                .add(&sample.labels60, &plan.labels, inside);
             ablation.own.add(&sample.labels60, &pred60, inside);
-            let mut one_hot_map = std::mem::take(&mut plan.one_hot);
-            one_hot(&sample.labels120, classes, &mut one_hot_map);
-            let shape120 = Shape::new(h120, w120, classes);
-            plan.warp_labels(&one_hot_map, shape120, None);
-            ablation
-                .truth_homography
-                .add(&sample.labels60, &plan.labels, inside);
-            plan.warp_labels_exact(&one_hot_map, shape120, &exact.uv);
-            ablation
-                .truth_exact_flow
-                .add(&sample.labels60, &plan.labels, inside);
-            plan.one_hot = one_hot_map;
         }
         let elapsed = started.elapsed().as_secs_f64();
         let left = elapsed / (i + 1) as f64 * (stems.len() - i - 1) as f64;
@@ -779,15 +782,33 @@ mod tests {
         let labels120: Vec<u8> = (0..40 * 64).map(|k| ((k % 64) / 8 % 3) as u8).collect();
         let mut logits = vec![0.0f32; shape.len()];
         one_hot(&labels120, 3, &mut logits);
-        plan.warp_labels(&logits, shape, None);
-        let homography = plan.labels.clone();
+        // The labels warped by H alone (`None`) or along the exact flow `uv`, as the eval loop does.
+        let mut warp = |uv: Option<&[f32]>| {
+            if let Some(uv) = uv {
+                plan.set_exact_flow(uv);
+            }
+            let flow = uv.map(|_| FlowField {
+                data: &plan.exact,
+                height: 30,
+                width: 48,
+            });
+            warp_labels(
+                &plan.stage_one,
+                flow,
+                &logits,
+                shape,
+                &mut plan.map,
+                &mut plan.warped,
+                &mut plan.labels,
+            );
+            plan.labels.clone()
+        };
+        let homography = warp(None);
         let unknown = vec![1e10f32; 2 * 48 * 30];
-        plan.warp_labels_exact(&logits, shape, &unknown);
-        assert_eq!(plan.labels, homography);
+        assert_eq!(warp(Some(&unknown)), homography);
         // A flow of +40 px in x samples CAM-120 further right: the labels change.
         let shifted: Vec<f32> = (0..48 * 30).flat_map(|_| [40.0f32, 0.0]).collect();
-        plan.warp_labels_exact(&logits, shape, &shifted);
-        assert_ne!(plan.labels, homography);
+        assert_ne!(warp(Some(&shifted)), homography);
     }
 
     #[test]
