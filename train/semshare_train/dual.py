@@ -187,9 +187,10 @@ class TightFlow(nn.Module):
                 setattr(self, f"deconv{level}", deconv(2, 2))
                 setattr(self, f"upfeat{level}", deconv(cin, 2))
 
-    def forward(self, p60: list[Tensor], w120: dict[int, Tensor]) -> Tensor:
+    def forward(self, p60: list[Tensor], w120: dict[int, Tensor], taps: dict[int, Tensor] | None = None) -> Tensor:
         """`p60[l-1]`: CAM-60 level l; `w120[l]`: CAM-120 features warped onto the same grid.
-        Returns the finest flow divided by 20 (in CAM-60 full-resolution pixels / 20)."""
+        Returns the finest flow divided by 20 (in CAM-60 full-resolution pixels / 20); `taps`, if
+        given, receives every level's flow in the same units (for the multi-scale loss)."""
         up_flow = up_feat = None
         flow = None
         for level in range(TIGHT_COARSEST, TIGHT_FINEST - 1, -1):
@@ -204,10 +205,26 @@ class TightFlow(nn.Module):
             for i in range(5):
                 x = getattr(self, f"conv{level}_{i}")(x)
             flow = getattr(self, f"predict_flow{level}")(x)
+            if taps is not None:
+                taps[level] = flow
             if level > TIGHT_FINEST:
                 up_flow = getattr(self, f"deconv{level}")(flow)
                 up_feat = getattr(self, f"upfeat{level}")(x)
         return flow
+
+
+def seg_features(seg: LRASPP, x120: Tensor) -> tuple[dict[int, Tensor], Tensor]:
+    """The segmentation network on an ImageNet-normalised CAM-120 image: (its backbone features
+    the tightly coupled flow decoders reuse, by pyramid level; the logits at 1/8)."""
+    feats120, low, x = {}, None, x120
+    for name, module in seg.backbone.items():
+        x = module(x)
+        if int(name) == SEG_LOW_FEATURE:
+            low = x
+        for level, index in TIGHT_SEG_FEATURES.items():
+            if int(name) == index:
+                feats120[level] = x
+    return feats120, seg.classifier({"low": low, "high": x})
 
 
 class DualTightly(nn.Module):
@@ -222,16 +239,7 @@ class DualTightly(nn.Module):
     def forward(self, img120: Tensor, img60: Tensor, h: np.ndarray) -> dict[str, Tensor]:
         size120 = (img120.shape[3], img120.shape[2])
         size60 = (img60.shape[3], img60.shape[2])
-        x = normalize(img120)
-        feats120, low = {}, None
-        for name, module in self.seg.backbone.items():
-            x = module(x)
-            if int(name) == SEG_LOW_FEATURE:
-                low = x
-            for level, index in TIGHT_SEG_FEATURES.items():
-                if int(name) == index:
-                    feats120[level] = x
-        logits120 = self.seg.classifier({"low": low, "high": x})
+        feats120, logits120 = seg_features(self.seg, normalize(img120))
         p60 = self.light(normalize(img60))
         w120 = {}
         for level, f in feats120.items():

@@ -7,9 +7,12 @@
   `service/tests/fixtures/lraspp/weights.safetensors` (torchvision `lraspp_mobilenet_v3_large`
   state-dict names, f16 floats, i64 `num_batches_tracked`, the same metadata), which
   `semshared infer --weights` and `semshared serve --weights` load.
-- `--dual-out` (an `ffm` or `finetune` run): the loosely coupled dual model, prefixes `seg.`,
-  `ffm60.`, `ffm120.`, metadata `semshare.mode = loosely`, `semshare.flow = none`,
-  `semshare.classes`, `semshare.ffm60`, `semshare.ffm120` (`service/src/model/dual.rs`).
+- `--dual-out` (an `ffm` or `finetune` run): the dual model (`service/src/model/dual.rs`),
+  metadata `semshare.classes`, `semshare.ffm60`, `semshare.ffm120` and, loosely coupled, prefixes
+  `seg.`, `ffm60.`, `ffm120.`, `semshare.mode = loosely`, `semshare.flow = none`; loosely coupled
+  with a PWC-Net (`ffm --flow-run`), also `flow.`, `semshare.flow = pwc` and
+  `semshare.flow_scale` (`--flow-scale`, default the run's); tightly coupled (an `--init` chain
+  from a `tight` run), also `light.` and `flow.`, `semshare.mode = tightly`, `semshare.flow = tight`.
 - `--flow-out` (a `flow` run): the PWC-Net with NVlabs names, f16, as `semshared infer --model
   pwcnet --weights` loads it (the configuration is read from the shapes); `--check-pair A B`
   compares `semshared infer --model pwcnet` with PyTorch's `ptlflow_pipeline` on two PNGs.
@@ -52,7 +55,8 @@ def split_prefix(sd: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Te
     return {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
 
 
-def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None, flow_out: Path | None = None) -> dict:
+def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None, flow_out: Path | None = None,
+           flow_scale: float | None = None) -> dict:
     sd, cfg = load_init(ckpt)
     if cfg["stage"] == "flow":
         if seg_out or dual_out or not flow_out:
@@ -63,10 +67,10 @@ def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None, flow_out: Pa
         return cfg
     if flow_out:
         raise SystemExit("--flow-out needs a flow run")
+    if cfg["stage"] in ("seg", "tight") and dual_out:
+        raise SystemExit(f"--dual-out needs an ffm or finetune run (a {cfg['stage']} run has no fusion modules)")
     if cfg["stage"] == "seg":
         seg_sd = sd
-        if dual_out:
-            raise SystemExit("--dual-out needs an ffm or finetune run (a seg run has no fusion modules)")
     else:
         seg_sd = split_prefix(sd, "seg.")
     build_model().load_state_dict(seg_sd, strict=True)  # every key present and shaped as torchvision's
@@ -74,20 +78,31 @@ def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None, flow_out: Pa
         save_file(f16_state(seg_sd), str(seg_out), metadata=SEG_METADATA)
         print(f"wrote {seg_out} ({len(seg_sd)} tensors)")
     if dual_out:
-        unknown = [k for k in sd if not k.startswith(("seg.", "ffm60.", "ffm120."))]
+        tightly = cfg.get("mode") == "tightly"
+        pwc = not tightly and cfg.get("flow_pwc") is not None
+        prefixes = ("seg.", "ffm60.", "ffm120.") + (("light.", "flow.") if tightly else ("flow.",) if pwc else ())
+        unknown = [k for k in sd if not k.startswith(prefixes)]
         if unknown:
             raise SystemExit(f"unexpected keys in the checkpoint: {unknown[:5]}")
         metadata = {
-            "semshare.mode": "loosely",
-            "semshare.flow": "none",
+            "semshare.mode": "tightly" if tightly else "loosely",
+            "semshare.flow": "tight" if tightly else "pwc" if pwc else "none",
             "semshare.classes": str(NUM_CLASSES),
             "semshare.ffm60": cfg["ffm60"],
             "semshare.ffm120": cfg["ffm120"],
         }
-        if cfg.get("flow", "none") != "none":
-            raise SystemExit(f"trained with --flow {cfg['flow']} (ground-truth flow, which the daemon does not "
-                             "have at run time); this exporter writes stage-I files (semshare.flow = none): "
-                             "export a --flow none run")
+        if pwc:
+            scale = flow_scale if flow_scale is not None else cfg["flow_scale"]
+            if not 0 < scale <= 1:
+                raise SystemExit(f"--flow-scale {scale}: must be in (0, 1]")
+            metadata["semshare.flow_scale"] = repr(float(scale))
+        elif flow_scale is not None:
+            raise SystemExit("--flow-scale is for a loosely coupled model with a PWC-Net")
+        runs_with = "model" if tightly or pwc else "none"  # the correspondence the daemon computes for this file
+        if cfg.get("flow", "none") != runs_with:
+            raise SystemExit(f"trained with --flow {cfg['flow']}, but the daemon runs a {metadata['semshare.mode']} "
+                             f"file with --flow {runs_with}'s correspondence (the exact gt flow does not exist at "
+                             f"run time): export a --flow {runs_with} run")
         save_file(f16_state(sd), str(dual_out), metadata=metadata)
         print(f"wrote {dual_out} ({len(sd)} tensors, {metadata})")
     return cfg
@@ -145,6 +160,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seg-out", type=Path)
     p.add_argument("--dual-out", type=Path)
     p.add_argument("--flow-out", type=Path)
+    p.add_argument("--flow-scale", type=float,
+                   help="--dual-out with a PWC-Net: semshare.flow_scale (default: the run's --flow-scale); e.g. the "
+                        "run's scale × training size / the daemon's size keeps the network at its training resolution")
     p.add_argument("--check-pair", type=Path, nargs=2, metavar=("A", "B"),
                    help="compare semshared infer --model pwcnet with PyTorch on two PNGs (with --flow-out)")
     p.add_argument("--check-image", type=Path, action="append", default=[],
@@ -158,7 +176,7 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         if args.check_image and not seg_out:
             seg_out = Path(tmp) / "seg.safetensors"
-        cfg = export(args.ckpt, seg_out, args.dual_out, args.flow_out)
+        cfg = export(args.ckpt, seg_out, args.dual_out, args.flow_out, args.flow_scale)
         if args.check_pair:
             check_flow_against_semshared(args.flow_out, cfg["pwc"], *args.check_pair, args.semshared, args.threads)
         for image in args.check_image:

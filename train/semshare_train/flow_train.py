@@ -171,9 +171,17 @@ def network_input(img: Tensor) -> Tensor:
     return torch.flip(img, [-3])  # ptlflow's pwcnet takes BGR
 
 
-def multiscale_gt(flow: Tensor, valid: Tensor, level: int) -> tuple[Tensor, Tensor]:
-    """Ground truth / 20 at `level` (valid-masked average over 2^level blocks) and its validity."""
+def multiscale_gt(flow: Tensor, valid: Tensor, level: int, grid: tuple[int, int] | None = None) -> tuple[Tensor, Tensor]:
+    """Ground truth / 20 at `level` (valid-masked average over 2^level blocks) and its validity;
+    `grid` (h, w): the prediction's size where the image is not a multiple of 2^level (stride-2
+    convolutions round up), the ground truth padded with invalid pixels to cover it."""
     k = 2**level
+    if grid is not None:
+        pad_h, pad_w = grid[0] * k - flow.shape[-2], grid[1] * k - flow.shape[-1]
+        if pad_h < 0 or pad_w < 0:
+            raise ValueError(f"a {grid} grid at level {level} does not cover {tuple(flow.shape[-2:])}")
+        flow = F.pad(flow, (0, pad_w, 0, pad_h))
+        valid = F.pad(valid.float(), (0, pad_w, 0, pad_h)) > 0.5
     v = valid[:, None].float()
     num = F.avg_pool2d(flow * v, k, k)
     den = F.avg_pool2d(v, k, k)

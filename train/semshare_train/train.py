@@ -13,10 +13,18 @@ Stages (each one run directory; a later stage takes the previous one's run with 
 - `flow`:     PWC-Net (lite) for the sharing module: supervised multi-scale EPE on the sim pairs'
               exact flow and on Data_Sim, then the unsupervised and the semantic loss
               (`--flow-loss`, see `semshare_train.flow_train`); Adam, step schedule.
+- `tight`:    the tightly coupled model's CAM-60 light pyramid and flow decoders (`dual.LightPyramid`,
+              `dual.TightFlow`) on the frozen segmentation network's CAM-120 features (`--init`: a
+              seg run): the multi-scale EPE of `flow` on the sim pairs' exact flow, Adam, step
+              schedule (the paper: "only one of the feature extraction parts and the optical flow
+              estimation part were needed to be trained", same settings as the loosely PWC-Net).
+              Its run is the `--init` of a tightly coupled `ffm` stage.
 
 The sharing module's correspondence is `--flow none` (stage I only: the homography, which is what
-the daemon's `semshare.flow = none` models run) or `--flow gt` (the export's exact flow: the
-upper bound that a flow network approaches).
+the daemon's `semshare.flow = none` models run), `--flow gt` (the export's exact flow: the upper
+bound that a flow network approaches) or `--flow model` (the model's own flow network, frozen: the
+tightly coupled decoders; the default, and the only choice the daemon can run, for a tightly
+coupled model, i.e. an `--init` chain that starts with a `tight` run).
 
 Running the same command again resumes from RUN_DIR/last.pt (model, optimiser, step, data
 order), so a run survives being stopped at any moment: it checkpoints every `--ckpt-every` steps,
@@ -52,9 +60,15 @@ STAGE_DEFAULTS = {  # paper: seg lr 0.015 (batch 16), FFM lr 0.001 (batch 4), fi
     "ffm": {"lr": 0.001, "batch": 4, "epochs": 4},
     "finetune": {"lr": 0.015, "batch": 4, "epochs": 4},
     "flow": {"lr": 0.0005, "batch": 4, "epochs": 10},  # paper: 0.0005, batch 8
+    "tight": {"lr": 0.0005, "batch": 4, "epochs": 10},  # paper: as the loosely PWC-Net
 }
+ADAM_STAGES = ("flow", "tight")  # Adam, the learning rate halved at 1/3, 2/3, 5/6
 FLOW_ONLY = ("pwc", "flow_loss", "flow_data", "crop")
 RESUMABLE_CHANGES = ("bn_recal", "val_limit", "ckpt_every")  # options a resumed run may change
+COMPAT_DEFAULTS = {  # what configs written before `tight` and `--flow-run` meant
+    ("ffm", "mode"): "loosely", ("finetune", "mode"): "loosely",
+    ("ffm", "flow_scale"): 0.4, ("finetune", "flow_scale"): 0.4,
+}
 
 
 # --------------------------------------------------------------------------- metrics
@@ -94,7 +108,7 @@ def format_report(name: str, rep: dict[str, object]) -> str:
 
 class SharingMaps:
     """The sharing module's maps for a batch, as `grid_sample` grids (cached when they do not
-    depend on the sample: `--flow none`)."""
+    depend on the sample: `--flow none`, or no flow passed)."""
 
     def __init__(self, flow_mode: str) -> None:
         self.flow_mode = flow_mode
@@ -120,7 +134,7 @@ class SharingMaps:
               device) -> tuple[Tensor, Tensor]:
         grids, valids = [], []
         for i in range(hs.shape[0]):
-            flow = flows[i:i + 1].cpu() if (flows is not None and self.flow_mode == "gt") else None
+            flow = flows[i:i + 1].detach().cpu() if (flows is not None and self.flow_mode != "none") else None
             g, v = self.grid(kind, hs[i].cpu().numpy(), size120, size60, flow, grid_src, grid_dst, device)
             grids.append(g)
             valids.append(v)
@@ -133,36 +147,74 @@ def warp(src: Tensor, grid: Tensor, valid: Tensor) -> Tensor:
     return out * valid
 
 
-def dual_forward(model: dual.DualLoosely, maps: SharingMaps, batch: dict[str, Tensor], frozen_seg: bool,
-                 detach60: bool) -> dict[str, Tensor]:
-    """`DualLoosely.forward` for a batch (the same computation, maps per sample)."""
+def tight_forward(model: dual.DualTightly, maps: SharingMaps, batch: dict[str, Tensor], frozen_seg: bool,
+                  frozen_flow: bool) -> dict[str, Tensor]:
+    """The tightly coupled model up to the sharing module, for a batch: CAM-120's logits, CAM-60's
+    light pyramid, and the flow (`flow`: on CAM-60's 1/4 grid, in that grid's pixels, as
+    `DualTightly.forward`; `flow_levels`: each decoder level's flow / 20 in full-resolution pixels)."""
     x120, x60 = batch["img120"], batch["img60"]
     size120 = (x120.shape[3], x120.shape[2])
     size60 = (x60.shape[3], x60.shape[2])
     with torch.set_grad_enabled(not frozen_seg and torch.is_grad_enabled()):
-        logits120 = model.seg.classifier(model.seg.backbone(x120))
-        light60 = model.light(x60)
+        feats120, logits120 = dual.seg_features(model.seg, x120)
+    with torch.set_grad_enabled(not frozen_flow and torch.is_grad_enabled()):
+        p60 = model.light(x60)
+        w120 = {}
+        for level, f in feats120.items():
+            g, v = maps.batch("60", batch["h"], size120, size60, None, tuple(p60[level - 1].shape[2:]),
+                              tuple(f.shape[2:]), x120.device)
+            w120[level] = warp(f, g, v)
+        levels: dict[int, Tensor] = {}
+        finest = model.flow(p60, w120, levels)
+    return {"logits120": logits120, "light60": p60[dual.TIGHT_FINEST], "flow_levels": levels,
+            "flow": finest * (dual.DIV_FLOW / 2**dual.TIGHT_FINEST)}
+
+
+def dual_forward(model: dual.DualLoosely | dual.DualTightly, maps: SharingMaps, batch: dict[str, Tensor],
+                 frozen_seg: bool, detach60: bool) -> dict[str, Tensor]:
+    """`DualLoosely.forward` / `DualTightly.forward` for a batch (the same computation, maps per
+    sample); the flow network, if any, is frozen. The correspondence is `maps.flow_mode`'s."""
+    x120, x60 = batch["img120"], batch["img60"]
+    size120 = (x120.shape[3], x120.shape[2])
+    size60 = (x60.shape[3], x60.shape[2])
+    model_flow = None
+    if isinstance(model, dual.DualTightly):
+        front = tight_forward(model, maps, batch, frozen_seg, frozen_flow=True)
+        logits120, light60, model_flow = front["logits120"], front["light60"], front["flow"]
+    else:
+        with torch.set_grad_enabled(not frozen_seg and torch.is_grad_enabled()):
+            logits120 = model.seg.classifier(model.seg.backbone(x120))
+            light60 = model.light(x60)
+        if model.flow is not None and maps.flow_mode == "model":
+            with torch.no_grad():  # the reference's stage I and PWC-Net, per sample, on RGB in [0, 1]
+                model_flow = torch.cat([
+                    model.estimate_flow(data.denormalise(x120[i])[None], data.denormalise(x60[i])[None],
+                                        batch["h"][i].cpu().numpy()) for i in range(x120.shape[0])])
     grid120, grid60 = tuple(logits120.shape[2:]), tuple(light60.shape[2:])
-    flows = batch.get("flow")
+    flows = model_flow if maps.flow_mode == "model" else batch.get("flow")
     g60, v60 = maps.batch("60", batch["h"], size120, size60, flows, grid60, grid120, x120.device)
     logits60 = model.ffm60(light60, warp(logits120, g60, v60))
     g120, v120 = maps.batch("120", batch["h"], size120, size60, flows, grid120, grid60, x120.device)
     shared120 = warp(logits60.detach() if detach60 else logits60, g120, v120)
     fused = model.ffm120(logits120, shared120)
     out120 = torch.where(v120 > 0, fused, logits120)
-    return {"logits120": out120, "logits60": logits60, "seg_logits120": logits120, "overlap120": v120}
+    out = {"logits120": out120, "logits60": logits60, "seg_logits120": logits120, "overlap120": v120}
+    if flows is not None:
+        out["flow"] = flows
+    return out
 
 
 def up(logits: Tensor, like: Tensor) -> Tensor:
     return F.interpolate(logits, size=like.shape[-2:], mode="bilinear", align_corners=False)
 
 
-def overlap_full(maps: SharingMaps, batch: dict[str, Tensor]) -> Tensor:
-    """CAM-120's overlap region at full resolution (B, H, W) bool, as the daemon's map defines it."""
+def overlap_full(maps: SharingMaps, batch: dict[str, Tensor], flows: Tensor | None) -> Tensor:
+    """CAM-120's overlap region at full resolution (B, H, W) bool, as the daemon's map defines it
+    (`flows`: the correspondence the forward pass used)."""
     x120, x60 = batch["img120"], batch["img60"]
     size120 = (x120.shape[3], x120.shape[2])
     size60 = (x60.shape[3], x60.shape[2])
-    _, v = maps.batch("120", batch["h"], size120, size60, batch.get("flow"), tuple(x120.shape[2:]),
+    _, v = maps.batch("120", batch["h"], size120, size60, flows, tuple(x120.shape[2:]),
                       tuple(x60.shape[2:]), x120.device)
     return v[:, 0] > 0
 
@@ -265,21 +317,69 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
                                     jitter=args.jitter, seed=args.seed)
         val_set = data.SegDataset(export, "val", args.val_fraction, size120)
         return model.to(device), train_set, val_set
+    if args.stage == "tight":
+        if not args.init:
+            raise SystemExit("stage tight needs --init: a seg run (the frozen segmentation network)")
+        sd, cfg = load_init(Path(args.init))
+        if cfg["stage"] != "seg":
+            raise SystemExit(f"--init {args.init} is a {cfg['stage']} run; stage tight starts from a seg run")
+        seg = build_model()
+        seg.load_state_dict(sd, strict=True)
+        args.mode = "tightly"
+        model = dual.DualTightly(seg, dual.LightPyramid(), dual.TightFlow(), None, None)
+        for level in range(dual.TIGHT_FINEST, dual.TIGHT_COARSEST + 1):  # start at stage I's zero flow
+            nn.init.zeros_(getattr(model.flow, f"predict_flow{level}").weight)
+            nn.init.zeros_(getattr(model.flow, f"predict_flow{level}").bias)
+        train_set = data.PairDataset(export, "train", args.val_fraction, size120, size60, augment=True,
+                                     jitter=args.jitter, seed=args.seed, with_flow=True)
+        val_set = data.PairDataset(export, "val", args.val_fraction, size120, size60, with_flow=True)
+        return model.to(device), train_set, val_set
     seg = build_model()
     ffm60 = build_ffm(args.ffm60, LIGHT_CHANNELS, NUM_CLASSES, args.ffm_mid)
     ffm120 = build_ffm(args.ffm120, NUM_CLASSES, NUM_CLASSES, args.ffm_mid)
-    model = dual.DualLoosely(seg, ffm60, ffm120)
     if not args.init:
-        raise SystemExit(f"stage {args.stage} needs --init (a seg run for ffm, an ffm run for finetune)")
+        raise SystemExit(f"stage {args.stage} needs --init (a seg or tight run for ffm, an ffm run for finetune)")
     sd, cfg = load_init(Path(args.init))
-    if cfg["stage"] == "seg":
-        if args.stage == "finetune":
-            raise SystemExit("finetune starts from an ffm run (--init), not a seg run")
-        seg.load_state_dict(sd, strict=True)
+    args.mode = {"seg": "loosely", "tight": "tightly"}.get(cfg["stage"]) or cfg.get("mode") or "loosely"
+    if args.mode == "tightly":
+        if args.flow_run:
+            raise SystemExit("--flow-run: a tightly coupled model (--init from a tight run) has its own flow decoders")
+        model = dual.DualTightly(seg, dual.LightPyramid(), dual.TightFlow(), ffm60, ffm120)
     else:
+        if args.flow_run and args.stage != "ffm":
+            raise SystemExit("--flow-run is for the ffm stage; finetune takes the PWC-Net from its --init")
+        if args.flow_run:
+            args.flow_pwc = pwc_from_flow_run(Path(args.flow_run))[1]
+        else:
+            args.flow_pwc = cfg.get("flow_pwc")
+        pwc = flow_train.build_pwc(args.flow_pwc) if args.flow_pwc else None
+        model = dual.DualLoosely(seg, ffm60, ffm120, flow=pwc, flow_scale=args.flow_scale)
+    if cfg["stage"] in ("seg", "tight"):
+        if args.stage == "finetune":
+            raise SystemExit(f"finetune starts from an ffm run (--init), not a {cfg['stage']} run")
+        if cfg["stage"] == "seg":
+            seg.load_state_dict(sd, strict=True)
+            if model.flow is not None:
+                model.flow.load_state_dict(pwc_from_flow_run(Path(args.flow_run))[0], strict=True)
+        else:  # everything but the fusion modules, which this stage trains
+            missing, unexpected = model.load_state_dict(sd, strict=False)
+            stray = [k for k in missing if not k.startswith(("ffm60.", "ffm120."))] + list(unexpected)
+            if stray:
+                raise SystemExit(f"--init {args.init}: not a tight run's state dict ({stray[:5]})")
+    elif cfg["stage"] in ("ffm", "finetune"):
         if (cfg["ffm60"], cfg["ffm120"], cfg["ffm_mid"]) != (args.ffm60, args.ffm120, args.ffm_mid):
             raise SystemExit(f"--init has FFMs {cfg['ffm60']}/{cfg['ffm120']} mid {cfg['ffm_mid']}")
+        if cfg.get("flow_scale", dual.FLOW_SCALE) != args.flow_scale:
+            raise SystemExit(f"--init ran its PWC-Net at --flow-scale {cfg.get('flow_scale')}, not {args.flow_scale}")
         model.load_state_dict(sd, strict=True)
+    else:
+        raise SystemExit(f"--init {args.init} is a {cfg['stage']} run; {args.stage} starts from a seg, tight or ffm run")
+    has_flow = args.mode == "tightly" or model.flow is not None
+    if args.flow is None:
+        args.flow = "model" if has_flow else "none"
+    if args.flow == "model" and not has_flow:
+        raise SystemExit("--flow model: this loosely coupled model has no flow network; give the ffm stage a "
+                         "PWC-Net with --flow-run FLOW_RUN, or use --flow none or gt")
     with_flow = args.flow == "gt"
     train_set = data.PairDataset(export, "train", args.val_fraction, size120, size60, augment=True,
                                  jitter=args.jitter, seed=args.seed, with_flow=with_flow)
@@ -287,11 +387,29 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
     return model.to(device), train_set, val_set
 
 
+def pwc_from_flow_run(run: Path) -> tuple[dict[str, Tensor], str]:
+    """A flow run's PWC-Net for the loosely coupled dual model: (its state dict, its configuration
+    name). The flow stage trains in ptlflow's convention (BGR input) and the dual model feeds the
+    network RGB (`dual.py`), so the first convolution's input channels are reversed: the same
+    function of the same image."""
+    sd, cfg = load_init(run)
+    if cfg["stage"] != "flow":
+        raise SystemExit(f"--flow-run {run} is a {cfg['stage']} run, not a flow run")
+    sd = dict(sd)
+    sd["conv1a.0.weight"] = sd["conv1a.0.weight"].flip(1)
+    return sd, cfg["pwc"]
+
+
 def trainable(model: nn.Module, args, step: int, steps: int) -> tuple[list[nn.Parameter], str]:
     """The parameters this step trains and the phase name; sets train / eval modes."""
     if args.stage in ("seg", "flow"):
         model.train()
         return list(model.parameters()), args.stage
+    if args.stage == "tight":
+        model.eval()  # the segmentation network keeps its statistics
+        model.light.train()
+        model.flow.train()
+        return list(model.light.parameters()) + list(model.flow.parameters()), "tight"
     if args.stage == "finetune":
         model.train()
         return list(model.seg.parameters()) + list(model.ffm60.parameters()) + list(model.ffm120.parameters()), "all"
@@ -305,7 +423,7 @@ def trainable(model: nn.Module, args, step: int, steps: int) -> tuple[list[nn.Pa
 
 def phase_lr(args, step: int, steps: int) -> float:
     """Poly (power 0.9); the ffm stage restarts the schedule for its second module."""
-    if args.stage == "flow":  # halved at 1/3, 2/3 and 5/6 (the paper's 100K, 200K, 250K of 300K)
+    if args.stage in ADAM_STAGES:  # halved at 1/3, 2/3 and 5/6 (the paper's 100K, 200K, 250K of 300K)
         return args.lr * 0.5 ** sum(step >= steps * f for f in (1 / 3, 2 / 3, 5 / 6))
     if args.stage == "ffm":
         half = steps // 2
@@ -317,6 +435,8 @@ def phase_lr(args, step: int, steps: int) -> float:
 def loss_for(model, maps, batch, args, phase: str) -> Tensor:
     if args.stage == "flow":
         return flow_train.loss(model, batch, args.flow_loss)
+    if args.stage == "tight":
+        return tight_loss(tight_forward(model, maps, batch, frozen_seg=True, frozen_flow=False), batch)
     if args.stage == "seg":
         x, y = batch
         return F.cross_entropy(model(x)["out"], y, ignore_index=data.IGNORE_INDEX)
@@ -330,10 +450,51 @@ def loss_for(model, maps, batch, args, phase: str) -> Tensor:
     return loss60 + loss120
 
 
+def tight_loss(front: dict[str, Tensor], batch: dict[str, Tensor]) -> Tensor:
+    """The flow stage's multi-scale EPE (`flow_train.LEVEL_WEIGHTS`, summed over the valid pixels
+    of each level, per image) for the tightly coupled decoders' levels 4..2."""
+    loss = batch["flow"].new_zeros(())
+    for level, pred in front["flow_levels"].items():
+        gt, valid = flow_train.multiscale_gt(batch["flow"], batch["flow_valid"], level, tuple(pred.shape[-2:]))
+        epe = torch.linalg.vector_norm(pred - gt, dim=1)
+        loss = loss + flow_train.LEVEL_WEIGHTS[level] * (epe * valid).sum()
+    return loss / batch["flow"].shape[0]
+
+
+def full_resolution_flow(flow: Tensor, size: tuple[int, int]) -> Tensor:
+    """A flow grid (B, 2, hf, wf; values in its own pixels) at (H, W), in full-resolution pixels:
+    bilinear at the pixel centres (align_corners=False, as `sharing.flow_at`)."""
+    hf, wf = flow.shape[-2:]
+    up_flow = F.interpolate(flow, size=size, mode="bilinear", align_corners=False)
+    return up_flow * torch.tensor([size[1] / wf, size[0] / hf], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)
+
+
+@torch.no_grad()
+def evaluate_tight(model, maps, val_set, args, device) -> dict[str, dict]:
+    """AEPE of the tightly coupled flow over the valid CAM-60 pixels at full resolution, next to
+    zero flow's (the homography alone), as `flow_train.evaluate` reports the PWC-Net's."""
+    model.eval()
+    sums = {"aepe": 0.0, "aepe_zero_flow": 0.0, "px": 0}
+    for i, batch in enumerate(DataLoader(val_set, batch_size=1, shuffle=False, num_workers=args.workers)):
+        if args.val_limit and i >= args.val_limit:
+            break
+        batch = {k: v.to(device) for k, v in batch.items()}
+        flow = full_resolution_flow(tight_forward(model, maps, batch, True, True)["flow"], tuple(batch["flow"].shape[-2:]))
+        valid = batch["flow_valid"][0]
+        sums["aepe"] += float(torch.linalg.vector_norm(flow[0] - batch["flow"][0], dim=0)[valid].sum())
+        sums["aepe_zero_flow"] += float(torch.linalg.vector_norm(batch["flow"][0], dim=0)[valid].sum())
+        sums["px"] += int(valid.sum())
+    px = max(sums["px"], 1)
+    return {"sim": {"aepe": round(sums["aepe"] / px, 4), "aepe_zero_flow": round(sums["aepe_zero_flow"] / px, 4),
+                    "pixels": sums["px"]}}
+
+
 @torch.no_grad()
 def evaluate(model, maps, val_set, args, device) -> dict[str, dict]:
     if args.stage == "flow":
         return flow_train.evaluate(model, val_set, args.val_limit, device)
+    if args.stage == "tight":
+        return evaluate_tight(model, maps, val_set, args, device)
     model.eval()
     loader = DataLoader(val_set, batch_size=1, shuffle=False, num_workers=args.workers)
     confs: dict[str, Tensor] = {}
@@ -354,7 +515,7 @@ def evaluate(model, maps, val_set, args, device) -> dict[str, dict]:
         batch = {k: v.to(device) for k, v in batch.items()}
         out = dual_forward(model, maps, batch, frozen_seg=True, detach60=False)
         lab60, lab120 = batch["lab60"], batch["lab120"]
-        ol = overlap_full(maps, batch)
+        ol = overlap_full(maps, batch, out.get("flow"))
         pred60 = up(out["logits60"], lab60).argmax(1)
         pred120 = up(out["logits120"], lab120).argmax(1)
         base120 = up(out["seg_logits120"], lab120).argmax(1)
@@ -403,16 +564,15 @@ def run(args) -> int:
     run_dir = Path(args.run)
     run_dir.mkdir(parents=True, exist_ok=True)
     last = run_dir / "last.pt"
+    model, train_set, val_set = build_stage(args, device)  # resolves args.mode, args.flow
     config = {k: v for k, v in vars(args).items() if k not in ("threads", "device", "workers", "log_every")}
-
-    model, train_set, val_set = build_stage(args, device)
     maps = SharingMaps(args.flow)
     steps_per_epoch = len(train_set) // args.batch
     if steps_per_epoch == 0:
         raise SystemExit(f"{len(train_set)} training items is less than one batch of {args.batch}")
     steps = args.steps or args.epochs * steps_per_epoch
     config["steps"] = steps
-    if args.stage == "flow":
+    if args.stage in ADAM_STAGES:
         optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     else:
         optimizer = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
@@ -420,7 +580,8 @@ def run(args) -> int:
     if last.exists():
         ckpt = torch.load(last, map_location=device, weights_only=False)
         keys = (set(ckpt["config"]) | set(config)) - {"steps", *RESUMABLE_CHANGES}
-        old = {k: ckpt["config"].get(k) for k in keys}  # a key an older version did not write is None
+        # a key an older version did not write is None (or, for `mode`, what it always was)
+        old = {k: ckpt["config"].get(k, COMPAT_DEFAULTS.get((args.stage, k))) for k in keys}
         new = {k: config.get(k) for k in keys}
         if old != new:
             diff = {k: (old.get(k), new.get(k)) for k in set(old) | set(new) if old.get(k) != new.get(k)}
@@ -498,10 +659,11 @@ def run(args) -> int:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=("seg", "ffm", "finetune", "flow"))
+    p.add_argument("stage", choices=("seg", "ffm", "finetune", "flow", "tight"))
     p.add_argument("--data", required=True, help="a `semshare sim export` folder")
     p.add_argument("--run", required=True, help="run directory (checkpoints, log.jsonl); rerun to resume")
-    p.add_argument("--init", help="previous stage's run directory or checkpoint (ffm: a seg run; finetune: an ffm run)")
+    p.add_argument("--init", help="previous stage's run directory or checkpoint (tight: a seg run; ffm: a seg run, "
+                                  "or a tight run for the tightly coupled model; finetune: an ffm run)")
     p.add_argument("--size", help="CAM-120 training size WxH (default: the export's)")
     p.add_argument("--size60", help="CAM-60 training size WxH (default: --size, or the export's)")
     p.add_argument("--epochs", type=int, help="epochs (default per stage)")
@@ -515,9 +677,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ffm60", choices=FFM_TYPES, default="bottleneck")
     p.add_argument("--ffm120", choices=FFM_TYPES, default="bottleneck")
     p.add_argument("--ffm-mid", type=int, default=32, help="hidden channels of residual / bottleneck FFMs")
-    p.add_argument("--flow", choices=("none", "gt"), default="none",
-                   help="correspondence after the homography: none (stage I only, what the daemon runs) or the exact gt flow")
+    p.add_argument("--flow", choices=("none", "gt", "model"),
+                   help="correspondence after the homography: none (stage I only; the loosely coupled default), "
+                        "the exact gt flow, or the model's own frozen flow network (the tightly coupled default)")
     p.add_argument("--pwc", choices=("lite", "nvlabs"), default="lite", help="flow: the PWC-Net configuration")
+    p.add_argument("--flow-run", help="ffm, loosely coupled: a flow run whose PWC-Net becomes the model's frozen "
+                                      "flow network (then --flow model is the default)")
+    p.add_argument("--flow-scale", type=float, default=dual.FLOW_SCALE,
+                   help="loosely coupled with a PWC-Net: its working scale of the CAM-60 image (semshare.flow_scale)")
     p.add_argument("--flow-loss", choices=("sup", "unsup", "semantic"), default="sup",
                    help="flow: multi-scale EPE, then (--init) the unsupervised, then the semantic loss")
     p.add_argument("--flow-data", default="sim,datasim", help="flow: sim (the export's pairs) and/or datasim")
@@ -536,11 +703,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.lr = args.lr if args.lr is not None else defaults["lr"]
     args.batch = args.batch or defaults["batch"]
     args.epochs = args.epochs or defaults["epochs"]
+    args.mode = None  # ffm / finetune: loosely or tightly, from the --init chain (build_stage)
+    args.flow_pwc = None  # ffm / finetune, loosely coupled: the PWC-Net configuration of --flow-run
+    if not 0 < args.flow_scale <= 1:
+        p.error(f"--flow-scale {args.flow_scale}: must be in (0, 1]")
     if args.stage == "seg":
         args.ffm60 = args.ffm120 = None
         args.ffm_mid = None
         args.flow = "none"
-    if args.stage == "flow":
+    if args.stage in ("seg", "flow", "tight"):
+        args.flow_run = args.flow_scale = None
+    if args.stage in ("flow", "tight"):
         args.ffm60 = args.ffm120 = args.ffm_mid = None
         args.flow = None
     else:

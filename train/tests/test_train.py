@@ -66,6 +66,57 @@ class DualForwardTest(unittest.TestCase):
                     self.assertTrue(torch.equal(out["overlap120"][i, 0] > 0, ref["overlap120"] > 0))
 
 
+class TightForwardTest(unittest.TestCase):
+    @torch.no_grad()
+    def test_batched_tightly_forward_matches_the_reference(self):
+        from semshare_train.ffm_fixtures import randomise
+        torch.manual_seed(0)
+        gen = torch.Generator().manual_seed(2)
+        size120, size60 = (128, 80), (112, 72)
+        h = sharing.homography_120_to_60(size120, size60)
+        light, tight = dual.LightPyramid(), dual.TightFlow()
+        randomise(light, gen)
+        randomise(tight, gen)
+        for m in (light, tight):  # small weights: a flow of a few pixels, not a hundred
+            for prm in m.parameters():
+                prm.mul_(0.3)
+        model = dual.DualTightly(build_model(), light, tight, build_ffm("residual", 40, 6, 16),
+                                 build_ffm("residual", 6, 6, 16)).eval()
+        randomise_bn(model, gen)
+        x120 = torch.randn(2, 3, size120[1], size120[0], generator=gen)
+        x60 = torch.randn(2, 3, size60[1], size60[0], generator=gen)
+        batch = {"img120": x120, "img60": x60, "h": torch.from_numpy(h)[None].repeat(2, 1, 1)}
+        out = train.dual_forward(model, train.SharingMaps("model"), batch, frozen_seg=True, detach60=False)
+        self.assertGreater(float(out["flow"].abs().max()), 0.1)  # the decoders are not a no-op
+        for i in range(2):
+            ref = model(unnormalize(x120[i:i + 1]), unnormalize(x60[i:i + 1]), h)
+            for key in ("logits120", "logits60", "seg_logits120", "flow"):
+                torch.testing.assert_close(out[key][i:i + 1], ref[key], rtol=1e-4, atol=1e-4, msg=key)
+            self.assertTrue(torch.equal(out["overlap120"][i, 0] > 0, ref["overlap120"] > 0))
+
+    def test_multiscale_ground_truth_covers_odd_sizes(self):
+        from semshare_train import flow_train
+        flow = torch.arange(2 * 6 * 10, dtype=torch.float32).view(1, 2, 6, 10)
+        valid = torch.ones(1, 6, 10, dtype=torch.bool)
+        gt, ok = flow_train.multiscale_gt(flow, valid, 2, (2, 3))  # stride-2 convs: ceil(6/4), ceil(10/4)
+        self.assertEqual(tuple(gt.shape), (1, 2, 2, 3))
+        # blocks that are half padding are not valid (the > 0.5 rule): the last row and column
+        self.assertEqual(ok[0].tolist(), [[True, True, False], [False, False, False]])
+        # the first block is the mean of the 4×4 top-left pixels, in units of 20 px
+        torch.testing.assert_close(gt[0, 0, 0, 0], flow[0, 0, :4, :4].mean() / 20)
+        # the last column's blocks average only the 2 real columns
+        torch.testing.assert_close(gt[0, 0, 0, 2], flow[0, 0, :4, 8:].mean() / 20)
+        with self.assertRaises(ValueError):
+            flow_train.multiscale_gt(flow, valid, 2, (1, 3))
+
+    def test_full_resolution_flow_scales_per_axis(self):
+        flow = torch.zeros(1, 2, 3, 4)
+        flow[:, 0], flow[:, 1] = 1.0, -2.0  # one grid pixel right, two up
+        full = train.full_resolution_flow(flow, (12, 20))
+        torch.testing.assert_close(full[:, 0], torch.full((1, 12, 20), 5.0))
+        torch.testing.assert_close(full[:, 1], torch.full((1, 12, 20), -8.0))
+
+
 class IouTest(unittest.TestCase):
     def test_against_a_numpy_confusion_matrix(self):
         rng = np.random.default_rng(0)
@@ -147,6 +198,76 @@ class ExportedDataTest(unittest.TestCase):
         idx_y, idx_x = data.nearest_index(40, 80), data.nearest_index(64, 128)
         np.testing.assert_allclose(half["flow"].numpy(), full["flow"].numpy()[:, idx_y][:, :, idx_x] * 0.5,
                                    rtol=1e-6, atol=1e-5)
+
+    def test_tightly_coupled_stages_train_and_export(self):
+        cwd = Path(__file__).resolve().parents[1]
+        common = ["--data", str(self.root), "--batch", "2", "--val-fraction", "0.34", "--ckpt-every", "100"]
+        runs = self.tmp / "tightly"
+
+        def stage(*args: str) -> str:
+            return subprocess.run([sys.executable, "-m", "semshare_train.train", *args, *common], cwd=cwd,
+                                  check=True, capture_output=True, text=True).stdout
+
+        stage("seg", "--run", str(runs / "seg"), "--steps", "2")
+        log = stage("tight", "--run", str(runs / "tight"), "--init", str(runs / "seg"), "--steps", "4")
+        self.assertIn("aepe_zero_flow", log)
+        tight = torch.load(runs / "tight" / "last.pt", weights_only=False)
+        seg = torch.load(runs / "seg" / "last.pt", weights_only=False)
+        self.assertEqual(tight["config"]["mode"], "tightly")
+        for k, v in seg["model"].items():  # the segmentation network stays frozen
+            torch.testing.assert_close(tight["model"][f"seg.{k}"], v, rtol=0, atol=0, msg=k)
+        self.assertGreater(float(tight["model"]["flow.predict_flow2.weight"].abs().max()), 0)
+        stage("ffm", "--run", str(runs / "ffm"), "--init", str(runs / "tight"), "--steps", "2",
+              "--ffm60", "basic", "--ffm120", "basic")
+        ffm = torch.load(runs / "ffm" / "last.pt", weights_only=False)
+        self.assertEqual((ffm["config"]["mode"], ffm["config"]["flow"]), ("tightly", "model"))
+        for k, v in tight["model"].items():  # seg, light and flow frozen in the ffm stage
+            torch.testing.assert_close(ffm["model"][k], v, rtol=0, atol=0, msg=k)
+        out = self.tmp / "tightly.safetensors"
+        subprocess.run([sys.executable, "-m", "semshare_train.export", str(runs / "ffm"), "--dual-out", str(out)],
+                       cwd=cwd, check=True, capture_output=True)
+        from safetensors import safe_open
+        got = safe_open(str(out), "pt")
+        self.assertEqual(got.metadata()["semshare.mode"], "tightly")
+        self.assertEqual(got.metadata()["semshare.flow"], "tight")
+        self.assertEqual({k.split(".")[0] for k in got.keys()}, {"seg", "light", "flow", "ffm60", "ffm120"})
+        refused = subprocess.run([sys.executable, "-m", "semshare_train.export", str(runs / "tight"), "--dual-out",
+                                  str(self.tmp / "x.safetensors")], cwd=cwd, capture_output=True, text=True)
+        self.assertNotEqual(refused.returncode, 0)
+        self.assertIn("no fusion modules", refused.stderr)
+
+    def test_loosely_coupled_pwc_stage_trains_and_exports(self):
+        cwd = Path(__file__).resolve().parents[1]
+        common = ["--data", str(self.root), "--batch", "2", "--val-fraction", "0.34", "--ckpt-every", "100"]
+        runs = self.tmp / "pwc"
+
+        def stage(*args: str) -> None:
+            subprocess.run([sys.executable, "-m", "semshare_train.train", *args, *common], cwd=cwd, check=True,
+                           capture_output=True)
+
+        stage("seg", "--run", str(runs / "seg"), "--steps", "2")
+        stage("flow", "--run", str(runs / "flow"), "--steps", "2", "--crop", "128x64")
+        stage("ffm", "--run", str(runs / "ffm"), "--init", str(runs / "seg"), "--flow-run", str(runs / "flow"),
+              "--flow-scale", "1.0", "--steps", "2")
+        flow = torch.load(runs / "flow" / "last.pt", weights_only=False)["model"]
+        ffm = torch.load(runs / "ffm" / "last.pt", weights_only=False)
+        self.assertEqual((ffm["config"]["flow"], ffm["config"]["flow_pwc"]), ("model", "lite"))
+        # the dual model feeds the PWC-Net RGB, the flow stage trained it on BGR: same function
+        from semshare_train import flow_train
+        bgr, rgb = flow_train.build_pwc("lite").eval(), flow_train.build_pwc("lite").eval()
+        bgr.load_state_dict(flow)
+        rgb.load_state_dict({k[len("flow."):]: v for k, v in ffm["model"].items() if k.startswith("flow.")})
+        a, b = torch.rand(1, 3, 64, 128), torch.rand(1, 3, 64, 128)
+        with torch.no_grad():
+            torch.testing.assert_close(rgb(a, b), bgr(a.flip(1), b.flip(1)), rtol=1e-4, atol=1e-5)
+        out = self.tmp / "loosely_pwc.safetensors"
+        subprocess.run([sys.executable, "-m", "semshare_train.export", str(runs / "ffm"), "--dual-out", str(out),
+                        "--flow-scale", "0.5"], cwd=cwd, check=True, capture_output=True)
+        from safetensors import safe_open
+        got = safe_open(str(out), "pt")
+        self.assertEqual({k: got.metadata()[k] for k in ("semshare.mode", "semshare.flow", "semshare.flow_scale")},
+                         {"semshare.mode": "loosely", "semshare.flow": "pwc", "semshare.flow_scale": "0.5"})
+        self.assertEqual({k.split(".")[0] for k in got.keys()}, {"seg", "flow", "ffm60", "ffm120"})
 
     def test_short_run_resumes_exactly_and_exports(self):
         run_dir = self.tmp / "run"
