@@ -160,3 +160,68 @@ fn eval_names_what_is_wrong_with_its_input() {
     assert!(stderr.contains("no NNNN_120.png pairs"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn eval_of_several_models_sets_them_side_by_side() {
+    let dir = scratch("eval_many");
+    let data = dir.join("export");
+    let mut export = Command::new(semshare_bin());
+    export.args([
+        "sim", "export", "--pairs", "2", "--seed", "6", "--size", "320x200", "--out",
+    ]);
+    export.arg(&data);
+    run(export);
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let (baseline, loosely) = (
+        models.join("baseline.safetensors"),
+        models.join("loosely_bottleneck.safetensors"),
+    );
+    let eval = |weights: &[&Path], json: &Path| {
+        let mut eval = Command::new(semshared_bin());
+        eval.args(["eval", "--threads", "1", "--weights"]);
+        eval.args(weights);
+        eval.arg("--data").arg(&data).arg("--json").arg(json);
+        let output = eval.output().unwrap();
+        assert!(
+            output.status.success(),
+            "{eval:?} failed: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        (String::from_utf8(output.stdout).unwrap(), report)
+    };
+    let (_, alone) = eval(&[&loosely], &dir.join("alone.json"));
+    let (md, both) = eval(&[&baseline, &loosely], &dir.join("both.json"));
+    assert_eq!(both["pairs"], 2);
+    let [first, second] = [&both["models"][0], &both["models"][1]];
+    assert_eq!(
+        (first["mode"].as_str(), second["mode"].as_str()),
+        (Some("baseline"), Some("loosely"))
+    );
+    assert_eq!(second["ffm"], "bottleneck / bottleneck");
+    // The second model's figures are the ones it gets alone (up to the engine's last-bit noise
+    // flipping a near-tie pixel).
+    for camera in ["60", "120", "120-OL"] {
+        let (a, b) = (
+            second["cameras"][camera]["miou"].as_f64().unwrap(),
+            alone["cameras"][camera]["miou"].as_f64().unwrap(),
+        );
+        assert!((a - b).abs() < 1e-3, "{camera}: {a} vs {b}");
+    }
+    // The summary row of the second model: its CAM-60 mIoU and its difference to the first.
+    let miou60 = |m: &serde_json::Value| 100.0 * m["cameras"]["60"]["miou"].as_f64().unwrap();
+    let row = md
+        .lines()
+        .find(|l| l.starts_with("| loosely_bottleneck | loosely | none |"))
+        .unwrap_or_else(|| panic!("no summary row for the loosely model in\n{md}"));
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    assert_eq!(cells[5], format!("{:.1}", miou60(second)), "{row}");
+    let delta: f64 = cells[6].parse().unwrap();
+    assert!(
+        (delta - (miou60(second) - miou60(first))).abs() < 0.051,
+        "{row}"
+    );
+    assert!(md.contains("## 2 models, `baseline` the reference"), "{md}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -47,9 +47,11 @@ const UNKNOWN_FLOW: f32 = 1e9;
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
-    /// The model: a dual-model file (any mode) or a plain segmentation file (run as baseline).
-    #[arg(long)]
-    weights: PathBuf,
+    /// The models: dual-model files (any mode) or plain segmentation files (run as baseline).
+    /// With several (`--weights A B …`), each one's tables, then all of them side by side, the
+    /// first one the reference of the differences.
+    #[arg(long, required = true, num_args = 1..)]
+    weights: Vec<PathBuf>,
     /// An export of `semshare sim export` (`NNNN_120.png`, `NNNN_60.png`, their `_labels.png`,
     /// `NNNN_flow_60_to_120.flo`, the occlusion PNGs).
     #[arg(long)]
@@ -435,6 +437,45 @@ fn parameters(file: &WeightFile) -> u64 {
         .sum()
 }
 
+/// One model's figures over the split.
+struct ModelEval {
+    weights: PathBuf,
+    description: String,
+    /// `semshare.mode` (`baseline` for a plain segmentation file).
+    mode: String,
+    /// `semshare.flow` (`none` for a plain segmentation file).
+    flow: String,
+    /// The FFM types `60 / 120` of a dual model with fusion.
+    ffm: Option<String>,
+    params: u64,
+    pairs: usize,
+    /// CAM-60, CAM-120, 120-OL.
+    cameras: [Confusion; 3],
+    epe: EndPointError,
+    ablation: WarpAblation,
+    median_ms: f64,
+}
+
+const CAMERAS: [&str; 3] = ["60", "120", "120-OL"];
+
+impl ModelEval {
+    /// The file's stem: what the comparison tables call the model.
+    fn name(&self) -> String {
+        self.weights.file_stem().map_or_else(
+            || self.weights.display().to_string(),
+            |s| s.to_string_lossy().into_owned(),
+        )
+    }
+
+    fn miou(&self, camera: usize) -> Option<f64> {
+        self.cameras[camera].miou()
+    }
+
+    fn fps(&self) -> f64 {
+        1000.0 / self.median_ms
+    }
+}
+
 pub fn eval(args: &EvalArgs) -> Result<()> {
     let isa = Isa::from_env()?;
     let pool = rayon::ThreadPoolBuilder::new()
@@ -444,21 +485,77 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let config = ServeConfig::load(args.config.as_deref(), &ConfigOverrides::default())
         .map_err(|err| anyhow::anyhow!("{err}"))?;
     let rig: RigGeometry = config.geometry;
-    let file = WeightFile::open(&args.weights)?;
+    let mut stems = stems(&args.data)?;
+    if let Some(limit) = args.limit {
+        stems.truncate(limit);
+    }
+    let mut results = Vec::with_capacity(args.weights.len());
+    for (k, weights) in args.weights.iter().enumerate() {
+        if args.weights.len() > 1 {
+            eprintln!(
+                "model {}/{}: {}",
+                k + 1,
+                args.weights.len(),
+                weights.display()
+            );
+        }
+        results.push(evaluate(weights, &args.data, &stems, &rig, isa, &pool)?);
+    }
+    let mut md = String::new();
+    for r in &results {
+        md.push_str(&markdown(r, &args.data, args.threads));
+    }
+    if results.len() > 1 {
+        md.push_str(&comparison(&results));
+    }
+    print!("{md}");
+    if let Some(path) = &args.markdown {
+        std::fs::write(path, &md).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let Some(path) = &args.json {
+        let json = match &results[..] {
+            [one] => json(one),
+            many => format!(
+                "{{\"pairs\": {}, \"models\": [{}]}}",
+                stems.len(),
+                many.iter().map(json).collect::<Vec<_>>().join(", ")
+            ),
+        };
+        std::fs::write(path, json + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// Runs one model over the pairs `stems` of `data`.
+fn evaluate(
+    weights: &Path,
+    data: &Path,
+    stems: &[String],
+    rig: &RigGeometry,
+    isa: Isa,
+    pool: &rayon::ThreadPool,
+) -> Result<ModelEval> {
+    let file = WeightFile::open(weights)?;
     let params = parameters(&file);
-    let (model, description) = if file.metadata().contains_key("semshare.mode") {
+    let (model, description, mode, flow, ffm) = if file.metadata().contains_key("semshare.mode") {
         let model = DualModel::from_file(&file)?;
-        let kinds = model
-            .ffm_kinds()
-            .map(|(a, b)| format!(", FFM {a} / {b}"))
+        let ffm = model.ffm_kinds().map(|(a, b)| format!("{a} / {b}"));
+        let kinds = ffm
+            .as_ref()
+            .map(|k| format!(", FFM {k}"))
             .unwrap_or_default();
         let desc = format!("{} (flow {}{kinds})", model.mode(), model.flow().name());
-        (EvalModel::Dual(Box::new(model)), desc)
+        let (mode, flow) = (model.mode().to_string(), model.flow().name().to_string());
+        (EvalModel::Dual(Box::new(model)), desc, mode, flow, ffm)
     } else {
         let model = LrasppMobileNetV3::from_file(&file)?;
         (
             EvalModel::Plain(Box::new(model)),
             "segmentation network on both cameras (baseline)".into(),
+            "baseline".into(),
+            "none".into(),
+            None,
         )
     };
     drop(file);
@@ -469,15 +566,11 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     if classes != CLASSES.len() {
         bail!(
             "{}: the model has {classes} classes, the synthetic labels {}",
-            args.weights.display(),
+            weights.display(),
             CLASSES.len()
         );
     }
     let with_flow = matches!(&model, EvalModel::Dual(m) if m.flow() != semshare_service::model::dual::FlowKind::None);
-    let mut stems = stems(&args.data)?;
-    if let Some(limit) = args.limit {
-        stems.truncate(limit);
-    }
     let mut conf = [
         Confusion::default(),
         Confusion::default(),
@@ -493,7 +586,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let mut planned: Option<((usize, usize, usize, usize), EvalWorkspace)> = None;
     let started = Instant::now();
     for (i, stem) in stems.iter().enumerate() {
-        let sample = load_sample(&args.data, stem, with_flow)?;
+        let sample = load_sample(data, stem, with_flow)?;
         let (w120, h120, w60, h60) = (
             sample.cam120.width,
             sample.cam120.height,
@@ -507,7 +600,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
                     EvalWorkspace::Plain(Box::new([m.workspace(h120, w120), m.workspace(h60, w60)]))
                 }
                 EvalModel::Dual(m) => EvalWorkspace::Dual(Box::new(
-                    m.workspace(&rig, (w120 as u32, h120 as u32), (w60 as u32, h60 as u32))
+                    m.workspace(rig, (w120 as u32, h120 as u32), (w60 as u32, h60 as u32))
                         .map_err(|err| anyhow::anyhow!("{err}"))?,
                 )),
             };
@@ -551,7 +644,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         if let Some(exact) = &sample.flow {
             if warp_plan.is_none() {
                 warp_plan = Some(WarpPlan::new(
-                    &rig,
+                    rig,
                     (w120 as u32, h120 as u32),
                     (w60 as u32, h60 as u32),
                     classes,
@@ -614,14 +707,30 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     eprintln!();
     times_ms.sort_by(f64::total_cmp);
     let median_ms = times_ms[times_ms.len() / 2];
+    Ok(ModelEval {
+        weights: weights.to_owned(),
+        description,
+        mode,
+        flow,
+        ffm,
+        params,
+        pairs: stems.len(),
+        cameras: conf,
+        epe,
+        ablation,
+        median_ms,
+    })
+}
 
-    let names = ["60", "120", "120-OL"];
+/// One model's tables: Table II's rows (per camera), the flow error, the warping ablation.
+fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
     let mut md = String::new();
     md.push_str(&format!(
-        "`{}`: {description}; {} pairs of `{}`\n\n",
-        args.weights.display(),
-        stems.len(),
-        args.data.display()
+        "`{}`: {}; {} pairs of `{}`\n\n",
+        r.weights.display(),
+        r.description,
+        r.pairs,
+        data.display()
     ));
     md.push_str("| camera |");
     for c in CLASSES {
@@ -630,7 +739,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     md.push_str(" mIoU | pixel acc. | params | FPS |\n|---|");
     md.push_str(&"---:|".repeat(CLASSES.len() + 4));
     md.push('\n');
-    for (name, c) in names.iter().zip(&conf) {
+    for (name, c) in CAMERAS.iter().zip(&r.cameras) {
         if c.pixels() == 0 {
             continue;
         }
@@ -642,20 +751,21 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
             " {} | {} | {:.2}M | {:.1} |\n",
             fmt_pct(c.miou()),
             fmt_pct(c.pixel_accuracy()),
-            params as f64 / 1e6,
-            1000.0 / median_ms
+            r.params as f64 / 1e6,
+            r.fps()
         ));
     }
     md.push_str(&format!(
-        "\nPair time: median {median_ms:.1} ms on {} engine thread(s), all stages in sequence.\n",
-        args.threads
+        "\nPair time: median {:.1} ms on {threads} engine thread(s), all stages in sequence.\n",
+        r.median_ms
     ));
-    if let Some((model_epe, stage_one_epe)) = epe.means() {
+    if let Some((model_epe, stage_one_epe)) = r.epe.means() {
         md.push_str(&format!(
             "Flow end-point error (CAM-60 pixels visible in CAM-120): {model_epe:.3} px; stage I alone (zero flow): {stage_one_epe:.3} px, over {} pixels.\n",
-            epe.pixels
+            r.epe.pixels
         ));
     }
+    let ablation = &r.ablation;
     if ablation.own.pixels() > 0 {
         md.push_str(&format!(
             "\nCAM-60 from CAM-120's segmentation alone, warped into CAM-60's view without fusion (the paper's Table V), over the {} CAM-60 pixels inside CAM-120:\n\n| CAM-60 labels |",
@@ -688,46 +798,141 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
             &ablation.truth_exact_flow,
         ));
     }
-    print!("{md}");
-    if let Some(path) = &args.markdown {
-        std::fs::write(path, &md).with_context(|| format!("cannot write {}", path.display()))?;
+    md.push('\n');
+    md
+}
+
+/// Several models side by side, the first one the reference: the paper's Table II (per class,
+/// camera by camera), a summary with the differences to the first model (Tables II and VI: the
+/// modes and the FFM types) and the flow error of the models with a flow network (Table III).
+fn comparison(results: &[ModelEval]) -> String {
+    let first = &results[0];
+    let mut md = format!(
+        "## {} models, `{}` the reference\n\n| model | camera |",
+        results.len(),
+        first.name()
+    );
+    for c in CLASSES {
+        md.push_str(&format!(" {c} |"));
     }
-    if let Some(path) = &args.json {
-        let mut cams = BTreeMap::new();
-        for (name, c) in names.iter().zip(&conf) {
-            cams.insert(*name, iou_json(c));
+    md.push_str(" mIoU | pixel acc. | params | FPS |\n|---|---|");
+    md.push_str(&"---:|".repeat(CLASSES.len() + 4));
+    md.push('\n');
+    for r in results {
+        for (name, c) in CAMERAS.iter().zip(&r.cameras) {
+            if c.pixels() == 0 {
+                continue;
+            }
+            md.push_str(&format!("| {} | {name} |", r.name()));
+            for iou in c.iou() {
+                md.push_str(&format!(" {} |", fmt_pct(iou)));
+            }
+            md.push_str(&format!(
+                " {} | {} | {:.2}M | {:.1} |\n",
+                fmt_pct(c.miou()),
+                fmt_pct(c.pixel_accuracy()),
+                r.params as f64 / 1e6,
+                r.fps()
+            ));
         }
-        let cams: Vec<String> = cams.iter().map(|(k, v)| format!("\"{k}\": {v}")).collect();
-        let (model_epe, stage_one_epe) = epe.means().unzip();
-        let warp = if ablation.own.pixels() > 0 {
-            format!(
-                "{{\"homography\": {}, \"model_flow\": {}, \"exact_flow\": {}, \"model\": {}, \"truth_homography\": {}, \"truth_exact_flow\": {}}}",
-                iou_json(&ablation.homography),
-                ablation
-                    .model_flow
-                    .as_ref()
-                    .map_or_else(|| "null".into(), iou_json),
-                iou_json(&ablation.exact_flow),
-                iou_json(&ablation.own),
-                iou_json(&ablation.truth_homography),
-                iou_json(&ablation.truth_exact_flow)
-            )
-        } else {
-            "null".into()
-        };
-        let json = format!(
-            "{{\"pairs\": {}, \"classes\": [{}], \"cameras\": {{{}}}, \"params\": {params}, \"pair_ms_median\": {median_ms:.3}, \"fps\": {:.3}, \"flow_epe\": {}, \"stage_one_epe\": {}, \"flow_pixels\": {}, \"warp_ablation\": {warp}}}\n",
-            stems.len(),
-            CLASSES.map(|c| format!("\"{c}\"")).join(", "),
-            cams.join(", "),
-            1000.0 / median_ms,
-            json_num(model_epe),
-            json_num(stage_one_epe),
-            epe.pixels
-        );
-        std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
     }
-    Ok(())
+    let delta = |r: &ModelEval, camera: usize| match (r.miou(camera), first.miou(camera)) {
+        (Some(a), Some(b)) => format!("{:+.1}", 100.0 * (a - b)),
+        _ => "—".into(),
+    };
+    md.push_str(&format!(
+        "\n| model | mode | flow | FFM 60 / 120 | CAM-60 mIoU | Δ vs `{0}` | 120-OL mIoU | Δ vs `{0}` | params | FPS |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|\n",
+        first.name()
+    ));
+    for r in results {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {:.2}M | {:.1} |\n",
+            r.name(),
+            r.mode,
+            r.flow,
+            r.ffm.as_deref().unwrap_or("—"),
+            fmt_pct(r.miou(0)),
+            delta(r, 0),
+            fmt_pct(r.miou(2)),
+            delta(r, 2),
+            r.params as f64 / 1e6,
+            r.fps()
+        ));
+    }
+    let flows: Vec<&ModelEval> = results.iter().filter(|r| r.epe.pixels > 0).collect();
+    if !flows.is_empty() {
+        md.push_str("\nFlow end-point error against the exact flow (the paper's Table III, AEPE column), over the CAM-60 pixels visible in CAM-120:\n\n| model | flow | AEPE (px) | stage I alone (px) | CAM-60 by CAM-120 warped with H + the model's flow, mIoU |\n|---|---|---:|---:|---:|\n");
+        for r in flows {
+            let (model_epe, stage_one_epe) = r.epe.means().expect("pixels > 0");
+            md.push_str(&format!(
+                "| {} | {} | {model_epe:.3} | {stage_one_epe:.3} | {} |\n",
+                r.name(),
+                r.flow,
+                fmt_pct(r.ablation.model_flow.as_ref().and_then(Confusion::miou))
+            ));
+        }
+    }
+    md.push('\n');
+    md
+}
+
+/// One model's figures as a JSON object.
+fn json(r: &ModelEval) -> String {
+    let mut cams = BTreeMap::new();
+    for (name, c) in CAMERAS.iter().zip(&r.cameras) {
+        cams.insert(*name, iou_json(c));
+    }
+    let cams: Vec<String> = cams.iter().map(|(k, v)| format!("\"{k}\": {v}")).collect();
+    let (model_epe, stage_one_epe) = r.epe.means().unzip();
+    let ablation = &r.ablation;
+    let warp = if ablation.own.pixels() > 0 {
+        format!(
+            "{{\"homography\": {}, \"model_flow\": {}, \"exact_flow\": {}, \"model\": {}, \"truth_homography\": {}, \"truth_exact_flow\": {}}}",
+            iou_json(&ablation.homography),
+            ablation
+                .model_flow
+                .as_ref()
+                .map_or_else(|| "null".into(), iou_json),
+            iou_json(&ablation.exact_flow),
+            iou_json(&ablation.own),
+            iou_json(&ablation.truth_homography),
+            iou_json(&ablation.truth_exact_flow)
+        )
+    } else {
+        "null".into()
+    };
+    format!(
+        "{{\"weights\": {}, \"mode\": \"{}\", \"flow\": \"{}\", \"ffm\": {}, \"pairs\": {}, \"classes\": [{}], \"cameras\": {{{}}}, \"params\": {}, \"pair_ms_median\": {:.3}, \"fps\": {:.3}, \"flow_epe\": {}, \"stage_one_epe\": {}, \"flow_pixels\": {}, \"warp_ablation\": {warp}}}",
+        json_string(&r.weights.display().to_string()),
+        r.mode,
+        r.flow,
+        r.ffm.as_deref().map_or_else(|| "null".into(), json_string),
+        r.pairs,
+        CLASSES.map(|c| format!("\"{c}\"")).join(", "),
+        cams.join(", "),
+        r.params,
+        r.median_ms,
+        r.fps(),
+        json_num(model_epe),
+        json_num(stage_one_epe),
+        r.epe.pixels
+    )
+}
+
+/// `s` as a JSON string literal.
+fn json_string(s: &str) -> String {
+    let mut out = String::with_capacity(s.len() + 2);
+    out.push('"');
+    for ch in s.chars() {
+        match ch {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c if u32::from(c) < 0x20 => out.push_str(&format!("\\u{:04x}", u32::from(c))),
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
 }
 
 #[cfg(test)]
