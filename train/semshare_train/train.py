@@ -68,6 +68,7 @@ RESUMABLE_CHANGES = ("bn_recal", "val_limit", "ckpt_every")  # options a resumed
 COMPAT_DEFAULTS = {  # what configs written before `tight` and `--flow-run` meant
     ("ffm", "mode"): "loosely", ("finetune", "mode"): "loosely",
     ("ffm", "flow_scale"): 0.4, ("finetune", "flow_scale"): 0.4,
+    **{(stage, "class_weights"): "none" for stage in ("seg", "ffm", "finetune")},
 }
 
 
@@ -432,6 +433,24 @@ def phase_lr(args, step: int, steps: int) -> float:
     return args.lr * (1 - step / max(steps, 1)) ** 0.9
 
 
+def class_weights(export: data.SimExport, val_fraction: float, kind: str | None) -> Tensor | None:
+    """Cross-entropy class weights from the training split's label frequencies p_c (both cameras):
+    `enet` = 1 / ln(1.02 + p_c) (Paszke et al., ENet), which caps the weight of a class that
+    never occurs at 1 / ln 1.02 ≈ 50; None for `none`."""
+    if kind in (None, "none"):
+        return None
+    counts = np.zeros(NUM_CLASSES, np.int64)
+    for sample in export.split("train", val_fraction):
+        for cam in ("120", "60"):
+            lab = data.read_png(export.path(sample.stem, f"{cam}_labels.png"))
+            counts += np.bincount(lab[lab != data.IGNORE_INDEX].ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES]
+    freq = counts / max(counts.sum(), 1)
+    weights = 1.0 / np.log(1.02 + freq)
+    print("class weights (enet): " + ", ".join(f"{c} {w:.2f} ({f:.2%})" for c, w, f in zip(data.CLASSES, weights, freq)),
+          flush=True)
+    return torch.tensor(weights, dtype=torch.float32)
+
+
 def loss_for(model, maps, batch, args, phase: str) -> Tensor:
     if args.stage == "flow":
         return flow_train.loss(model, batch, args.flow_loss)
@@ -439,10 +458,12 @@ def loss_for(model, maps, batch, args, phase: str) -> Tensor:
         return tight_loss(tight_forward(model, maps, batch, frozen_seg=True, frozen_flow=False), batch)
     if args.stage == "seg":
         x, y = batch
-        return F.cross_entropy(model(x)["out"], y, ignore_index=data.IGNORE_INDEX)
+        return F.cross_entropy(model(x)["out"], y, weight=args.ce_weights, ignore_index=data.IGNORE_INDEX)
     out = dual_forward(model, maps, batch, frozen_seg=args.stage == "ffm", detach60=phase == "ffm120")
-    loss60 = F.cross_entropy(up(out["logits60"], batch["lab60"]), batch["lab60"], ignore_index=data.IGNORE_INDEX)
-    loss120 = F.cross_entropy(up(out["logits120"], batch["lab120"]), batch["lab120"], ignore_index=data.IGNORE_INDEX)
+    loss60 = F.cross_entropy(up(out["logits60"], batch["lab60"]), batch["lab60"], weight=args.ce_weights,
+                             ignore_index=data.IGNORE_INDEX)
+    loss120 = F.cross_entropy(up(out["logits120"], batch["lab120"]), batch["lab120"], weight=args.ce_weights,
+                              ignore_index=data.IGNORE_INDEX)
     if phase == "ffm60":
         return loss60
     if phase == "ffm120":
@@ -566,6 +587,9 @@ def run(args) -> int:
     last = run_dir / "last.pt"
     model, train_set, val_set = build_stage(args, device)  # resolves args.mode, args.flow
     config = {k: v for k, v in vars(args).items() if k not in ("threads", "device", "workers", "log_every")}
+    args.ce_weights = class_weights(data.SimExport(args.data), args.val_fraction, args.class_weights)
+    if args.ce_weights is not None:
+        args.ce_weights = args.ce_weights.to(device)
     maps = SharingMaps(args.flow)
     steps_per_epoch = len(train_set) // args.batch
     if steps_per_epoch == 0:
@@ -689,6 +713,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="flow: multi-scale EPE, then (--init) the unsupervised, then the semantic loss")
     p.add_argument("--flow-data", default="sim,datasim", help="flow: sim (the export's pairs) and/or datasim")
     p.add_argument("--crop", default="448x256", help="flow: training crop WxH (multiples of 64)")
+    p.add_argument("--class-weights", choices=("none", "enet"), default="none",
+                   help="seg / ffm / finetune: cross-entropy class weights from the training labels' frequencies "
+                        "(enet: 1 / ln(1.02 + p)); the rare classes (barrier, cycle: under 1 %% of the pixels)")
     p.add_argument("--bn-recal", type=int, default=16,
                    help="seg / finetune: recompute the batch-norm statistics over this many training batches "
                         "before each validation and checkpoint at an epoch's end (0: off)")
@@ -716,6 +743,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.stage in ("flow", "tight"):
         args.ffm60 = args.ffm120 = args.ffm_mid = None
         args.flow = None
+        args.class_weights = None
     else:
         for key in FLOW_ONLY:
             setattr(args, key, None)
