@@ -143,6 +143,21 @@ fn eval_counts_what_infer_labels() {
         warp["homography"]["pixels"].as_u64()
     );
     assert!(report["params"].as_u64().unwrap() > 3_000_000);
+    // The unsupervised losses (Table III): CAM-120 carried into CAM-60 by the exact flow matches
+    // CAM-60's pixels better than by the homography alone; a plain file has no flow of its own.
+    let unsupervised = &report["unsupervised"];
+    assert!(unsupervised["model_flow"].is_null(), "{unsupervised}");
+    for term in ["l1", "ssim"] {
+        let (exact, homography) = (
+            unsupervised["exact_flow"][term].as_f64().unwrap(),
+            unsupervised["homography"][term].as_f64().unwrap(),
+        );
+        assert!(
+            exact < homography,
+            "{term}: exact {exact} vs H {homography}"
+        );
+    }
+    assert_eq!(unsupervised["homography"]["smooth"].as_f64(), Some(0.0));
     let _ = std::fs::remove_dir_all(&dir);
 }
 

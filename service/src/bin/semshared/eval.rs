@@ -21,6 +21,12 @@
 //!   what a perfect flow network would give. Counted over the CAM-60 pixels whose surface point
 //!   lies inside CAM-120's image (`NNNN_60_occlusion.png` ≠ 2; occluded pixels count, no warp can
 //!   label them right), next to the model's own CAM-60 labels on the same pixels.
+//! - The unsupervised losses of the paper's Table III (photometric L1 and SSIM of CAM-120
+//!   carried into CAM-60 along the map, edge-aware smoothness; see [`UnsupervisedLoss`]) for the
+//!   zero flow, the model's own flow and the exact flow.
+//! - With several `--weights`, each model's tables and then all of them side by side, the first
+//!   one the reference of the differences: Table II per class and camera, a summary row per model
+//!   (mode, flow, FFM types: Tables II and VI) and the flow networks' errors (Table III).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -155,6 +161,123 @@ impl EndPointError {
     }
 }
 
+/// The unsupervised losses of a flow, the paper's Table III (and `train/semshare_train/flow_train.py`'s
+/// `unsupervised_loss` terms, unweighted): CAM-120 sampled at `m(p) = H⁻¹(p + f(p))` for every
+/// CAM-60 pixel `p` (bilinear, the sharing module's map at full resolution) against CAM-60, over
+/// the pixels where `m(p)` lies inside CAM-120, images in `[0, 1]`:
+/// - L1: the mean absolute difference per pixel and channel, reported in 8-bit levels (× 255);
+/// - SSIM: the mean of `(1 − SSIM) / 2` on 3×3 windows (zero padding, as `avg_pool2d`), clamped
+///   to `[0, 1]`, per pixel and channel;
+/// - smooth: the first-order edge-aware smoothness of `f / 20` over the whole image,
+///   `mean |∂x f| e^(−10 |∂x I|) + mean |∂y f| e^(−10 |∂y I|)` (`|∂I|`: the mean over the channels
+///   of CAM-60's gradient).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct UnsupervisedLoss {
+    l1: f64,
+    ssim: f64,
+    pixels: u64,
+    smooth: [f64; 2],
+    smooth_terms: [u64; 2],
+}
+
+impl UnsupervisedLoss {
+    /// Adds one pair: `img60` and `warped` NHWC `h × w × 3`, `inside` per pixel, `flow` the
+    /// `(u, v)` per pixel at full resolution (`None`: the zero flow of stage I).
+    pub fn add(
+        &mut self,
+        img60: &[f32],
+        warped: &[f32],
+        inside: &[bool],
+        flow: Option<&[f32]>,
+        (w, h): (usize, usize),
+    ) {
+        let dssim = ssim_map(warped, img60, w, h);
+        for (k, _) in inside.iter().enumerate().filter(|(_, inside)| **inside) {
+            for c in 0..3 {
+                let i = 3 * k + c;
+                self.l1 += f64::from((warped[i] - img60[i]).abs());
+                self.ssim += f64::from(dssim[i]);
+            }
+            self.pixels += 1;
+        }
+        let grad = |a: usize, b: usize| {
+            (0..3)
+                .map(|c| (img60[3 * a + c] - img60[3 * b + c]).abs())
+                .sum::<f32>()
+                / 3.0
+        };
+        for (axis, (dx, dy)) in [(1usize, 0usize), (0, 1)].into_iter().enumerate() {
+            for y in 0..h - dy {
+                for x in 0..w - dx {
+                    let (a, b) = (y * w + x, (y + dy) * w + x + dx);
+                    let weight = f64::from((-10.0 * grad(b, a)).exp());
+                    for c in 0..2 {
+                        let df = flow.map_or(0.0, |f| (f[2 * b + c] - f[2 * a + c]).abs() / 20.0);
+                        self.smooth[axis] += f64::from(df) * weight;
+                    }
+                    self.smooth_terms[axis] += 2;
+                }
+            }
+        }
+    }
+
+    /// (L1 in 8-bit levels, SSIM, smooth).
+    pub fn means(&self) -> Option<(f64, f64, f64)> {
+        (self.pixels > 0).then(|| {
+            let n = 3.0 * self.pixels as f64;
+            let smooth = (0..2)
+                .map(|a| self.smooth[a] / self.smooth_terms[a].max(1) as f64)
+                .sum();
+            (255.0 * self.l1 / n, self.ssim / n, smooth)
+        })
+    }
+}
+
+/// `(1 − SSIM(a, b)) / 2` per pixel and channel of two NHWC `h × w × 3` images, on 3×3 windows
+/// with zero padding (the divisor always 9), clamped to `[0, 1]`; in f64 (`E[a²] − E[a]²` of
+/// a flat window cancels to noise in f32, and `C2` is only 9e-4).
+fn ssim_map(a: &[f32], b: &[f32], w: usize, h: usize) -> Vec<f32> {
+    const C1: f64 = 0.01 * 0.01;
+    const C2: f64 = 0.03 * 0.03;
+    let products: Vec<f64> = (0..a.len())
+        .flat_map(|i| {
+            let (a, b) = (f64::from(a[i]), f64::from(b[i]));
+            [a, b, a * a, b * b, a * b]
+        })
+        .collect();
+    let mut out = vec![0.0f32; a.len()];
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let mut m = [0.0f64; 5];
+                for yy in y.saturating_sub(1)..(y + 2).min(h) {
+                    for xx in x.saturating_sub(1)..(x + 2).min(w) {
+                        let base = 5 * (3 * (yy * w + xx) + c);
+                        for (acc, v) in m.iter_mut().zip(&products[base..base + 5]) {
+                            *acc += v;
+                        }
+                    }
+                }
+                let [mu_a, mu_b, aa, bb, ab] = m.map(|v| v / 9.0);
+                let (var_a, var_b, cov) = (aa - mu_a * mu_a, bb - mu_b * mu_b, ab - mu_a * mu_b);
+                let ssim = ((2.0 * mu_a * mu_b + C1) * (2.0 * cov + C2))
+                    / ((mu_a * mu_a + mu_b * mu_b + C1) * (var_a + var_b + C2));
+                out[3 * (y * w + x) + c] = ((1.0 - ssim) / 2.0).clamp(0.0, 1.0) as f32;
+            }
+        }
+    }
+    out
+}
+
+/// The unsupervised losses of stage I, of the model's flow (models with a flow network) and of
+/// the exact flow.
+#[derive(Debug, Default)]
+struct UnsupervisedRows {
+    homography: UnsupervisedLoss,
+    model_flow: Option<UnsupervisedLoss>,
+    exact_flow: UnsupervisedLoss,
+}
+
 /// The rows of the warping ablation (see the module doc), each a confusion over the CAM-60
 /// pixels inside CAM-120.
 #[derive(Debug, Default)]
@@ -177,6 +300,13 @@ struct WarpPlan {
     labels: Vec<u8>,
     exact: Vec<f32>,
     one_hot: Vec<f32>,
+    /// The images in `[0, 1]` (NHWC), CAM-120 warped into CAM-60, a CAM-60 map at full
+    /// resolution and the model's flow there, for [`UnsupervisedLoss`].
+    img120: Vec<f32>,
+    img60: Vec<f32>,
+    warped_rgb: Vec<f32>,
+    map_full: Correspondence,
+    model_flow_full: Vec<f32>,
 }
 
 impl WarpPlan {
@@ -197,6 +327,11 @@ impl WarpPlan {
             labels: vec![0; h60 * w60],
             exact: vec![0.0; 2 * h60 * w60],
             one_hot: vec![0.0; size120.0 as usize * size120.1 as usize * classes],
+            img120: vec![0.0; size120.0 as usize * size120.1 as usize * 3],
+            img60: vec![0.0; h60 * w60 * 3],
+            warped_rgb: vec![0.0; h60 * w60 * 3],
+            map_full: Correspondence::new(h60, w60),
+            model_flow_full: vec![0.0; 2 * h60 * w60],
         })
     }
 
@@ -453,6 +588,7 @@ struct ModelEval {
     cameras: [Confusion; 3],
     epe: EndPointError,
     ablation: WarpAblation,
+    unsupervised: UnsupervisedRows,
     median_ms: f64,
 }
 
@@ -581,6 +717,10 @@ fn evaluate(
         model_flow: with_flow.then(Confusion::default),
         ..WarpAblation::default()
     };
+    let mut unsupervised = UnsupervisedRows {
+        model_flow: with_flow.then(UnsupervisedLoss::default),
+        ..UnsupervisedRows::default()
+    };
     let mut warp_plan: Option<WarpPlan> = None;
     let mut times_ms = Vec::with_capacity(stems.len());
     let mut planned: Option<((usize, usize, usize, usize), EvalWorkspace)> = None;
@@ -692,6 +832,49 @@ fn evaluate(
                 conf.add(&sample.labels60, &plan.labels, inside);
             }
             ablation.own.add(&sample.labels60, &pred60, inside);
+            for (dst, &v) in plan.img120.iter_mut().zip(&sample.cam120.data) {
+                *dst = f32::from(v) / 255.0;
+            }
+            for (dst, &v) in plan.img60.iter_mut().zip(&sample.cam60.data) {
+                *dst = f32::from(v) / 255.0;
+            }
+            if let Some(field) = model_flow {
+                field.to_full_resolution((w60 as u32, h60 as u32), &mut plan.model_flow_full);
+            }
+            let exact_flow = FlowField {
+                data: &plan.exact,
+                height: h60,
+                width: w60,
+            };
+            let model_full = FlowField {
+                data: &plan.model_flow_full,
+                height: h60,
+                width: w60,
+            };
+            let rows = [
+                (&mut unsupervised.homography, None),
+                (&mut unsupervised.exact_flow, Some(exact_flow)),
+            ];
+            let model_row = unsupervised
+                .model_flow
+                .as_mut()
+                .map(|loss| (loss, Some(model_full)));
+            for (loss, flow) in rows.into_iter().chain(model_row) {
+                map_60_to_120(&plan.stage_one, flow, (h120, w120), &mut plan.map_full);
+                warp_features(
+                    &plan.img120,
+                    Shape::new(h120, w120, 3),
+                    &plan.map_full,
+                    &mut plan.warped_rgb,
+                );
+                loss.add(
+                    &plan.img60,
+                    &plan.warped_rgb,
+                    &plan.map_full.valid,
+                    flow.map(|f| f.data),
+                    (w60, h60),
+                );
+            }
         }
         let elapsed = started.elapsed().as_secs_f64();
         let left = elapsed / (i + 1) as f64 * (stems.len() - i - 1) as f64;
@@ -718,6 +901,7 @@ fn evaluate(
         cameras: conf,
         epe,
         ablation,
+        unsupervised,
         median_ms,
     })
 }
@@ -798,6 +982,20 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
             &ablation.truth_exact_flow,
         ));
     }
+    let unsupervised = &r.unsupervised;
+    if unsupervised.homography.pixels > 0 {
+        md.push_str("\nUnsupervised losses of the flow (the paper's Table III): CAM-120 warped into CAM-60 by H⁻¹(p + f(p)) against CAM-60 (L1 in 8-bit levels, (1 − SSIM) / 2 on 3×3 windows), and the edge-aware smoothness of f / 20:\n\n| flow | L1 | SSIM | smooth |\n|---|---:|---:|---:|\n");
+        let rows = [
+            ("zero (H alone, stage I)", Some(&unsupervised.homography)),
+            ("the model's", unsupervised.model_flow.as_ref()),
+            ("the exact flow", Some(&unsupervised.exact_flow)),
+        ];
+        for (name, loss) in rows {
+            if let Some((l1, ssim, smooth)) = loss.and_then(UnsupervisedLoss::means) {
+                md.push_str(&format!("| {name} | {l1:.2} | {ssim:.4} | {smooth:.4} |\n"));
+            }
+        }
+    }
     md.push('\n');
     md
 }
@@ -861,13 +1059,26 @@ fn comparison(results: &[ModelEval]) -> String {
     }
     let flows: Vec<&ModelEval> = results.iter().filter(|r| r.epe.pixels > 0).collect();
     if !flows.is_empty() {
-        md.push_str("\nFlow end-point error against the exact flow (the paper's Table III, AEPE column), over the CAM-60 pixels visible in CAM-120:\n\n| model | flow | AEPE (px) | stage I alone (px) | CAM-60 by CAM-120 warped with H + the model's flow, mIoU |\n|---|---|---:|---:|---:|\n");
+        md.push_str("\nThe flow networks (the paper's Table III): the end-point error against the exact flow over the CAM-60 pixels visible in CAM-120, the unsupervised losses of the model's flow (L1 in 8-bit levels, SSIM, smooth; zero flow's in brackets), and CAM-60 labelled by CAM-120's logits warped with H + the model's flow:\n\n| model | flow | AEPE (px) | stage I alone (px) | L1 | SSIM | smooth | CAM-60 by warping, mIoU |\n|---|---|---:|---:|---:|---:|---:|---:|\n");
         for r in flows {
             let (model_epe, stage_one_epe) = r.epe.means().expect("pixels > 0");
+            let own = r
+                .unsupervised
+                .model_flow
+                .as_ref()
+                .and_then(UnsupervisedLoss::means);
+            let zero = r.unsupervised.homography.means();
+            let cell = |pick: fn((f64, f64, f64)) -> f64, digits: usize| match (own, zero) {
+                (Some(o), Some(z)) => format!("{:.*} ({:.*})", digits, pick(o), digits, pick(z)),
+                _ => "—".into(),
+            };
             md.push_str(&format!(
-                "| {} | {} | {model_epe:.3} | {stage_one_epe:.3} | {} |\n",
+                "| {} | {} | {model_epe:.3} | {stage_one_epe:.3} | {} | {} | {} | {} |\n",
                 r.name(),
                 r.flow,
+                cell(|v| v.0, 2),
+                cell(|v| v.1, 4),
+                cell(|v| v.2, 4),
                 fmt_pct(r.ablation.model_flow.as_ref().and_then(Confusion::miou))
             ));
         }
@@ -901,8 +1112,23 @@ fn json(r: &ModelEval) -> String {
     } else {
         "null".into()
     };
+    let unsupervised_json = |loss: Option<&UnsupervisedLoss>| {
+        loss.and_then(UnsupervisedLoss::means).map_or_else(
+            || "null".into(),
+            |(l1, ssim, smooth)| {
+                format!("{{\"l1\": {l1:.6}, \"ssim\": {ssim:.6}, \"smooth\": {smooth:.6}}}")
+            },
+        )
+    };
+    let unsupervised = &r.unsupervised;
+    let unsupervised = format!(
+        "{{\"homography\": {}, \"model_flow\": {}, \"exact_flow\": {}}}",
+        unsupervised_json(Some(&unsupervised.homography)),
+        unsupervised_json(unsupervised.model_flow.as_ref()),
+        unsupervised_json(Some(&unsupervised.exact_flow))
+    );
     format!(
-        "{{\"weights\": {}, \"mode\": \"{}\", \"flow\": \"{}\", \"ffm\": {}, \"pairs\": {}, \"classes\": [{}], \"cameras\": {{{}}}, \"params\": {}, \"pair_ms_median\": {:.3}, \"fps\": {:.3}, \"flow_epe\": {}, \"stage_one_epe\": {}, \"flow_pixels\": {}, \"warp_ablation\": {warp}}}",
+        "{{\"weights\": {}, \"mode\": \"{}\", \"flow\": \"{}\", \"ffm\": {}, \"pairs\": {}, \"classes\": [{}], \"cameras\": {{{}}}, \"params\": {}, \"pair_ms_median\": {:.3}, \"fps\": {:.3}, \"flow_epe\": {}, \"stage_one_epe\": {}, \"flow_pixels\": {}, \"warp_ablation\": {warp}, \"unsupervised\": {unsupervised}}}",
         json_string(&r.weights.display().to_string()),
         r.mode,
         r.flow,
@@ -1014,6 +1240,73 @@ mod tests {
         // A flow of +40 px in x samples CAM-120 further right: the labels change.
         let shifted: Vec<f32> = (0..48 * 30).flat_map(|_| [40.0f32, 0.0]).collect();
         assert_ne!(warp(Some(&shifted)), homography);
+    }
+
+    #[test]
+    fn ssim_of_flat_images_is_the_closed_form() {
+        let (w, h) = (5, 4);
+        let a = vec![0.5f32; w * h * 3];
+        let b = vec![0.7f32; w * h * 3];
+        let d = ssim_map(&a, &b, w, h);
+        // An interior pixel: means 0.5 and 0.7, no variance, no covariance.
+        let (c1, c2) = (1e-4f32, 9e-4f32);
+        let ssim = ((2.0 * 0.5 * 0.7 + c1) * c2) / ((0.25 + 0.49 + c1) * c2);
+        let interior = 3 * (w + 1);
+        assert!(
+            (d[interior] - (1.0 - ssim) / 2.0).abs() < 1e-5,
+            "{}",
+            d[interior]
+        );
+        // A corner sees 4 of 9 window pixels (zero padding): means 4/9 of the values, and the
+        // padding's zeros make a variance.
+        let (ma, mb) = (0.5f32 * 4.0 / 9.0, 0.7f32 * 4.0 / 9.0);
+        let (va, vb) = (0.25f32 * 4.0 / 9.0 - ma * ma, 0.49f32 * 4.0 / 9.0 - mb * mb);
+        let cov = 0.35f32 * 4.0 / 9.0 - ma * mb;
+        let corner =
+            ((2.0 * ma * mb + c1) * (2.0 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2));
+        assert!(
+            (d[0] - (1.0 - corner) / 2.0).abs() < 1e-5,
+            "{} vs {}",
+            d[0],
+            (1.0 - corner) / 2.0
+        );
+        assert!(ssim_map(&a, &a, w, h).iter().all(|&v| v.abs() < 1e-6));
+    }
+
+    #[test]
+    fn unsupervised_losses_of_known_flows() {
+        let (w, h) = (4, 3);
+        let img: Vec<f32> = (0..w * h * 3).map(|k| (k % 7) as f32 / 7.0).collect();
+        let mut off = img.clone();
+        off[0] += 0.2; // one channel of pixel 0, 51 levels off
+        let mut inside = vec![true; w * h];
+        inside[w * h - 1] = false;
+        let mut loss = UnsupervisedLoss::default();
+        loss.add(&img, &off, &inside, None, (w, h));
+        let (l1, _, smooth) = loss.means().unwrap();
+        assert!((l1 - 0.2 * 255.0 / (3.0 * 11.0)).abs() < 1e-3, "{l1}");
+        assert_eq!(smooth, 0.0);
+        // A flow constant in space is perfectly smooth; a jump of 20 px (1 in units of 20)
+        // between columns 1 and 2 of a flat image costs 1 per channel on those pairs: the x term
+        // is (3 rows · 2 channels · 1) / (3 · 3 · 2) = 1/3, the y term 0.
+        let flat = vec![0.5f32; w * h * 3];
+        let constant: Vec<f32> = (0..w * h).flat_map(|_| [3.0f32, -1.0]).collect();
+        let mut loss = UnsupervisedLoss::default();
+        loss.add(&flat, &flat, &inside, Some(&constant), (w, h));
+        assert_eq!(loss.means().unwrap(), (0.0, 0.0, 0.0));
+        let jump: Vec<f32> = (0..w * h)
+            .flat_map(|k| {
+                if k % w >= 2 {
+                    [20.0f32, 20.0]
+                } else {
+                    [0.0, 0.0]
+                }
+            })
+            .collect();
+        let mut loss = UnsupervisedLoss::default();
+        loss.add(&flat, &flat, &inside, Some(&jump), (w, h));
+        let smooth = loss.means().unwrap().2;
+        assert!((smooth - 1.0 / 3.0).abs() < 1e-9, "{smooth}");
     }
 
     #[test]
