@@ -18,6 +18,8 @@
   compares `semshared infer --model pwcnet` with PyTorch's `ptlflow_pipeline` on two PNGs.
 - `--check-image`: runs `semshared infer` on the exported seg file and compares its labels with
   PyTorch's on the same image (the f16-rounded weights, f32 compute).
+- `--check-dual CAM120 CAM60` (with `--dual-out`): the same for the dual model on a pair
+  (`semshared infer --model dual` against `dual.DualLoosely` / `dual.DualTightly`), both cameras.
 """
 
 from __future__ import annotations
@@ -30,8 +32,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+from torch import nn
 
-from . import data, flow_train
+from . import data, dual, flow_train
+from .ffm import build_ffm
 from .fixtures import NUM_CLASSES, build_model, load_weights, read_rgb, to_input
 from .train import load_init
 
@@ -154,6 +158,68 @@ def check_flow_against_semshared(flow_file: Path, pwc: str, a: Path, b: Path, se
     return float(diff.mean())
 
 
+def load_dual(path: Path) -> nn.Module:
+    """An exported dual file as its PyTorch reference (`dual.DualLoosely` / `dual.DualTightly`)."""
+    from safetensors import safe_open
+    meta = safe_open(str(path), "pt").metadata()
+    sd = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
+    ffm60 = build_ffm(meta["semshare.ffm60"], 40, NUM_CLASSES, ffm_mid(sd, "ffm60."))
+    ffm120 = build_ffm(meta["semshare.ffm120"], NUM_CLASSES, NUM_CLASSES, ffm_mid(sd, "ffm120."))
+    if meta["semshare.mode"] == "tightly":
+        model = dual.DualTightly(build_model(), dual.LightPyramid(), dual.TightFlow(), ffm60, ffm120)
+    else:
+        pwc = pwc_of(split_prefix(sd, "flow.")) if meta["semshare.flow"] == "pwc" else None
+        model = dual.DualLoosely(build_model(), ffm60, ffm120, flow=pwc,
+                                 flow_scale=float(meta.get("semshare.flow_scale", dual.FLOW_SCALE)))
+    model.load_state_dict(sd, strict=True)
+    return model.eval()
+
+
+def ffm_mid(sd: dict[str, torch.Tensor], prefix: str) -> int:
+    """The hidden channels of a residual / bottleneck FFM (`--ffm-mid`) from its tensor shapes
+    (`conv1.0` / `expand.0`); a basic FFM has none (any value)."""
+    for name in ("conv1.0.weight", "expand.0.weight"):
+        if prefix + name in sd:
+            return int(sd[prefix + name].shape[0])
+    return 0
+
+
+def pwc_of(sd: dict[str, torch.Tensor]) -> nn.Module:
+    """The PWC-Net configuration (lite or NVlabs) whose state dict `sd` is."""
+    for name in ("lite", "nvlabs"):
+        net = flow_train.build_pwc(name)
+        try:
+            net.load_state_dict(sd, strict=True)
+            return net
+        except RuntimeError:
+            continue
+    raise SystemExit("flow.: neither a lite nor an NVlabs PWC-Net state dict")
+
+
+@torch.no_grad()
+def check_dual_against_semshared(dual_file: Path, cam120: Path, cam60: Path, semshared: str, threads: int) -> float:
+    """Share of pixels (both cameras) where `semshared infer --model dual` labels like PyTorch."""
+    torch.set_num_threads(threads)
+    model = load_dual(dual_file)
+    rgb120, rgb60 = read_rgb(cam120), read_rgb(cam60)
+    h = data.SimExport(cam120.parent).homography((rgb120.shape[1], rgb120.shape[0]), (rgb60.shape[1], rgb60.shape[0]))
+    img = lambda rgb: torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255  # noqa: E731
+    out = model(img(rgb120), img(rgb60), h)
+    agree, total = 0, 0
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([semshared, "infer", "--model", "dual", "--weights", str(dual_file), "--pair", str(cam120),
+                        str(cam60), "--labels-out", tmp, "--threads", str(threads)], check=True, capture_output=True)
+        for cam, key, rgb in (("120", "logits120", rgb120), ("60", "logits60", rgb60)):
+            labels_pt, margin = dual.labels_and_margin(out[key], rgb.shape[0], rgb.shape[1])
+            labels_rs = data.read_png(Path(tmp) / f"labels{cam}.png")
+            same = labels_rs == labels_pt.numpy()
+            near_tie = margin.numpy() < 1e-3
+            print(f"CAM-{cam} {rgb.shape[1]}×{rgb.shape[0]}: semshared vs PyTorch labels agree on {same.mean():.4%}; "
+                  f"{int((~same).sum())} differ, {int((~same & near_tie).sum())} of them within 1e-3 of a tie")
+            agree, total = agree + int(same.sum()), total + same.size
+    return agree / total
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("ckpt", type=Path, help="a run directory (its last.pt) or a checkpoint file")
@@ -165,6 +231,8 @@ def main(argv: list[str] | None = None) -> None:
                         "run's scale × training size / the daemon's size keeps the network at its training resolution")
     p.add_argument("--check-pair", type=Path, nargs=2, metavar=("A", "B"),
                    help="compare semshared infer --model pwcnet with PyTorch on two PNGs (with --flow-out)")
+    p.add_argument("--check-dual", type=Path, nargs=2, metavar=("CAM120", "CAM60"),
+                   help="compare semshared infer --model dual with PyTorch on a pair of an export (with --dual-out)")
     p.add_argument("--check-image", type=Path, action="append", default=[],
                    help="compare semshared infer with PyTorch on this PNG (repeatable)")
     p.add_argument("--semshared", default="semshared", help="the semshared binary")
@@ -177,6 +245,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.check_image and not seg_out:
             seg_out = Path(tmp) / "seg.safetensors"
         cfg = export(args.ckpt, seg_out, args.dual_out, args.flow_out, args.flow_scale)
+        if args.check_dual:
+            if not args.dual_out:
+                p.error("--check-dual needs --dual-out")
+            check_dual_against_semshared(args.dual_out, *args.check_dual, args.semshared, args.threads)
         if args.check_pair:
             check_flow_against_semshared(args.flow_out, cfg["pwc"], *args.check_pair, args.semshared, args.threads)
         for image in args.check_image:
