@@ -23,8 +23,9 @@ Stages (each one run directory; a later stage takes the previous one's run with 
 The sharing module's correspondence is `--flow none` (stage I only: the homography, which is what
 the daemon's `semshare.flow = none` models run), `--flow gt` (the export's exact flow: the upper
 bound that a flow network approaches) or `--flow model` (the model's own flow network, frozen: the
-tightly coupled decoders; the default, and the only choice the daemon can run, for a tightly
-coupled model, i.e. an `--init` chain that starts with a `tight` run).
+tightly coupled decoders of an `--init` chain that starts with a `tight` run, or the PWC-Net that
+`ffm --flow-run FLOW_RUN` puts into the loosely coupled model; the default, and what the daemon
+runs, for a model with a flow network).
 
 Running the same command again resumes from RUN_DIR/last.pt (model, optimiser, step, data
 order), so a run survives being stopped at any moment: it checkpoints every `--ckpt-every` steps,
