@@ -240,3 +240,44 @@ fn eval_of_several_models_sets_them_side_by_side() {
     assert!(md.contains("## 2 models, `baseline` the reference"), "{md}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn every_shipped_model_loads_and_segments() {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&models)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 3, "{files:?}");
+    let dir = scratch("eval_shipped");
+    let data = dir.join("export");
+    let mut export = Command::new(semshare_bin());
+    export.args([
+        "sim", "export", "--pairs", "2", "--seed", "7", "--size", "320x200", "--out",
+    ]);
+    export.arg(&data);
+    run(export);
+    let json = dir.join("all.json");
+    let mut eval = Command::new(semshared_bin());
+    eval.args(["eval", "--threads", "1", "--weights"]);
+    eval.args(&files);
+    eval.arg("--data").arg(&data).arg("--json").arg(&json);
+    run(eval);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let reports = report["models"].as_array().unwrap();
+    assert_eq!(reports.len(), files.len());
+    for (file, m) in files.iter().zip(reports) {
+        // Trained networks, not random ones: the shipped ones score 0.42–0.45 on these two
+        // pairs, a network after a few steps of training 0.13–0.19.
+        for camera in ["60", "120", "120-OL"] {
+            let miou = m["cameras"][camera]["miou"].as_f64().unwrap();
+            assert!(miou > 0.3, "{}: {camera} mIoU {miou}", file.display());
+        }
+        let has_flow = m["flow"] != "none";
+        assert_eq!(m["flow_epe"].is_null(), !has_flow, "{}", file.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
