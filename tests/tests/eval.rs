@@ -23,6 +23,16 @@ fn run(mut command: Command) {
     );
 }
 
+/// Two pairs of `semshare sim export` at 320×200 into `out`.
+fn sim_export(out: &Path, seed: u32) {
+    let mut export = Command::new(semshare_bin());
+    export.args([
+        "sim", "export", "--pairs", "2", "--size", "320x200", "--seed",
+    ]);
+    export.arg(seed.to_string()).arg("--out").arg(out);
+    run(export);
+}
+
 #[derive(Default)]
 struct Counts([[u64; CLASSES]; CLASSES]);
 
@@ -52,12 +62,7 @@ impl Counts {
 fn eval_counts_what_infer_labels() {
     let dir = scratch("eval");
     let data = dir.join("export");
-    let mut export = Command::new(semshare_bin());
-    export.args([
-        "sim", "export", "--pairs", "2", "--seed", "5", "--size", "320x200", "--out",
-    ]);
-    export.arg(&data);
-    run(export);
+    sim_export(&data, 5);
 
     let json = dir.join("eval.json");
     let mut eval = Command::new(semshared_bin());
@@ -180,12 +185,7 @@ fn eval_names_what_is_wrong_with_its_input() {
 fn eval_of_several_models_sets_them_side_by_side() {
     let dir = scratch("eval_many");
     let data = dir.join("export");
-    let mut export = Command::new(semshare_bin());
-    export.args([
-        "sim", "export", "--pairs", "2", "--seed", "6", "--size", "320x200", "--out",
-    ]);
-    export.arg(&data);
-    run(export);
+    sim_export(&data, 6);
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     let (baseline, loosely) = (
         models.join("baseline.safetensors"),
@@ -253,12 +253,7 @@ fn every_shipped_model_loads_and_segments() {
     assert!(files.len() >= 3, "{files:?}");
     let dir = scratch("eval_shipped");
     let data = dir.join("export");
-    let mut export = Command::new(semshare_bin());
-    export.args([
-        "sim", "export", "--pairs", "2", "--seed", "7", "--size", "320x200", "--out",
-    ]);
-    export.arg(&data);
-    run(export);
+    sim_export(&data, 7);
     let json = dir.join("all.json");
     let mut eval = Command::new(semshared_bin());
     eval.args(["eval", "--threads", "1", "--weights"]);

@@ -906,6 +906,47 @@ fn evaluate(
     })
 }
 
+/// The paper's Table II: a row per camera of each model (per-class IoU, mIoU, pixel accuracy,
+/// parameters, FPS); `named`: with a first column naming the model.
+fn table_ii(results: &[ModelEval], named: bool) -> String {
+    let mut md = String::from(if named {
+        "| model | camera |"
+    } else {
+        "| camera |"
+    });
+    for c in CLASSES {
+        md.push_str(&format!(" {c} |"));
+    }
+    md.push_str(" mIoU | pixel acc. | params | FPS |\n|---|");
+    if named {
+        md.push_str("---|");
+    }
+    md.push_str(&"---:|".repeat(CLASSES.len() + 4));
+    md.push('\n');
+    for r in results {
+        for (name, c) in CAMERAS.iter().zip(&r.cameras) {
+            if c.pixels() == 0 {
+                continue;
+            }
+            if named {
+                md.push_str(&format!("| {} ", r.name()));
+            }
+            md.push_str(&format!("| {name} |"));
+            for iou in c.iou() {
+                md.push_str(&format!(" {} |", fmt_pct(iou)));
+            }
+            md.push_str(&format!(
+                " {} | {} | {:.2}M | {:.1} |\n",
+                fmt_pct(c.miou()),
+                fmt_pct(c.pixel_accuracy()),
+                r.params as f64 / 1e6,
+                r.fps()
+            ));
+        }
+    }
+    md
+}
+
 /// One model's tables: Table II's rows (per camera), the flow error, the warping ablation.
 fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
     let mut md = String::new();
@@ -916,29 +957,7 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
         r.pairs,
         data.display()
     ));
-    md.push_str("| camera |");
-    for c in CLASSES {
-        md.push_str(&format!(" {c} |"));
-    }
-    md.push_str(" mIoU | pixel acc. | params | FPS |\n|---|");
-    md.push_str(&"---:|".repeat(CLASSES.len() + 4));
-    md.push('\n');
-    for (name, c) in CAMERAS.iter().zip(&r.cameras) {
-        if c.pixels() == 0 {
-            continue;
-        }
-        md.push_str(&format!("| {name} |"));
-        for iou in c.iou() {
-            md.push_str(&format!(" {} |", fmt_pct(iou)));
-        }
-        md.push_str(&format!(
-            " {} | {} | {:.2}M | {:.1} |\n",
-            fmt_pct(c.miou()),
-            fmt_pct(c.pixel_accuracy()),
-            r.params as f64 / 1e6,
-            r.fps()
-        ));
-    }
+    md.push_str(&table_ii(std::slice::from_ref(r), false));
     md.push_str(&format!(
         "\nPair time: median {:.1} ms on {threads} engine thread(s), all stages in sequence.\n",
         r.median_ms
@@ -1006,34 +1025,11 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
 fn comparison(results: &[ModelEval]) -> String {
     let first = &results[0];
     let mut md = format!(
-        "## {} models, `{}` the reference\n\n| model | camera |",
+        "## {} models, `{}` the reference\n\n",
         results.len(),
         first.name()
     );
-    for c in CLASSES {
-        md.push_str(&format!(" {c} |"));
-    }
-    md.push_str(" mIoU | pixel acc. | params | FPS |\n|---|---|");
-    md.push_str(&"---:|".repeat(CLASSES.len() + 4));
-    md.push('\n');
-    for r in results {
-        for (name, c) in CAMERAS.iter().zip(&r.cameras) {
-            if c.pixels() == 0 {
-                continue;
-            }
-            md.push_str(&format!("| {} | {name} |", r.name()));
-            for iou in c.iou() {
-                md.push_str(&format!(" {} |", fmt_pct(iou)));
-            }
-            md.push_str(&format!(
-                " {} | {} | {:.2}M | {:.1} |\n",
-                fmt_pct(c.miou()),
-                fmt_pct(c.pixel_accuracy()),
-                r.params as f64 / 1e6,
-                r.fps()
-            ));
-        }
-    }
+    md.push_str(&table_ii(results, true));
     let delta = |r: &ModelEval, camera: usize| match (r.miou(camera), first.miou(camera)) {
         (Some(a), Some(b)) => format!("{:+.1}", 100.0 * (a - b)),
         _ => "—".into(),
