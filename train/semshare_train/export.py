@@ -203,7 +203,9 @@ def check_dual_against_semshared(dual_file: Path, cam120: Path, cam60: Path, sem
     model = load_dual(dual_file)
     rgb120, rgb60 = read_rgb(cam120), read_rgb(cam60)
     h = data.SimExport(cam120.parent).homography((rgb120.shape[1], rgb120.shape[0]), (rgb60.shape[1], rgb60.shape[0]))
-    img = lambda rgb: torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255  # noqa: E731
+    def img(rgb: np.ndarray) -> torch.Tensor:  # RGB in [0, 1], NCHW: what the references take
+        return torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
+
     out = model(img(rgb120), img(rgb60), h)
     agree, total = 0, 0
     with tempfile.TemporaryDirectory() as tmp:

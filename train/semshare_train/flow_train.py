@@ -274,15 +274,29 @@ def evaluate(model: PwcNet, val_sets: dict[str, Dataset], limit: int, device) ->
     model.eval()
     out = {}
     for name, ds in val_sets.items():
-        sums = {"aepe": 0.0, "aepe_zero_flow": 0.0, "px": 0}
+        sums = AepeSums()
         for i in range(len(ds) if not limit else min(limit, len(ds))):
             item = {k: v[None].to(device) for k, v in ds[i].items()}
-            flow = full_flow(model, item["img1"], item["img2"])
-            valid = item["flow_valid"][0]
-            sums["aepe"] += float(torch.linalg.vector_norm(flow[0] - item["flow"][0], dim=0)[valid].sum())
-            sums["aepe_zero_flow"] += float(torch.linalg.vector_norm(item["flow"][0], dim=0)[valid].sum())
-            sums["px"] += int(valid.sum())
-        px = max(sums["px"], 1)
-        out[name] = {"aepe": round(sums["aepe"] / px, 4), "aepe_zero_flow": round(sums["aepe_zero_flow"] / px, 4),
-                     "pixels": sums["px"]}
+            sums.add(full_flow(model, item["img1"], item["img2"])[0], item["flow"][0], item["flow_valid"][0])
+        out[name] = sums.report()
     return out
+
+
+class AepeSums:
+    """The end-point error of a flow and of zero flow (for the sim pairs: the homography alone)
+    over the valid pixels of several images, at full resolution."""
+
+    def __init__(self) -> None:
+        self.aepe = self.aepe_zero_flow = 0.0
+        self.pixels = 0
+
+    def add(self, flow: Tensor, truth: Tensor, valid: Tensor) -> None:
+        """`flow`, `truth`: (2, H, W) in pixels; `valid`: (H, W) bool."""
+        self.aepe += float(torch.linalg.vector_norm(flow - truth, dim=0)[valid].sum())
+        self.aepe_zero_flow += float(torch.linalg.vector_norm(truth, dim=0)[valid].sum())
+        self.pixels += int(valid.sum())
+
+    def report(self) -> dict[str, float | int]:
+        px = max(self.pixels, 1)
+        return {"aepe": round(self.aepe / px, 4), "aepe_zero_flow": round(self.aepe_zero_flow / px, 4),
+                "pixels": self.pixels}

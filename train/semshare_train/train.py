@@ -351,7 +351,7 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
         if args.flow_run and args.stage != "ffm":
             raise SystemExit("--flow-run is for the ffm stage; finetune takes the PWC-Net from its --init")
         if args.flow_run:
-            args.flow_pwc = pwc_from_flow_run(Path(args.flow_run))[1]
+            flow_sd, args.flow_pwc = pwc_from_flow_run(Path(args.flow_run))
         else:
             args.flow_pwc = cfg.get("flow_pwc")
         pwc = flow_train.build_pwc(args.flow_pwc) if args.flow_pwc else None
@@ -362,7 +362,7 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
         if cfg["stage"] == "seg":
             seg.load_state_dict(sd, strict=True)
             if model.flow is not None:
-                model.flow.load_state_dict(pwc_from_flow_run(Path(args.flow_run))[0], strict=True)
+                model.flow.load_state_dict(flow_sd, strict=True)
         else:  # everything but the fusion modules, which this stage trains
             missing, unexpected = model.load_state_dict(sd, strict=False)
             stray = [k for k in missing if not k.startswith(("ffm60.", "ffm120."))] + list(unexpected)
@@ -496,19 +496,14 @@ def evaluate_tight(model, maps, val_set, args, device) -> dict[str, dict]:
     """AEPE of the tightly coupled flow over the valid CAM-60 pixels at full resolution, next to
     zero flow's (the homography alone), as `flow_train.evaluate` reports the PWC-Net's."""
     model.eval()
-    sums = {"aepe": 0.0, "aepe_zero_flow": 0.0, "px": 0}
+    sums = flow_train.AepeSums()
     for i, batch in enumerate(DataLoader(val_set, batch_size=1, shuffle=False, num_workers=args.workers)):
         if args.val_limit and i >= args.val_limit:
             break
         batch = {k: v.to(device) for k, v in batch.items()}
         flow = full_resolution_flow(tight_forward(model, maps, batch, True, True)["flow"], tuple(batch["flow"].shape[-2:]))
-        valid = batch["flow_valid"][0]
-        sums["aepe"] += float(torch.linalg.vector_norm(flow[0] - batch["flow"][0], dim=0)[valid].sum())
-        sums["aepe_zero_flow"] += float(torch.linalg.vector_norm(batch["flow"][0], dim=0)[valid].sum())
-        sums["px"] += int(valid.sum())
-    px = max(sums["px"], 1)
-    return {"sim": {"aepe": round(sums["aepe"] / px, 4), "aepe_zero_flow": round(sums["aepe_zero_flow"] / px, 4),
-                    "pixels": sums["px"]}}
+        sums.add(flow[0], batch["flow"][0], batch["flow_valid"][0])
+    return {"sim": sums.report()}
 
 
 @torch.no_grad()

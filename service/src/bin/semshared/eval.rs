@@ -191,15 +191,21 @@ impl UnsupervisedLoss {
         flow: Option<&[f32]>,
         (w, h): (usize, usize),
     ) {
-        let dssim = ssim_map(warped, img60, w, h);
         for (k, _) in inside.iter().enumerate().filter(|(_, inside)| **inside) {
             for c in 0..3 {
                 let i = 3 * k + c;
                 self.l1 += f64::from((warped[i] - img60[i]).abs());
-                self.ssim += f64::from(dssim[i]);
+                self.ssim += dssim_at(warped, img60, (w, h), (k % w, k / w), c);
             }
             self.pixels += 1;
         }
+        let terms = [2 * h * (w - 1), 2 * (h - 1) * w];
+        for (count, n) in self.smooth_terms.iter_mut().zip(terms) {
+            *count += n as u64;
+        }
+        let Some(flow) = flow else {
+            return; // the zero flow is perfectly smooth
+        };
         let grad = |a: usize, b: usize| {
             (0..3)
                 .map(|c| (img60[3 * a + c] - img60[3 * b + c]).abs())
@@ -212,10 +218,9 @@ impl UnsupervisedLoss {
                     let (a, b) = (y * w + x, (y + dy) * w + x + dx);
                     let weight = f64::from((-10.0 * grad(b, a)).exp());
                     for c in 0..2 {
-                        let df = flow.map_or(0.0, |f| (f[2 * b + c] - f[2 * a + c]).abs() / 20.0);
+                        let df = (flow[2 * b + c] - flow[2 * a + c]).abs() / 20.0;
                         self.smooth[axis] += f64::from(df) * weight;
                     }
-                    self.smooth_terms[axis] += 2;
                 }
             }
         }
@@ -233,40 +238,27 @@ impl UnsupervisedLoss {
     }
 }
 
-/// `(1 − SSIM(a, b)) / 2` per pixel and channel of two NHWC `h × w × 3` images, on 3×3 windows
-/// with zero padding (the divisor always 9), clamped to `[0, 1]`; in f64 (`E[a²] − E[a]²` of
-/// a flat window cancels to noise in f32, and `C2` is only 9e-4).
-fn ssim_map(a: &[f32], b: &[f32], w: usize, h: usize) -> Vec<f32> {
+/// `(1 − SSIM(a, b)) / 2` at pixel `(x, y)`, channel `c` of two NHWC `h × w × 3` images, on the
+/// 3×3 window with zero padding (the divisor always 9), clamped to `[0, 1]`; in f64 (`E[a²] −
+/// E[a]²` of a flat window cancels to noise in f32, and `C2` is only 9e-4).
+fn dssim_at(a: &[f32], b: &[f32], (w, h): (usize, usize), (x, y): (usize, usize), c: usize) -> f64 {
     const C1: f64 = 0.01 * 0.01;
     const C2: f64 = 0.03 * 0.03;
-    let products: Vec<f64> = (0..a.len())
-        .flat_map(|i| {
+    let mut m = [0.0f64; 5];
+    for yy in y.saturating_sub(1)..(y + 2).min(h) {
+        for xx in x.saturating_sub(1)..(x + 2).min(w) {
+            let i = 3 * (yy * w + xx) + c;
             let (a, b) = (f64::from(a[i]), f64::from(b[i]));
-            [a, b, a * a, b * b, a * b]
-        })
-        .collect();
-    let mut out = vec![0.0f32; a.len()];
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let mut m = [0.0f64; 5];
-                for yy in y.saturating_sub(1)..(y + 2).min(h) {
-                    for xx in x.saturating_sub(1)..(x + 2).min(w) {
-                        let base = 5 * (3 * (yy * w + xx) + c);
-                        for (acc, v) in m.iter_mut().zip(&products[base..base + 5]) {
-                            *acc += v;
-                        }
-                    }
-                }
-                let [mu_a, mu_b, aa, bb, ab] = m.map(|v| v / 9.0);
-                let (var_a, var_b, cov) = (aa - mu_a * mu_a, bb - mu_b * mu_b, ab - mu_a * mu_b);
-                let ssim = ((2.0 * mu_a * mu_b + C1) * (2.0 * cov + C2))
-                    / ((mu_a * mu_a + mu_b * mu_b + C1) * (var_a + var_b + C2));
-                out[3 * (y * w + x) + c] = ((1.0 - ssim) / 2.0).clamp(0.0, 1.0) as f32;
+            for (acc, v) in m.iter_mut().zip([a, b, a * a, b * b, a * b]) {
+                *acc += v;
             }
         }
     }
-    out
+    let [mu_a, mu_b, aa, bb, ab] = m.map(|v| v / 9.0);
+    let (var_a, var_b, cov) = (aa - mu_a * mu_a, bb - mu_b * mu_b, ab - mu_a * mu_b);
+    let ssim = ((2.0 * mu_a * mu_b + C1) * (2.0 * cov + C2))
+        / ((mu_a * mu_a + mu_b * mu_b + C1) * (var_a + var_b + C2));
+    ((1.0 - ssim) / 2.0).clamp(0.0, 1.0)
 }
 
 /// The unsupervised losses of stage I, of the model's flow (models with a flow network) and of
@@ -841,11 +833,6 @@ fn evaluate(
             if let Some(field) = model_flow {
                 field.to_full_resolution((w60 as u32, h60 as u32), &mut plan.model_flow_full);
             }
-            let exact_flow = FlowField {
-                data: &plan.exact,
-                height: h60,
-                width: w60,
-            };
             let model_full = FlowField {
                 data: &plan.model_flow_full,
                 height: h60,
@@ -1243,16 +1230,11 @@ mod tests {
         let (w, h) = (5, 4);
         let a = vec![0.5f32; w * h * 3];
         let b = vec![0.7f32; w * h * 3];
-        let d = ssim_map(&a, &b, w, h);
+        let d = |x: usize, y: usize| dssim_at(&a, &b, (w, h), (x, y), 0) as f32;
         // An interior pixel: means 0.5 and 0.7, no variance, no covariance.
         let (c1, c2) = (1e-4f32, 9e-4f32);
         let ssim = ((2.0 * 0.5 * 0.7 + c1) * c2) / ((0.25 + 0.49 + c1) * c2);
-        let interior = 3 * (w + 1);
-        assert!(
-            (d[interior] - (1.0 - ssim) / 2.0).abs() < 1e-5,
-            "{}",
-            d[interior]
-        );
+        assert!((d(1, 1) - (1.0 - ssim) / 2.0).abs() < 1e-5, "{}", d(1, 1));
         // A corner sees 4 of 9 window pixels (zero padding): means 4/9 of the values, and the
         // padding's zeros make a variance.
         let (ma, mb) = (0.5f32 * 4.0 / 9.0, 0.7f32 * 4.0 / 9.0);
@@ -1261,12 +1243,17 @@ mod tests {
         let corner =
             ((2.0 * ma * mb + c1) * (2.0 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2));
         assert!(
-            (d[0] - (1.0 - corner) / 2.0).abs() < 1e-5,
+            (d(0, 0) - (1.0 - corner) / 2.0).abs() < 1e-5,
             "{} vs {}",
-            d[0],
+            d(0, 0),
             (1.0 - corner) / 2.0
         );
-        assert!(ssim_map(&a, &a, w, h).iter().all(|&v| v.abs() < 1e-6));
+        let pixels = (0..h).flat_map(|y| (0..w).flat_map(move |x| (0..3).map(move |c| (x, y, c))));
+        assert!(
+            pixels
+                .map(|(x, y, c)| dssim_at(&a, &a, (w, h), (x, y), c))
+                .all(|v| v.abs() < 1e-6)
+        );
     }
 
     #[test]
