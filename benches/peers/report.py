@@ -1,0 +1,93 @@
+"""The ratios of a row and the markdown page of a run (results.md)."""
+
+from __future__ import annotations
+
+NETWORKS = {"lraspp": "LR-ASPP", "pwcnet": "PWC-Net"}
+PEERS = ("onnxruntime", "openvino_f32")  # the ratio's denominator: the faster of these
+
+
+def add_ratios(row: dict) -> None:
+    """semshare (and its AVX2 path) over the faster f32 peer; the peer's name beside it."""
+    blocks = row["blocks"]
+    peer = min((p for p in PEERS if p in blocks), key=lambda p: blocks[p]["ms"])
+    row["faster_peer"] = peer
+    row["faster_peer_ms"] = blocks[peer]["ms"]
+    for name in ("semshare", "semshare_avx2"):
+        if name in blocks:
+            row[f"ratio_{name}"] = round(blocks[name]["ms"] / blocks[peer]["ms"], 3)
+    row["others_max_cores"] = max(b["other_cores"] for b in blocks.values())
+
+
+def _ms(blocks: dict, name: str) -> str:
+    return f"{blocks[name]['ms']:.1f}" if name in blocks else "–"
+
+
+def markdown(result: dict) -> str:
+    mach, eng, vers, st = result["machine"], result["engine"], result["versions"], result["settings"]
+    flags = mach["flags"]
+    avx2_beside = "semshare_avx2" in eng["variants"]
+    bf16 = st["bf16"]
+    have = [f for f, on in flags.items() if on]
+    lack = [f for f, on in flags.items() if not on]
+    lines = [
+        f"# semshare and its peers, {result['started_utc'][:16].replace('T', ' ')} UTC",
+        "",
+        f"- CPU: **{mach['cpu']}**, {mach['logical_cpus']} logical CPUs; has {' '.join(have) or '–'}"
+        + (f"; lacks {' '.join(lack)}" if lack else "") + f" (Linux {mach['kernel']})",
+        f"- semshare kernel path (as `semshared` logged it): **{eng['kernels']}**"
+        + ("; `SEMSHARE_KERNELS=avx2` timed beside it" if avx2_beside else ""),
+        f"- semshare: `{eng['binary']}` built {eng['binary_mtime_utc']}, tree {eng['git']}",
+        f"- peers: ONNX Runtime {vers['onnxruntime']}, OpenVINO {vers['openvino']}"
+        + ("" if bf16 else " (bf16 not timed: the CPU has neither avx512_bf16 nor amx_bf16)")
+        + f"; ONNX from torch {vers['torch']}, torchvision {vers['torchvision']}; Python {mach['python']}",
+        f"- each cell: median of the passes of a ~{st['target_s']:g} s block after warm-up, batch 1, random "
+        "weights shared by all; ratio = semshare / the faster of ONNX Runtime and OpenVINO f32 "
+        "(below 1: semshare is faster)",
+        "- semshare runs `semshared infer` from the u8 PNG (LR-ASPP: normalising stem, network, fused "
+        "upsample + argmax to u8 labels; PWC-Net: ptlflow's pipeline to flow in pixels); the peers run "
+        "the exported network from the already normalised f32 tensor to full-resolution logits / flow",
+        "- others = cores used by other processes during the row's noisiest block; "
+        + (f"a block above {st['other_max']:g} was re-run (up to {st['retries']} tries)"
+           if st["wait_quiet"] else "**not waited for a quiet machine (--no-wait-quiet)**")
+        + f"; load average {result['loadavg_start'][0]:.2f} at the start, "
+        f"{result.get('loadavg_end', result['loadavg_start'])[0]:.2f} at the end",
+        "",
+    ]
+    head = ["network", "input", "threads", "semshare ms"]
+    if avx2_beside:
+        head.append("semshare avx2 ms")
+    head += ["ONNX Runtime ms", "OpenVINO f32 ms"]
+    if bf16:
+        head.append("OpenVINO bf16 ms")
+    head.append("semshare / faster peer")
+    if avx2_beside:
+        head.append("avx2 / faster peer")
+    head.append("others (cores)")
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|---|---|" + "---:|" * (len(head) - 2))
+    for row in result["rows"]:
+        b = row["blocks"]
+        peer = "ORT" if row["faster_peer"] == "onnxruntime" else "OV"
+        cells = [NETWORKS.get(row["network"], row["network"]), row["input"].replace("x", "×"),
+                 str(row["threads"]), f"**{_ms(b, 'semshare')}**"]
+        if avx2_beside:
+            cells.append(_ms(b, "semshare_avx2"))
+        cells += [_ms(b, "onnxruntime"), _ms(b, "openvino_f32")]
+        if bf16:
+            cells.append(_ms(b, "openvino_bf16"))
+        cells.append(f"{row['ratio_semshare']:.2f} (vs {peer})")
+        if avx2_beside:
+            cells.append(f"{row['ratio_semshare_avx2']:.2f}")
+        cells.append(f"{row['others_max_cores']:.2f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    if result["checks"]:
+        lines += ["", "Same computation (engine against ONNX Runtime on the same input):"]
+        for c in result["checks"]:
+            if "semshare_labels_equal_ort_argmax" in c:
+                what = f"labels equal to ONNX Runtime's argmax: {100 * c['semshare_labels_equal_ort_argmax']:.2f} %"
+            else:
+                what = (f"flow differs from ONNX Runtime's by {c['semshare_flow_vs_ort_mean_epe_px']:.2e} px "
+                        f"(mean end-point error; mean flow {c['ort_flow_mean_magnitude_px']:.2f} px)")
+            lines.append(f"- {NETWORKS.get(c['network'], c['network'])} {c['input'].replace('x', '×')}: "
+                         f"{what}; OpenVINO f32 vs ONNX Runtime max |Δ| {c['openvino_f32_vs_ort_max_abs']:.2e}")
+    return "\n".join(lines) + "\n"
