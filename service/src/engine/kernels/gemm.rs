@@ -10,8 +10,8 @@
 //! broadcasting one `A` value per row and multiply-adding it with the `B` panel rows; the bias is
 //! the accumulators' initial value and the activation and residual are applied as the tile is
 //! stored (partial column panels use masked loads and stores). AVX-512 uses
-//! `(MR, NV) ∈ {(6, 4), (8, 3), (12, 2), (16, 1)}` zmm tiles, AVX2 `(6, 1), (3, 2)` with two
-//! ymm per panel, the portable path 4 × 1 panels the compiler vectorises. Rows are split into
+//! `(MR, NV) ∈ {(6, 4), (8, 3), (12, 2), (16, 1)}` zmm tiles (32 registers), AVX2 `(6, 1)` with
+//! two ymm per panel (16 registers), the portable path 4 × 1 panels the compiler vectorises. Rows are split into
 //! tasks for rayon's current pool; problems too small to pay for a task run on the caller.
 
 use super::Activation;
@@ -602,7 +602,7 @@ mod avx512 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, column_block_width, tile_row_offsets};
+    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
     use core::arch::x86_64::*;
 
     /// # Safety
@@ -610,18 +610,13 @@ mod avx2 {
     /// holds and the window is normalised (taps ≥ 1).
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn row_block(b: &PackedB, job: &RowBlock) {
-        let mut panel = 0;
-        while panel < b.panels {
-            let nv = column_block_width(b.panels - panel, 2);
-            let cols = (b.n - panel * PANEL_WIDTH).min(nv * PANEL_WIDTH);
-            // SAFETY: forwarded contract; every panel of the block holds ≥ 1 of the `cols`.
-            unsafe {
-                match nv {
-                    2 => row_tiles!(job, 3, 2, tile, 2, b, job, panel, cols),
-                    _ => row_tiles!(job, 6, 4, tile, 1, b, job, panel, cols),
-                }
-            }
-            panel += nv;
+        // One panel at a time: a 6 × 16 tile is 12 ymm accumulators, 2 `B` vectors and the
+        // broadcast `A` value, 15 of the 16 registers. A 3 × 32 tile needs 17 and spills into
+        // the reduction loop (it ran at 0.5–0.7× the speed of 6 × 16 on Zen 3).
+        for panel in 0..b.panels {
+            let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
+            // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`.
+            unsafe { row_tiles!(job, 6, 4, tile, 1, b, job, panel, cols) }
         }
     }
 
@@ -660,7 +655,7 @@ mod avx2 {
         }};
     }
 
-    /// One `MR × (NV·16)` tile, two ymm per panel; see the AVX-512 version.
+    /// One `MR × (NV·16)` tile, two ymm per panel (used with `NV = 1`); see the AVX-512 version.
     ///
     /// # Safety
     /// As the AVX-512 `tile`.
