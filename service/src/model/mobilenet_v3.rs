@@ -346,6 +346,7 @@ impl MobileNetV3Large {
         let dw_input: &[f32] = match &block.expand {
             Some(expand) => {
                 let buf = &mut ws.expanded[..expanded_shape.len()];
+                let _span = tracing::trace_span!("expand").entered();
                 expand.forward(isa, input, in_shape.pixels(), buf, None, None);
                 buf
             }
@@ -353,6 +354,7 @@ impl MobileNetV3Large {
         };
         let dw_shape = out_shape.with_channels(block.depthwise_channels());
         let dw_out = &mut ws.depthwise[..dw_shape.len()];
+        let dw_span = tracing::trace_span!("depthwise").entered();
         let project_weights = match (&block.squeeze_excite, &mut ws.scaled_project[i]) {
             (Some(se), Some(scaled)) => {
                 let c = se.channels();
@@ -378,7 +380,9 @@ impl MobileNetV3Large {
                 None
             }
         };
+        drop(dw_span);
         let residual = block.residual.then_some(input.as_slice());
+        let _span = tracing::trace_span!("project").entered();
         block.project.forward(
             isa,
             dw_out,

@@ -394,41 +394,31 @@ unsafe fn band_generic<S: Simd>(
         band_sums[..c1 - c0].fill(0.0);
         for r in 0..rows {
             let out_row = out_band[r * row_len..(r + 1) * row_len].as_mut_ptr();
-            if sums.is_some() {
+            let sums_out = if sums.is_some() {
                 row_sums.0[..c1 - c0].fill(0.0);
-                // SAFETY: contract of this function; `row_sums` has `c1 - c0` rounded up to a
-                // vector of room.
-                unsafe {
-                    row::<S, true>(
-                        geo,
-                        input.as_ptr(),
-                        weights,
-                        out_row,
-                        oy0 + r,
-                        c0,
-                        c1,
-                        act,
-                        row_sums.0.as_mut_ptr(),
-                    )
-                };
+                row_sums.0.as_mut_ptr()
+            } else {
+                std::ptr::null_mut()
+            };
+            // SAFETY: contract of this function; `sums_out` is null or has `c1 - c0` rounded up
+            // to a vector of room.
+            unsafe {
+                row::<S>(
+                    geo,
+                    input.as_ptr(),
+                    weights,
+                    out_row,
+                    oy0 + r,
+                    c0,
+                    c1,
+                    act,
+                    sums_out,
+                )
+            };
+            if sums.is_some() {
                 for (b, &s) in band_sums.iter_mut().zip(&row_sums.0[..c1 - c0]) {
                     *b += f64::from(s);
                 }
-            } else {
-                // SAFETY: contract of this function; the sums pointer is never used.
-                unsafe {
-                    row::<S, false>(
-                        geo,
-                        input.as_ptr(),
-                        weights,
-                        out_row,
-                        oy0 + r,
-                        c0,
-                        c1,
-                        act,
-                        std::ptr::null_mut(),
-                    )
-                };
             }
         }
         if let Some(sums) = sums {
@@ -444,10 +434,10 @@ unsafe fn band_generic<S: Simd>(
 /// instantiated for, [`row_generic`] for any other.
 ///
 /// # Safety
-/// As [`band_generic`]; `out_row` points at the start of output row `oy`; with `SUMS`,
-/// `row_sums` is valid for `c1 - c0` values rounded up to a multiple of `S::LANES`.
+/// As [`band_generic`]; `out_row` points at the start of output row `oy`; `row_sums` is null
+/// (no sums) or valid for `c1 - c0` values rounded up to a multiple of `S::LANES`.
 #[inline(always)]
-unsafe fn row<S: Simd, const SUMS: bool>(
+unsafe fn row<S: Simd>(
     geo: &Geometry,
     input: *const f32,
     weights: &DepthwiseWeights,
@@ -462,12 +452,12 @@ unsafe fn row<S: Simd, const SUMS: bool>(
     // SAFETY: forwarded contract.
     unsafe {
         match (geo.k, geo.s, geo.d) {
-            (3, 1, 1) => row_blocked::<S, SUMS, 3, 1, 1>(args),
-            (3, 2, 1) => row_blocked::<S, SUMS, 3, 2, 1>(args),
-            (5, 1, 1) => row_blocked::<S, SUMS, 5, 1, 1>(args),
-            (5, 2, 1) => row_blocked::<S, SUMS, 5, 2, 1>(args),
-            (5, 1, 2) => row_blocked::<S, SUMS, 5, 1, 2>(args),
-            _ => row_generic::<S, SUMS>(geo, input, weights, out_row, oy, c0, c1, act, row_sums),
+            (3, 1, 1) => row_blocked::<S, 3, 1, 1>(args),
+            (3, 2, 1) => row_blocked::<S, 3, 2, 1>(args),
+            (5, 1, 1) => row_blocked::<S, 5, 1, 1>(args),
+            (5, 2, 1) => row_blocked::<S, 5, 2, 1>(args),
+            (5, 1, 2) => row_blocked::<S, 5, 1, 2>(args),
+            _ => row_generic::<S>(geo, input, weights, out_row, oy, c0, c1, act, row_sums),
         }
     }
 }
@@ -505,7 +495,7 @@ struct RowCtx {
     cp: usize,
     bias: *const f32,
     out_row: *mut f32,
-    /// Row sums of channel `c0` (only with `SUMS`).
+    /// Row sums of channel `c0`, or null (no sums).
     row_sums: *mut f32,
     c0: usize,
     act: Activation,
@@ -521,13 +511,7 @@ struct RowCtx {
 /// # Safety
 /// As [`row`].
 #[inline(always)]
-unsafe fn row_blocked<
-    S: Simd,
-    const SUMS: bool,
-    const K: usize,
-    const SX: usize,
-    const D: usize,
->(
+unsafe fn row_blocked<S: Simd, const K: usize, const SX: usize, const D: usize>(
     (geo, input, weights, out_row, oy, c0, c1, act, row_sums): RowArgs<'_>,
 ) {
     let iy_base = (oy * SX) as isize - geo.p as isize;
@@ -559,33 +543,33 @@ unsafe fn row_blocked<
         let mut ox = 0;
         while ox < x_lo {
             if x_lo - ox >= 4 {
-                tile::<S, SUMS, K, SX, D, 4, true>(&ctx, ox, t0, t1);
+                tile::<S, K, SX, D, 4, true>(&ctx, ox, t0, t1);
                 ox += 4;
             } else {
-                tile::<S, SUMS, K, SX, D, 1, true>(&ctx, ox, t0, t1);
+                tile::<S, K, SX, D, 1, true>(&ctx, ox, t0, t1);
                 ox += 1;
             }
         }
         if S::LANES >= 16 {
             while ox + 8 <= x_hi {
-                tile::<S, SUMS, K, SX, D, 8, false>(&ctx, ox, t0, t1);
+                tile::<S, K, SX, D, 8, false>(&ctx, ox, t0, t1);
                 ox += 8;
             }
         }
         while ox + 4 <= x_hi {
-            tile::<S, SUMS, K, SX, D, 4, false>(&ctx, ox, t0, t1);
+            tile::<S, K, SX, D, 4, false>(&ctx, ox, t0, t1);
             ox += 4;
         }
         while ox < x_hi {
-            tile::<S, SUMS, K, SX, D, 1, false>(&ctx, ox, t0, t1);
+            tile::<S, K, SX, D, 1, false>(&ctx, ox, t0, t1);
             ox += 1;
         }
         while ox < out_w {
             if out_w - ox >= 4 {
-                tile::<S, SUMS, K, SX, D, 4, true>(&ctx, ox, t0, t1);
+                tile::<S, K, SX, D, 4, true>(&ctx, ox, t0, t1);
                 ox += 4;
             } else {
-                tile::<S, SUMS, K, SX, D, 1, true>(&ctx, ox, t0, t1);
+                tile::<S, K, SX, D, 1, true>(&ctx, ox, t0, t1);
                 ox += 1;
             }
         }
@@ -594,13 +578,15 @@ unsafe fn row_blocked<
 
 /// Output pixels `[ox, ox + P)` of the row, channels `[t0, t1)`, one vector at a time.
 /// `CLIP` skips input columns outside the image; without it every column must be inside.
+/// A last partial vector of channels runs through the clipping kernels (which take partial
+/// vectors at run time), so each shape compiles five kernels rather than one per
+/// combination of pixels, clipping, tail and sums.
 ///
 /// # Safety
 /// `ox + P ≤ out_w`; without `CLIP`, the block's filters lie inside the image horizontally.
 #[inline(always)]
 unsafe fn tile<
     S: Simd,
-    const SUMS: bool,
     const K: usize,
     const SX: usize,
     const D: usize,
@@ -625,17 +611,26 @@ unsafe fn tile<
     // SAFETY: forwarded contract; `cv < t1` and full vectors only where `LANES` values remain.
     unsafe {
         while cv + S::LANES <= t1 {
-            kernel::<S, SUMS, K, SX, D, P, CLIP, false>(ctx, ix0, ox, cv, S::LANES, j_lo, j_hi);
+            kernel::<S, K, SX, D, P, CLIP>(ctx, ix0, ox, cv, S::LANES, j_lo, j_hi);
             cv += S::LANES;
         }
         if cv < t1 {
-            kernel::<S, SUMS, K, SX, D, P, CLIP, true>(ctx, ix0, ox, cv, t1 - cv, j_lo, j_hi);
+            if CLIP {
+                kernel::<S, K, SX, D, P, true>(ctx, ix0, ox, cv, t1 - cv, j_lo, j_hi);
+            } else {
+                // Every column of an interior pixel is inside the image: nothing is clipped.
+                let ncol1 = (K - 1) * D + 1;
+                for i in 0..P {
+                    let ix = ix0 + (i * SX) as isize;
+                    kernel::<S, K, SX, D, 1, true>(ctx, ix, ox + i, cv, t1 - cv, 0, ncol1);
+                }
+            }
         }
     }
 }
 
 /// `P` output pixels starting at `ox` (input column `ix0`), channels `[cv, cv + n)` with
-/// `n == LANES` unless `TAIL`. Each accumulator receives its taps in the reference order
+/// `n == LANES` unless `CLIP` (the clipping kernels also serve partial vectors). Each accumulator receives its taps in the reference order
 /// (`ky`, then `kx`), so results match [`row_generic`] bit for bit.
 ///
 /// # Safety
@@ -644,13 +639,11 @@ unsafe fn tile<
 #[inline(always)]
 unsafe fn kernel<
     S: Simd,
-    const SUMS: bool,
     const K: usize,
     const SX: usize,
     const D: usize,
     const P: usize,
     const CLIP: bool,
-    const TAIL: bool,
 >(
     ctx: &RowCtx,
     ix0: isize,
@@ -663,6 +656,9 @@ unsafe fn kernel<
     let ncol = (P - 1) * SX + (K - 1) * D + 1;
     const { assert!((P - 1) * SX + (K - 1) * D < 20 && K <= 5) };
     let c = ctx.c as isize;
+    debug_assert!(CLIP || n == S::LANES);
+    let tail = CLIP && n < S::LANES;
+    let sums = !ctx.row_sums.is_null();
     // SAFETY: see the contract; weights and bias are padded to a multiple of 16 channels, so
     // full vectors load from them at any `cv < c`. Input pointers are formed with
     // `wrapping_offset` and only dereferenced for columns and rows inside the image.
@@ -677,7 +673,7 @@ unsafe fn kernel<
             unroll!(j in [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19] {
                 if j < ncol && (!CLIP || (j >= j_lo && j < j_hi)) {
                     let p = in_row.wrapping_offset(j as isize * c);
-                    let x = if TAIL { S::load_part(p, n) } else { S::load(p) };
+                    let x = if tail { S::load_part(p, n) } else { S::load(p) };
                     unroll!(kx in [0, 1, 2, 3, 4] {
                         if kx < K
                             && j >= kx * D
@@ -697,16 +693,16 @@ unsafe fn kernel<
         for (i, &a) in acc.iter().enumerate() {
             let y = simd::activate::<S>(a, ctx.act, false);
             let o = ctx.out_row.add((ox + i) * ctx.c + cv);
-            if TAIL {
+            if tail {
                 S::store_part(o, y, n);
             } else {
                 S::store(o, y);
             }
-            if SUMS {
+            if sums {
                 sum = S::add(sum, y);
             }
         }
-        if SUMS {
+        if sums {
             let s = ctx.row_sums.add(cv - ctx.c0);
             S::store(s, S::add(S::load(s), sum));
         }
@@ -718,7 +714,7 @@ unsafe fn kernel<
 /// # Safety
 /// As [`row`].
 #[inline(always)]
-unsafe fn row_generic<S: Simd, const SUMS: bool>(
+unsafe fn row_generic<S: Simd>(
     geo: &Geometry,
     input: *const f32,
     weights: &DepthwiseWeights,
@@ -744,14 +740,18 @@ unsafe fn row_generic<S: Simd, const SUMS: bool>(
     let mut t0 = c0;
     while t0 < c1 {
         let t1 = (t0 + CHANNEL_TILE).min(c1);
-        // Only dereferenced with `SUMS`, where it stays inside the row sums buffer.
-        let row_sums = row_sums.wrapping_add(t0 - c0);
+        // Null without sums; else it stays inside the row sums buffer.
+        let row_sums = if row_sums.is_null() {
+            row_sums
+        } else {
+            row_sums.wrapping_add(t0 - c0)
+        };
         let (c0, c1) = (t0, t1);
         // SAFETY: tap ranges are clipped to the input by `Geometry::taps`, or
         // are the full filter on interior columns; pointers stay inside the row and buffers.
         unsafe {
             for ox in 0..x_lo {
-                pixels::<S, SUMS, 1, 0>(
+                pixels::<S, 1, 0>(
                     geo,
                     input,
                     weights,
@@ -770,20 +770,20 @@ unsafe fn row_generic<S: Simd, const SUMS: bool>(
                 let block = [px(ox), px(ox + 1), px(ox + 2), px(ox + 3)];
                 let full = (0, geo.k);
                 match geo.k {
-                    3 => pixels::<S, SUMS, 4, 3>(
+                    3 => pixels::<S, 4, 3>(
                         geo, input, weights, iy_base, rows, full, block, c0, c1, act, row_sums,
                     ),
-                    5 => pixels::<S, SUMS, 4, 5>(
+                    5 => pixels::<S, 4, 5>(
                         geo, input, weights, iy_base, rows, full, block, c0, c1, act, row_sums,
                     ),
-                    _ => pixels::<S, SUMS, 4, 0>(
+                    _ => pixels::<S, 4, 0>(
                         geo, input, weights, iy_base, rows, full, block, c0, c1, act, row_sums,
                     ),
                 }
                 ox += 4;
             }
             while ox < x_hi {
-                pixels::<S, SUMS, 1, 0>(
+                pixels::<S, 1, 0>(
                     geo,
                     input,
                     weights,
@@ -799,7 +799,7 @@ unsafe fn row_generic<S: Simd, const SUMS: bool>(
                 ox += 1;
             }
             for ox in x_hi.max(x_lo)..geo.out_w {
-                pixels::<S, SUMS, 1, 0>(
+                pixels::<S, 1, 0>(
                     geo,
                     input,
                     weights,
@@ -831,7 +831,7 @@ struct Pixel {
 /// # Safety
 /// Every tap in the ranges is inside the input for every pixel; see [`row`].
 #[inline(always)]
-unsafe fn pixels<S: Simd, const SUMS: bool, const P: usize, const KX: usize>(
+unsafe fn pixels<S: Simd, const P: usize, const KX: usize>(
     geo: &Geometry,
     input: *const f32,
     weights: &DepthwiseWeights,
@@ -882,7 +882,7 @@ unsafe fn pixels<S: Simd, const SUMS: bool, const P: usize, const KX: usize>(
                 } else {
                     S::store_part(o, y, n);
                 }
-                if SUMS {
+                if !row_sums.is_null() {
                     let s = row_sums.add(cv - c0);
                     S::store(s, S::add(S::load(s), y));
                 }
