@@ -248,11 +248,12 @@ pub fn depthwise_conv(
         });
 }
 
-/// Expands `$body` once per listed value of `$i` (a `usize` constant in each copy).
+/// Expands `$body` once per listed value of `$i` (a `const` item of type `usize` in each copy,
+/// so conditions on it can be `const` blocks).
 macro_rules! unroll {
     ($i:ident in [$($n:literal),*] $body:block) => {
         $({
-            let $i: usize = $n;
+            const $i: usize = $n;
             $body
         })*
     };
@@ -653,7 +654,6 @@ unsafe fn kernel<
     j_lo: usize,
     j_hi: usize,
 ) {
-    let ncol = (P - 1) * SX + (K - 1) * D + 1;
     const { assert!((P - 1) * SX + (K - 1) * D < 20 && K <= 5) };
     let c = ctx.c as isize;
     debug_assert!(CLIP || n == S::LANES);
@@ -669,21 +669,20 @@ unsafe fn kernel<
         for _ in ctx.ky_lo..ctx.ky_hi {
             let wv: [S::V; K] = std::array::from_fn(|kx| S::load(w_row.add(kx * ctx.cp)));
             // Unrolled by the macro (LLVM leaves long loops rolled, with the accumulators on
-            // the stack); the conditions are compile-time constants.
-            unroll!(j in [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19] {
-                if j < ncol && (!CLIP || (j >= j_lo && j < j_hi)) {
-                    let p = in_row.wrapping_offset(j as isize * c);
-                    let x = if tail { S::load_part(p, n) } else { S::load(p) };
-                    unroll!(kx in [0, 1, 2, 3, 4] {
-                        if kx < K
-                            && j >= kx * D
-                            && (j - kx * D).is_multiple_of(SX)
-                            && (j - kx * D) / SX < P
-                        {
-                            let i = (j - kx * D) / SX;
-                            acc[i] = S::fma(x, wv[kx], acc[i]);
-                        }
-                    });
+            // the stack). The conditions on the column and tap are `const` blocks, so what a
+            // shape does not have is dropped before code generation instead of left to LLVM.
+            unroll!(J in [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19] {
+                if const { J < (P - 1) * SX + (K - 1) * D + 1 } {
+                    if !CLIP || (J >= j_lo && J < j_hi) {
+                        let p = in_row.wrapping_offset(J as isize * c);
+                        let x = if tail { S::load_part(p, n) } else { S::load(p) };
+                        unroll!(KX in [0, 1, 2, 3, 4] {
+                            if const { feeds(J, KX, K, SX, D, P) } {
+                                let i = (J - KX * D) / SX;
+                                acc[i] = S::fma(x, wv[KX], acc[i]);
+                            }
+                        });
+                    }
                 }
             });
             in_row = in_row.wrapping_offset(ctx.tap_row_stride);
@@ -707,6 +706,12 @@ unsafe fn kernel<
             S::store(s, S::add(S::load(s), sum));
         }
     }
+}
+
+/// Whether input column `j` of a block of `p` output pixels (stride `sx`) meets filter column
+/// `kx` of a `k`-wide filter with dilation `d`: output `(j − kx·d) / sx` then uses it.
+const fn feeds(j: usize, kx: usize, k: usize, sx: usize, d: usize, p: usize) -> bool {
+    kx < k && j >= kx * d && (j - kx * d).is_multiple_of(sx) && (j - kx * d) / sx < p
 }
 
 /// [`row`] for any filter: one or four pixels at a time, the tap loop unrolled for 3 and 5.
