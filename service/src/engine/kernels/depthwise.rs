@@ -631,8 +631,9 @@ unsafe fn tile<
 }
 
 /// `P` output pixels starting at `ox` (input column `ix0`), channels `[cv, cv + n)` with
-/// `n == LANES` unless `CLIP` (the clipping kernels also serve partial vectors). Each accumulator receives its taps in the reference order
-/// (`ky`, then `kx`), so results match [`row_generic`] bit for bit.
+/// `n == LANES` unless `CLIP` (the clipping kernels also serve partial vectors). Each
+/// accumulator receives its taps in the reference order (`ky`, then `kx`), so results match
+/// [`row_generic`] bit for bit.
 ///
 /// # Safety
 /// As [`tile`]; input columns `ix0 + j` for `j` in `[j_lo, j_hi)` are inside the image (all
@@ -672,17 +673,17 @@ unsafe fn kernel<
             // the stack). The conditions on the column and tap are `const` blocks, so what a
             // shape does not have is dropped before code generation instead of left to LLVM.
             unroll!(J in [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19] {
-                if const { J < (P - 1) * SX + (K - 1) * D + 1 } {
-                    if !CLIP || (J >= j_lo && J < j_hi) {
-                        let p = in_row.wrapping_offset(J as isize * c);
-                        let x = if tail { S::load_part(p, n) } else { S::load(p) };
-                        unroll!(KX in [0, 1, 2, 3, 4] {
-                            if const { feeds(J, KX, K, SX, D, P) } {
-                                let i = (J - KX * D) / SX;
-                                acc[i] = S::fma(x, wv[KX], acc[i]);
-                            }
-                        });
-                    }
+                if const { J < (P - 1) * SX + (K - 1) * D + 1 }
+                    && (!CLIP || (j_lo..j_hi).contains(&J))
+                {
+                    let p = in_row.wrapping_offset(J as isize * c);
+                    let x = if tail { S::load_part(p, n) } else { S::load(p) };
+                    unroll!(KX in [0, 1, 2, 3, 4] {
+                        if const { feeds(J, KX, K, SX, D, P) } {
+                            let i = (J - KX * D) / SX;
+                            acc[i] = S::fma(x, wv[KX], acc[i]);
+                        }
+                    });
                 }
             });
             in_row = in_row.wrapping_offset(ctx.tap_row_stride);
