@@ -613,12 +613,48 @@ mod avx2 {
         // One panel at a time: a 6 × 16 tile is 12 ymm accumulators, 2 `B` vectors and the
         // broadcast `A` value, 15 of the 16 registers. A 3 × 32 tile needs 17 and spills into
         // the reduction loop (it ran at 0.5–0.7× the speed of 6 × 16 on Zen 3).
+        let reduction = job.k * job.window.taps_y * job.window.taps_x;
+        if reduction <= SHORT_REDUCTION && b.panels > 1 {
+            // A short reduction is bound by storing C: all panels of a band of rows in turn,
+            // so whole C rows are written while their lines are in cache (B is a few KiB).
+            let mut r = 0;
+            while r < job.rows {
+                let rows = BAND_ROWS.min(job.rows - r);
+                // SAFETY: rows r..r + rows are inside the job.
+                let band = unsafe {
+                    RowBlock {
+                        rows,
+                        a: job.a.add(r * job.lda),
+                        c: job.c.add(r * job.ldc),
+                        residual: if job.residual.is_null() {
+                            job.residual
+                        } else {
+                            job.residual.add(r * job.ld_residual)
+                        },
+                        ..*job
+                    }
+                };
+                for panel in 0..b.panels {
+                    let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
+                    // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`.
+                    unsafe { row_tiles!(band, 6, 4, tile, 1, b, &band, panel, cols) }
+                }
+                r += rows;
+            }
+            return;
+        }
         for panel in 0..b.panels {
             let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
             // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`.
             unsafe { row_tiles!(job, 6, 4, tile, 1, b, job, panel, cols) }
         }
     }
+
+    /// Reductions up to this length take [`BAND_ROWS`] bands of rows across all panels.
+    const SHORT_REDUCTION: usize = 64;
+    /// Rows of a band: a multiple of the 6-row tile, its C rows (`n` ≤ a few hundred values)
+    /// a few KiB.
+    const BAND_ROWS: usize = 24;
 
     /// Applies `activation` to 8 lanes (see the AVX-512 version for the rounding).
     // A macro rather than a function: an out-of-line call (SIMD arguments go by reference)
