@@ -10,9 +10,10 @@
 //! broadcasting one `A` value per row and multiply-adding it with the `B` panel rows; the bias is
 //! the accumulators' initial value and the activation and residual are applied as the tile is
 //! stored (partial column panels use masked loads and stores). AVX-512 uses
-//! `(MR, NV) ∈ {(6, 4), (8, 3), (12, 2), (16, 1)}` zmm tiles (32 registers), AVX2 `(6, 1)` with
-//! two ymm per panel (16 registers), the portable path 4 × 1 panels the compiler vectorises. Rows are split into
-//! tasks for rayon's current pool; problems too small to pay for a task run on the caller.
+//! `(MR, NV) ∈ {(6, 4), (8, 3), (12, 2), (16, 1)}` zmm tiles (32 registers), AVX2 `(6, 1)`
+//! with two ymm per panel (16 registers), the portable path 4 × 1 panels the compiler
+//! vectorises. Rows are split into tasks for rayon's current pool; problems too small to pay
+//! for a task run on the caller.
 
 use super::Activation;
 use crate::engine::Isa;
@@ -613,40 +614,37 @@ mod avx2 {
         // One panel at a time: a 6 × 16 tile is 12 ymm accumulators, 2 `B` vectors and the
         // broadcast `A` value, 15 of the 16 registers. A 3 × 32 tile needs 17 and spills into
         // the reduction loop (it ran at 0.5–0.7× the speed of 6 × 16 on Zen 3).
+        // A short reduction is bound by storing C: then all panels of a band of rows in turn,
+        // so whole C rows are written while their lines are in cache (B is a few KiB).
         let reduction = job.k * job.window.taps_y * job.window.taps_x;
-        if reduction <= SHORT_REDUCTION && b.panels > 1 {
-            // A short reduction is bound by storing C: all panels of a band of rows in turn,
-            // so whole C rows are written while their lines are in cache (B is a few KiB).
-            let mut r = 0;
-            while r < job.rows {
-                let rows = BAND_ROWS.min(job.rows - r);
-                // SAFETY: rows r..r + rows are inside the job.
-                let band = unsafe {
-                    RowBlock {
-                        rows,
-                        a: job.a.add(r * job.lda),
-                        c: job.c.add(r * job.ldc),
-                        residual: if job.residual.is_null() {
-                            job.residual
-                        } else {
-                            job.residual.add(r * job.ld_residual)
-                        },
-                        ..*job
-                    }
-                };
-                for panel in 0..b.panels {
-                    let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
-                    // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`.
-                    unsafe { row_tiles!(band, 6, 4, tile, 1, b, &band, panel, cols) }
+        let band_rows = if reduction <= SHORT_REDUCTION {
+            BAND_ROWS
+        } else {
+            job.rows
+        };
+        let mut r = 0;
+        while r < job.rows {
+            let rows = band_rows.min(job.rows - r);
+            // SAFETY: rows r..r + rows are inside the job.
+            let band = unsafe {
+                RowBlock {
+                    rows,
+                    a: job.a.add(r * job.lda),
+                    c: job.c.add(r * job.ldc),
+                    residual: if job.residual.is_null() {
+                        job.residual
+                    } else {
+                        job.residual.add(r * job.ld_residual)
+                    },
+                    ..*job
                 }
-                r += rows;
+            };
+            for panel in 0..b.panels {
+                let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
+                // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`.
+                unsafe { row_tiles!(band, 6, 4, tile, 1, b, &band, panel, cols) }
             }
-            return;
-        }
-        for panel in 0..b.panels {
-            let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
-            // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`.
-            unsafe { row_tiles!(job, 6, 4, tile, 1, b, job, panel, cols) }
+            r += rows;
         }
     }
 
