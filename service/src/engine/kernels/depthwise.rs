@@ -23,6 +23,34 @@ const CHANNEL_PAD: usize = 16;
 /// Channels handled per pass over a row band (bounds the stack buffers of the fused sums).
 const CHANNEL_BLOCK: usize = 1024;
 
+/// The most channels whose squeeze-excitation sums can be fused (MobileNetV3 has at most 960).
+pub const MAX_FUSED_SUM_CHANNELS: usize = 2048;
+
+/// The fused sums are accumulated across rows in fixed point, in units of `2^-40`: integer
+/// addition is associative, so the total is the same bits however the rows were split among
+/// threads and in whatever order the bands finished. (Each row's sum is a plain `f32` sum in
+/// pixel order, the same in every split.) `i128` holds `2^87` in these units: no activation
+/// map overflows it.
+const SUM_UNITS_PER_ONE: f64 = (1u64 << 40) as f64;
+
+/// Fixed-point channel sums shared by the bands of one call.
+struct FixedSums(Mutex<[i128; MAX_FUSED_SUM_CHANNELS]>);
+
+impl FixedSums {
+    /// Adds one band's sums of channels `c0..c0 + band.len()`.
+    fn add(&self, c0: usize, band: &[i128]) {
+        let mut total = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        for (t, &b) in total[c0..c0 + band.len()].iter_mut().zip(band) {
+            *t = t.saturating_add(b);
+        }
+    }
+}
+
+/// `value` in the fixed-point units of [`FixedSums`] (saturating; NaN counts as 0).
+fn to_fixed(value: f32) -> i128 {
+    (f64::from(value) * SUM_UNITS_PER_ONE).round() as i128
+}
+
 /// Channels computed together along a row by [`row_generic`] (a multiple of 16).
 const CHANNEL_TILE: usize = 64;
 
@@ -172,6 +200,11 @@ fn check(
             in_shape.c,
             "channel_sums must have one value per channel"
         );
+        assert!(
+            in_shape.c <= MAX_FUSED_SUM_CHANNELS,
+            "fused channel sums support at most {MAX_FUSED_SUM_CHANNELS} channels, not {}",
+            in_shape.c
+        );
     }
 }
 
@@ -181,7 +214,7 @@ fn check(
 /// If `channel_sums` is `Some`, it receives, per channel, the sum over all output pixels of the
 /// activated output (the squeeze-excitation global pool, fused into this pass). The sums are
 /// within about `1e-5` relative of the [`reference`] (accumulated per row in `f32`, across rows
-/// in `f64`); with several threads their last bits may depend on scheduling.
+/// in fixed point), and the same bits for every thread count and schedule.
 ///
 /// # Panics
 /// On any shape, length or channel mismatch.
@@ -211,6 +244,9 @@ pub fn depthwise_conv(
     if out_shape.is_empty() {
         return;
     }
+    let fixed = channel_sums
+        .is_some()
+        .then(|| FixedSums(Mutex::new([0; MAX_FUSED_SUM_CHANNELS])));
     let geo = Geometry {
         in_h: in_shape.h,
         in_w: in_shape.w,
@@ -222,30 +258,36 @@ pub fn depthwise_conv(
         d: params.dilation,
         p: params.padding,
     };
-    let sums = channel_sums.map(Mutex::new);
+    let sums = fixed.as_ref();
     let row_len = out_shape.w * out_shape.c;
     let work = out_shape.len() * params.kernel * params.kernel;
     let threads = rayon::current_num_threads();
     if threads == 1 || work < (1 << 17) || out_shape.h == 1 {
-        band(isa, &geo, input, weights, out, 0, activation, sums.as_ref());
-        return;
+        band(isa, &geo, input, weights, out, 0, activation, sums);
+    } else {
+        let bands = (threads * 4).min(out_shape.h);
+        let rows_per_band = out_shape.h.div_ceil(bands);
+        out.par_chunks_mut(rows_per_band * row_len)
+            .enumerate()
+            .for_each(|(i, chunk)| {
+                band(
+                    isa,
+                    &geo,
+                    input,
+                    weights,
+                    chunk,
+                    i * rows_per_band,
+                    activation,
+                    sums,
+                );
+            });
     }
-    let bands = (threads * 4).min(out_shape.h);
-    let rows_per_band = out_shape.h.div_ceil(bands);
-    out.par_chunks_mut(rows_per_band * row_len)
-        .enumerate()
-        .for_each(|(i, chunk)| {
-            band(
-                isa,
-                &geo,
-                input,
-                weights,
-                chunk,
-                i * rows_per_band,
-                activation,
-                sums.as_ref(),
-            );
-        });
+    if let (Some(out_sums), Some(fixed)) = (channel_sums, fixed) {
+        let total = fixed.0.into_inner().unwrap_or_else(|e| e.into_inner());
+        for (o, &t) in out_sums.iter_mut().zip(&total) {
+            *o = (t as f64 / SUM_UNITS_PER_ONE) as f32;
+        }
+    }
 }
 
 /// Expands `$body` once per listed value of `$i` (a `const` item of type `usize` in each copy,
@@ -312,7 +354,7 @@ fn band(
     out_band: &mut [f32],
     oy0: usize,
     act: Activation,
-    sums: Option<&Mutex<&mut [f32]>>,
+    sums: Option<&FixedSums>,
 ) {
     let rows = out_band.len() / (geo.out_w * geo.c);
     assert!(oy0 + rows <= geo.out_h && rows * geo.out_w * geo.c == out_band.len());
@@ -347,7 +389,7 @@ unsafe fn band_avx512(
     oy0: usize,
     rows: usize,
     act: Activation,
-    sums: Option<&Mutex<&mut [f32]>>,
+    sums: Option<&FixedSums>,
 ) {
     // SAFETY: forwarded contract of `band_generic`; AVX-512 is enabled here.
     unsafe { band_generic::<simd::Avx512>(geo, input, weights, out_band, oy0, rows, act, sums) }
@@ -363,7 +405,7 @@ unsafe fn band_avx2(
     oy0: usize,
     rows: usize,
     act: Activation,
-    sums: Option<&Mutex<&mut [f32]>>,
+    sums: Option<&FixedSums>,
 ) {
     // SAFETY: forwarded contract of `band_generic`; AVX2 and FMA are enabled here.
     unsafe { band_generic::<simd::Avx2>(geo, input, weights, out_band, oy0, rows, act, sums) }
@@ -385,14 +427,14 @@ unsafe fn band_generic<S: Simd>(
     oy0: usize,
     rows: usize,
     act: Activation,
-    sums: Option<&Mutex<&mut [f32]>>,
+    sums: Option<&FixedSums>,
 ) {
     let row_len = geo.out_w * geo.c;
     let mut row_sums = Aligned([0.0f32; CHANNEL_BLOCK + CHANNEL_PAD]);
-    let mut band_sums = [0.0f64; CHANNEL_BLOCK];
+    let mut band_sums = [0i128; CHANNEL_BLOCK];
     for c0 in (0..geo.c).step_by(CHANNEL_BLOCK) {
         let c1 = (c0 + CHANNEL_BLOCK).min(geo.c);
-        band_sums[..c1 - c0].fill(0.0);
+        band_sums[..c1 - c0].fill(0);
         for r in 0..rows {
             let out_row = out_band[r * row_len..(r + 1) * row_len].as_mut_ptr();
             let sums_out = if sums.is_some() {
@@ -418,15 +460,12 @@ unsafe fn band_generic<S: Simd>(
             };
             if sums.is_some() {
                 for (b, &s) in band_sums.iter_mut().zip(&row_sums.0[..c1 - c0]) {
-                    *b += f64::from(s);
+                    *b = b.saturating_add(to_fixed(s));
                 }
             }
         }
         if let Some(sums) = sums {
-            let mut total = sums.lock().unwrap_or_else(|e| e.into_inner());
-            for (t, &b) in total[c0..c1].iter_mut().zip(&band_sums[..c1 - c0]) {
-                *t += b as f32;
-            }
+            sums.add(c0, &band_sums[..c1 - c0]);
         }
     }
 }
@@ -1169,6 +1208,56 @@ mod tests {
             };
             check_all(Shape::new(63, 70, 72), params, Activation::None, true, 8);
         });
+    }
+
+    /// The daemon serves the offline bytes whatever its pool size: outputs and fused sums are
+    /// the same bits on 1 to 4 threads, on every kernel path.
+    #[test]
+    fn every_thread_count_gives_the_same_bits() {
+        let params = DepthwiseParams {
+            kernel: 5,
+            stride: 1,
+            padding: 4,
+            dilation: 2,
+        };
+        let in_shape = Shape::new(61, 47, 72);
+        let out_shape = params.output_shape(in_shape).unwrap();
+        let input = values(in_shape.len(), 31);
+        let w = values(72 * 25, 32);
+        let b = values(72, 33);
+        let weights = DepthwiseWeights::from_pytorch(72, 5, &w, Some(&b));
+        for isa in Isa::all_supported() {
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let mut out = vec![0.0; out_shape.len()];
+                let mut sums = vec![0.0; 72];
+                pool.install(|| {
+                    depthwise_conv(
+                        isa,
+                        &input,
+                        in_shape,
+                        &weights,
+                        &params,
+                        &mut out,
+                        out_shape,
+                        Activation::Hardswish,
+                        Some(&mut sums),
+                    )
+                });
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                (bits(&out), bits(&sums))
+            };
+            let one = run(1);
+            for threads in 2..=4 {
+                assert!(
+                    run(threads) == one,
+                    "{isa:?}: {threads} threads differ from 1"
+                );
+            }
+        }
     }
 
     #[test]
