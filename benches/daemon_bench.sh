@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Throughput and latency of `semshared serve` through shared memory, pipelined vs serial, at
+# Throughput and latency of `semshared serve` through shared memory, per-branch vs serial vs shared, at
 # 960×604 and 1920×1208, with `semshare bench` (closed loop: the next pair is sent when the
 # previous pair's labels arrive — the daemon's own pace). Writes JSON, SVG histograms and a
 # markdown table under OUT (default target/daemon-bench).
@@ -48,10 +48,12 @@ TOML
     echo "$name done"
 }
 
-run_case pipelined_960 960 604 pipelined 1 "$count960"
+run_case shared_960 960 604 shared 1 "$count960"
+run_case perbranch_960 960 604 per-branch 1 "$count960"
 run_case serial_960 960 604 serial 1 "$count960"
 run_case serial2_960 960 604 serial 2 "$count960"
-run_case pipelined_1920 1920 1208 pipelined 1 "$count1920"
+run_case shared_1920 1920 1208 shared 1 "$count1920"
+run_case perbranch_1920 1920 1208 per-branch 1 "$count1920"
 run_case serial_1920 1920 1208 serial 1 "$count1920"
 run_case serial2_1920 1920 1208 serial 2 "$count1920"
 
@@ -59,7 +61,7 @@ python3 - "$out" <<'PY'
 import json, sys, pathlib
 out = pathlib.Path(sys.argv[1])
 rows = []
-for name in ["pipelined_960", "serial_960", "serial2_960", "pipelined_1920", "serial_1920", "serial2_1920"]:
+for name in ["shared_960", "perbranch_960", "serial_960", "serial2_960", "shared_1920", "perbranch_1920", "serial_1920", "serial2_1920"]:
     r = json.loads((out / f"{name}.json").read_text())
     l, i, o = r["latency_us"], r["ipc_in_us"], r["ipc_out_us"]
     rows.append(f"| {name} | {r['throughput_fps']:.1f} | {l['p50']/1000:.1f} | {l['p99']/1000:.1f} | "

@@ -1,83 +1,113 @@
 #!/usr/bin/env bash
-# Every dual-camera mode at 960×604 and 1920×1208: the pair time offline (`semshared infer --pair
-# --repeat`, all stages one after another on one 2-thread pool) and through the daemon
-# (`semshare bench` closed loop on `semshared serve`, pipelined, one engine thread per branch),
-# with the daemon's per-stage medians. Writes JSON and a markdown table under OUT.
+# Every shipped dual-camera model on every daemon schedule, at the default rig's 960×604:
+#   - offline: the pair time of `semshared infer --pair --repeat` (all stages one after another
+#     on one pool of every CPU), median; for a plain segmentation file (the baseline) the sum of
+#     `semshared infer --image --repeat` on both images;
+#   - closed loop: `semshared serve` with `threads.schedule = S` driven by `semshare bench` (the
+#     next pair is sent when the last pair's labels are in), per schedule in SCHEDULES;
+#   - open loop: `semshare bench --rate RATE` (default 30 Hz: above capacity) on the first
+#     schedule in SCHEDULES.
+# Writes the JSON of every run and a markdown table (table.md) under OUT.
 #
-#   benches/modes_bench.sh [OUT] [PAIRS_960] [PAIRS_1920]
+#   benches/modes_bench.sh [OUT] [CLOSED_PAIRS] [OPEN_PAIRS]
 #
-# Needs the random-weight models of `cd train && python -m semshare_train.bench_models --out
-# ../target/bench-models` and builds the release binaries first (SKIP_BUILD=1 skips that).
+# Environment: MODELS (default "baseline loosely_bottleneck loosely_pwc_bottleneck
+# tightly_bottleneck", files of models/), SCHEDULES (default "shared per-branch serial"),
+# RATE (30), REPEAT (offline passes, 10), SKIP_BUILD=1 (use the release binaries as built).
+# Run it on a quiet machine; only ratios within one run mean anything.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-target/modes-bench}
-count960=${2:-60}
-count1920=${3:-20}
-models=target/bench-models
+closed=${2:-40}
+open=${3:-300}
+models=${MODELS:-baseline loosely_bottleneck loosely_pwc_bottleneck tightly_bottleneck}
+schedules=${SCHEDULES:-shared per-branch serial}
+rate=${RATE:-30}
+repeat=${REPEAT:-10}
+size=960x604
 mkdir -p "$out"
 [ -n "${SKIP_BUILD:-}" ] || cargo build --release -q -p semshare-service --bin semshared -p semshare-client --bin semshare
 bin=target/release
-for m in baseline loosely_stage1 loosely_pwc tightly; do
-    [ -f "$models/$m.safetensors" ] || { echo "missing $models/$m.safetensors (run train/semshare_train/bench_models.py)" >&2; exit 1; }
-done
-for size in 960x604 1920x1208; do
-    dir="$out/pairs_$size"
-    [ -f "$dir/0000_120.png" ] || "$bin/semshare" sim export --pairs 2 --seed 3 --size "$size" --out "$dir" >/dev/null
-done
+pairs="$out/pairs_$size"
+[ -f "$pairs/0000_120.png" ] || "$bin/semshare" sim export --pairs 4 --seed 3 --size "$size" --out "$pairs" >/dev/null
+threads=$(nproc)
 
-run_case() { # model size count
-    local model=$1 size=$2 count=$3
-    local width=${size%x*} height=${size#*x}
-    local name="${model}_${size}" prefix="smodes_${model}_$$_" rig="modes${width}"
-    local dir="$out/pairs_$size"
-    "$bin/semshared" infer --weights "$models/$model.safetensors" --pair "$dir/0000_120.png" "$dir/0000_60.png" \
-        --repeat 5 --threads 2 2>/dev/null | grep pair_ms_median | cut -d= -f2 >"$out/$name.offline"
+daemon_case() { # model schedule name [bench args...]
+    local model=$1 schedule=$2 name=$3
+    shift 3
+    local prefix="smodes_${name}_$$_"
     cat >"$out/$name.toml" <<TOML
 [rig]
-name = "$rig"
-[rig.cam120]
-width = $width
-height = $height
-[rig.cam60]
-width = $width
-height = $height
+name = "modes"
 [model]
-weights = "$(realpath "$models/$model.safetensors")"
+weights = "$(realpath "models/$model.safetensors")"
 [ipc]
 prefix = "$prefix"
 [threads]
-cam120 = 1
-cam60 = 1
-schedule = "pipelined"
+schedule = "$schedule"
 TOML
     "$bin/semshared" serve --config "$out/$name.toml" >"$out/$name.daemon.log" 2>&1 &
     local daemon=$!
     for _ in $(seq 600); do grep -q 'serve.* ready' "$out/$name.daemon.log" && break; sleep 0.1; done
-    "$bin/semshare" bench --prefix "$prefix" --rig "$rig" --images "$dir" --count 6 >/dev/null 2>&1 || true
-    "$bin/semshare" bench --prefix "$prefix" --rig "$rig" --images "$dir" --count "$count" \
-        --json "$out/$name.json" 2>"$out/$name.bench.log" >/dev/null
+    # Warm-up: page faults of every sample, caches.
+    "$bin/semshare" bench --prefix "$prefix" --rig modes --images "$pairs" --count 8 >/dev/null 2>&1 || true
+    "$bin/semshare" bench --prefix "$prefix" --rig modes --images "$pairs" "$@" \
+        --json "$out/$name.json" >"$out/$name.bench.txt" 2>&1
     kill -TERM "$daemon"; wait "$daemon" || true
     rm -f /dev/shm/"$prefix"* 2>/dev/null || true
     echo "$name done" >&2
 }
 
-for m in baseline loosely_stage1 loosely_pwc tightly; do
-    run_case "$m" 960x604 "$count960"
-    run_case "$m" 1920x1208 "$count1920"
+first_schedule=${schedules%% *}
+for model in $models; do
+    if "$bin/semshared" infer --weights "models/$model.safetensors" \
+        --pair "$pairs/0000_120.png" "$pairs/0000_60.png" --repeat "$repeat" --threads "$threads" \
+        >"$out/$model.offline.txt" 2>&1; then
+        grep pair_ms_median "$out/$model.offline.txt" | cut -d= -f2 >"$out/$model.offline"
+    else # a plain segmentation file (the baseline): the network on both images, one after the other
+        total=0
+        for camera in 120 60; do
+            ms=$("$bin/semshared" infer --weights "models/$model.safetensors" --image "$pairs/0000_$camera.png" \
+                --repeat "$repeat" --threads "$threads" 2>/dev/null | grep forward_ms_median | cut -d= -f2)
+            total=$(python3 -c "print($total + $ms)")
+        done
+        echo "$total" >"$out/$model.offline"
+    fi
+    for schedule in $schedules; do
+        daemon_case "$model" "$schedule" "${model}_${schedule}" --count "$closed"
+    done
+    daemon_case "$model" "$first_schedule" "${model}_${first_schedule}_open" --count "$open" --rate "$rate"
 done
 
-python3 - "$out" <<'PY'
+python3 - "$out" "$models" "$schedules" "$first_schedule" "$rate" >"$out/table.md" <<'PY'
 import json, sys, pathlib
-out = pathlib.Path(sys.argv[1])
-print("| model | size | offline pair ms (2 threads) | daemon pairs/s | latency p50 ms | CAM-120 branch ms | CAM-60 branch ms | join ms | labels ms |")
-print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
-for m in ["baseline", "loosely_stage1", "loosely_pwc", "tightly"]:
-    for size in ["960x604", "1920x1208"]:
-        name = f"{m}_{size}"
-        offline = (out / f"{name}.offline").read_text().strip() or "?"
-        r = json.loads((out / f"{name}.json").read_text())
-        s = r["stages_ms"]
-        g = lambda k: f"{s[k]:.1f}" if k in s else "—"
-        print(f"| {m} | {size} | {float(offline):.1f} | {r['throughput_fps']:.2f} | {r['latency_us']['p50']/1000:.1f} | "
-              f"{g('cam120_branch')} | {g('cam60_branch')} | {g('join')} | {g('labels_write')} |")
+out, models, schedules, first, rate = pathlib.Path(sys.argv[1]), sys.argv[2].split(), sys.argv[3].split(), sys.argv[4], sys.argv[5]
+def load(name):
+    return json.loads((out / f"{name}.json").read_text())
+base = "baseline" if "baseline" in models else models[0]
+base_offline = float((out / f"{base}.offline").read_text())
+print("Closed loop (one pair at a time, the next sent when the labels are in); ms unless stated.\n")
+print("| model | offline pair | schedule | latency p50 | p99 | ÷ offline | pairs/s | ÷ offline rate | ÷ baseline pairs/s | queue | ipc in p50 µs | CAM-120 | CAM-60 | join |")
+print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+for m in models:
+    offline = float((out / f"{m}.offline").read_text())
+    for s in schedules:
+        r, b = load(f"{m}_{s}"), load(f"{base}_{s}")
+        l, st = r["latency_us"], r["stages_ms"]
+        g = lambda k: f"{st[k]:.1f}" if st.get(k) is not None else "—"
+        print(f"| {m} | {offline:.1f} | {s} | {l['p50']/1000:.1f} | {l['p99']/1000:.1f} | {l['p50']/1000/offline:.2f} | "
+              f"{r['throughput_fps']:.2f} | {r['throughput_fps']*offline/1000:.2f} | {r['throughput_fps']/b['throughput_fps']:.2f} | "
+              f"{g('queue')} | {r['ipc_in_us']['p50']:.0f} | {g('cam120_branch')} | {g('cam60_branch')} | {g('join')} |")
+print(f"\nOpen loop at {rate} Hz ({first}): latency against the closed loop's p50.\n")
+print("| model | sent | received | pairs/s | ÷ offline rate | ÷ baseline pairs/s | latency p50 | p99 | p99 ÷ closed p50 | queue | ipc in p50 / p99 µs | ipc out p50 / p99 µs |")
+print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+for m in models:
+    offline = float((out / f"{m}.offline").read_text())
+    r, c, b = load(f"{m}_{first}_open"), load(f"{m}_{first}"), load(f"{base}_{first}_open")
+    l, i, o = r["latency_us"], r["ipc_in_us"], r["ipc_out_us"]
+    q = r["stages_ms"].get("queue")
+    print(f"| {m} | {r['frames_sent']} | {r['frames_received']} | {r['throughput_fps']:.2f} | {r['throughput_fps']*offline/1000:.2f} | "
+          f"{r['throughput_fps']/b['throughput_fps']:.2f} | {l['p50']/1000:.1f} | {l['p99']/1000:.1f} | {l['p99']/c['latency_us']['p50']:.2f} | {q:.1f} | "
+          f"{i['p50']:.0f} / {i['p99']:.0f} | {o['p50']:.0f} / {o['p99']:.0f} |")
 PY
+cat "$out/table.md"

@@ -18,7 +18,7 @@ pub const DEFAULT_WEIGHTS: &str = concat!(
     "/../models/loosely_bottleneck.safetensors"
 );
 
-/// The most engine threads one branch may ask for.
+/// The most engine threads one pool may ask for.
 const MAX_THREADS: i64 = 256;
 
 /// Everything `semshared serve` runs with, checked.
@@ -40,26 +40,45 @@ pub struct ServeConfig {
     pub prefix: String,
     /// After this long without a frame pair, the heartbeat reports `sensor_silent`.
     pub sensor_timeout: Duration,
-    /// Engine threads of each branch's pool, in [`CameraId`] order.
-    pub threads: [usize; 2],
-    /// Engine threads of the join stage's pool (`threads.join`; used by dual-camera models,
-    /// whose join runs the sharing and fusion modules and writes both label maps).
-    pub join_threads: usize,
-    /// Whether the two branches overlap (`threads.schedule`).
+    /// How the stages of a pair share the cores (`threads.schedule`).
     pub schedule: Schedule,
+    /// Engine threads of the one pool every stage runs on with [`Schedule::Shared`]
+    /// (`threads.engine`; `"all"` resolves to the CPUs this process may run on).
+    pub engine_threads: usize,
+    /// Engine threads of each branch's own pool with [`Schedule::PerBranch`] and
+    /// [`Schedule::Serial`] (`threads.cam120`, `threads.cam60`), in [`CameraId`] order.
+    pub threads: [usize; 2],
+    /// Engine threads of the join stage's own pool with [`Schedule::PerBranch`] and
+    /// [`Schedule::Serial`] (`threads.join`; used by dual-camera models, whose join runs the
+    /// sharing and fusion modules and writes both label maps).
+    pub join_threads: usize,
+    /// Added to the daemon's nice value for every engine thread (`threads.engine_nice`,
+    /// 0..=19), so that the IPC thread, and sensors and planners on the same host, get a core
+    /// as soon as they wake, even while every engine thread computes.
+    pub engine_nice: i32,
+    /// `SCHED_FIFO` priority of the IPC thread (`threads.ipc_realtime_priority`, 1..=99), or
+    /// `None` (0, the default): the normal time-sharing policy. Needs `CAP_SYS_NICE` or an
+    /// `RLIMIT_RTPRIO` that allows it; the daemon refuses to start when the OS says no.
+    pub ipc_realtime_priority: Option<u8>,
 }
 
-/// How the two branches of a pair are run (`threads.schedule`).
+/// How the stages of a pair share the cores (`threads.schedule`; `service/README.md` draws
+/// each on the timeline).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Schedule {
-    /// One thread per branch: CAM-120 and CAM-60 run at the same time, and frame n+1's branches
-    /// start while frame n is in the join stage.
+    /// Work-conserving and latency first: both branch threads and the join run their kernels on
+    /// one pool of `threads.engine` engine threads, so a core that one stage leaves idle works
+    /// on the other's kernels (rayon's work stealing), and one pair is computed at a time, the
+    /// newest the sensor sent when the previous pair's labels are written.
     #[default]
-    Pipelined,
+    Shared,
+    /// One pool per stage (`threads.cam120`, `threads.cam60`, `threads.join` engine threads):
+    /// CAM-120 and CAM-60 run at the same time, each on its own cores, and frame n+1's
+    /// branches start while frame n is in the join stage (the daemon before the shared pool).
+    PerBranch,
     /// One thread runs CAM-120's branch, then CAM-60's, each on its own pool of
     /// `threads.cam120` / `threads.cam60` engine threads: the same work, pools and workspaces as
-    /// [`Schedule::Pipelined`] without the overlap, the baseline the pipeline is measured
-    /// against.
+    /// [`Schedule::PerBranch`] without the overlap.
     Serial,
 }
 
@@ -67,8 +86,20 @@ impl Schedule {
     /// The config value.
     pub const fn name(self) -> &'static str {
         match self {
-            Schedule::Pipelined => "pipelined",
+            Schedule::Shared => "shared",
+            Schedule::PerBranch => "per-branch",
             Schedule::Serial => "serial",
+        }
+    }
+
+    /// Frame pairs the daemon holds at once, between taking a pair from the frames service and
+    /// publishing its labels: one for [`Schedule::Shared`] (a pair taken later is a newer
+    /// pair, and on a shared pool it would only take cores from the pair before it), two
+    /// otherwise (frame n+1's branches run while frame n is joined).
+    pub const fn pairs_in_flight(self) -> usize {
+        match self {
+            Schedule::Shared => 1,
+            Schedule::PerBranch | Schedule::Serial => 2,
         }
     }
 }
@@ -479,18 +510,57 @@ fn from_table(
     let sensor_timeout_ms = ipc.required_integer("sensor_timeout_ms", 1, 3_600_000)?;
 
     let threads = root.required_table("threads")?;
-    threads.allow_only(&["cam120", "cam60", "join", "schedule"])?;
+    threads.allow_only(&[
+        "schedule",
+        "engine",
+        "cam120",
+        "cam60",
+        "join",
+        "engine_nice",
+        "ipc_realtime_priority",
+    ])?;
     let schedule = match threads.required_string("schedule")? {
-        "pipelined" => Schedule::Pipelined,
+        "shared" => Schedule::Shared,
+        "per-branch" => Schedule::PerBranch,
         "serial" => Schedule::Serial,
         other => {
+            let renamed = if other == "pipelined" {
+                " (\"pipelined\" is now called \"per-branch\")"
+            } else {
+                ""
+            };
             return Err(ConfigLoadError::Invalid {
                 key: threads.key("schedule"),
-                reason: format!("{other:?} is not one of \"pipelined\", \"serial\""),
+                reason: format!(
+                    "{other:?} is not one of \"shared\", \"per-branch\", \"serial\"{renamed}"
+                ),
+            });
+        }
+    };
+    let engine_threads = match threads.table.get("engine") {
+        Some(toml::Value::String(all)) if all == "all" => available_cpus(),
+        Some(toml::Value::Integer(_)) => {
+            threads.required_integer("engine", 1, MAX_THREADS)? as usize
+        }
+        None => {
+            return Err(ConfigLoadError::Missing {
+                key: threads.key("engine"),
+            });
+        }
+        Some(_) => {
+            return Err(ConfigLoadError::WrongType {
+                key: threads.key("engine"),
+                expected: "an integer or \"all\"",
             });
         }
     };
     let join_threads = threads.required_integer("join", 1, MAX_THREADS)? as usize;
+    let engine_nice = threads.required_integer("engine_nice", 0, 19)? as i32;
+    let ipc_realtime_priority =
+        match threads.required_integer("ipc_realtime_priority", 0, 99)? as u8 {
+            0 => None,
+            priority => Some(priority),
+        };
     let threads = [
         threads.required_integer("cam120", 1, MAX_THREADS)? as usize,
         threads.required_integer("cam60", 1, MAX_THREADS)? as usize,
@@ -504,10 +574,18 @@ fn from_table(
         mode,
         prefix,
         sensor_timeout: Duration::from_millis(sensor_timeout_ms as u64),
+        schedule,
+        engine_threads,
         threads,
         join_threads,
-        schedule,
+        engine_nice,
+        ipc_realtime_priority,
     })
+}
+
+/// The CPUs this process may run on (its affinity mask; 1 if the OS cannot say).
+fn available_cpus() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
 }
 
 #[cfg(test)]
@@ -529,17 +607,66 @@ mod tests {
         assert_eq!(config.weights, PathBuf::from(DEFAULT_WEIGHTS));
         assert_eq!(config.mode, None, "the mode comes from the weights file");
         assert_eq!(config.join_threads, 1);
-        assert_eq!(config.schedule, Schedule::Pipelined);
+        assert_eq!(config.schedule, Schedule::Shared);
+        assert_eq!(config.engine_threads, available_cpus());
+        assert_eq!(config.engine_nice, 5);
+        assert_eq!(config.ipc_realtime_priority, None);
     }
 
     #[test]
-    fn the_schedule_is_pipelined_or_serial() {
-        let config = ServeConfig::from_toml_str("[threads]\nschedule = \"serial\"", None).unwrap();
-        assert_eq!(config.schedule, Schedule::Serial);
+    fn the_schedule_is_shared_per_branch_or_serial() {
+        for (text, schedule, in_flight) in [
+            ("shared", Schedule::Shared, 1),
+            ("per-branch", Schedule::PerBranch, 2),
+            ("serial", Schedule::Serial, 2),
+        ] {
+            let config =
+                ServeConfig::from_toml_str(&format!("[threads]\nschedule = \"{text}\""), None)
+                    .unwrap();
+            assert_eq!(config.schedule, schedule);
+            assert_eq!(schedule.name(), text);
+            assert_eq!(schedule.pairs_in_flight(), in_flight);
+        }
         let message = error("[threads]\nschedule = \"parallel\"");
         assert!(message.contains("`threads.schedule`"), "{message}");
-        assert!(message.contains("\"pipelined\", \"serial\""), "{message}");
+        assert!(
+            message.contains("\"shared\", \"per-branch\", \"serial\""),
+            "{message}"
+        );
+        let renamed = error("[threads]\nschedule = \"pipelined\"");
+        assert!(renamed.contains("now called \"per-branch\""), "{renamed}");
         assert!(error("[threads]\nschedule = 2").contains("`threads.schedule` must be a string"));
+    }
+
+    #[test]
+    fn the_engine_threads_are_a_count_or_all() {
+        let config = ServeConfig::from_toml_str("[threads]\nengine = 3", None).unwrap();
+        assert_eq!(config.engine_threads, 3);
+        let config = ServeConfig::from_toml_str("[threads]\nengine = \"all\"", None).unwrap();
+        assert_eq!(config.engine_threads, available_cpus());
+        assert!(error("[threads]\nengine = 0").contains("`threads.engine`: 0 is outside 1..=256"));
+        let message = error("[threads]\nengine = \"many\"");
+        assert!(
+            message.contains("`threads.engine` must be an integer or \"all\""),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn priorities_are_bounded() {
+        let config = ServeConfig::from_toml_str(
+            "[threads]\nengine_nice = 0\nipc_realtime_priority = 20",
+            None,
+        )
+        .unwrap();
+        assert_eq!(config.engine_nice, 0);
+        assert_eq!(config.ipc_realtime_priority, Some(20));
+        assert!(error("[threads]\nengine_nice = 20").contains("`threads.engine_nice`: 20"));
+        assert!(error("[threads]\nengine_nice = -1").contains("`threads.engine_nice`"));
+        assert!(
+            error("[threads]\nipc_realtime_priority = 100")
+                .contains("`threads.ipc_realtime_priority`")
+        );
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! `semshared serve` on dual-camera model files: a loosely coupled file served end to end gives
 //! label maps equal, byte for byte, to the offline `DualModel::forward` + `write_labels` on the
-//! same images, pipelined and serial; files and configs that do not fit are refused at startup
+//! same images, on every schedule; files and configs that do not fit are refused at startup
 //! with the key named.
 
 mod dual_support;
@@ -279,11 +279,12 @@ fn serves_loosely_coupled_labels_equal_to_the_offline_model(kind: FfmKind, sched
          started before the previous pair's join ended",
         last - first + 1
     );
-    if schedule == "serial" {
-        // One workspace per branch: the next pair's branch gets it back only after the join.
+    if schedule != "per-branch" {
+        // Serial: one workspace per branch, the next pair's branch gets it back only after
+        // the join. Shared: one pair in flight, the next is taken once its labels are out.
         assert_eq!(
             overlapped, 0,
-            "serial: a CAM-120 branch started before the join of the previous pair ended"
+            "{schedule}: a CAM-120 branch started before the join of the previous pair ended"
         );
     }
     drop((sensor, planner, node));
@@ -292,8 +293,13 @@ fn serves_loosely_coupled_labels_equal_to_the_offline_model(kind: FfmKind, sched
 }
 
 #[test]
-fn a_loosely_coupled_file_is_served_pipelined_with_the_offline_labels() {
-    serves_loosely_coupled_labels_equal_to_the_offline_model(FfmKind::Residual, "pipelined");
+fn a_loosely_coupled_file_is_served_on_the_shared_pool_with_the_offline_labels() {
+    serves_loosely_coupled_labels_equal_to_the_offline_model(FfmKind::Basic, "shared");
+}
+
+#[test]
+fn a_loosely_coupled_file_is_served_per_branch_with_the_offline_labels() {
+    serves_loosely_coupled_labels_equal_to_the_offline_model(FfmKind::Residual, "per-branch");
 }
 
 #[test]
@@ -305,7 +311,7 @@ fn a_loosely_coupled_file_is_served_serially_with_the_offline_labels() {
 /// before "ready" with `code`; returns its stderr.
 fn refused(test: &str, weights: &Path, edit: impl Fn(String) -> String, code: i32) -> String {
     let prefix = unique_prefix(test);
-    let config = edit(dual_config(&prefix, test, weights, "pipelined"));
+    let config = edit(dual_config(&prefix, test, weights, "per-branch"));
     let (status, stderr) = serve_until_exit(&prefix, &config);
     assert_eq!(status.code(), Some(code), "{stderr}");
     assert!(!stderr.contains(" ready"), "{stderr}");

@@ -1,4 +1,5 @@
-//! `threads.schedule = "serial"` serves the same label maps as the pipelined default.
+//! Every `threads.schedule` (the shared pool by default, per-branch pools, serial) serves the
+//! same label maps.
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -35,22 +36,28 @@ fn labels_served(schedule: &str) -> BTreeMap<u64, ReceivedPair> {
 }
 
 #[test]
-fn serial_and_pipelined_schedules_serve_the_same_labels() {
-    let pipelined = labels_served("pipelined");
-    let serial = labels_served("serial");
-    let common: Vec<u64> = pipelined
-        .keys()
-        .filter(|sequence| serial.contains_key(sequence))
-        .copied()
-        .collect();
-    assert!(
-        common.len() >= 4,
-        "too few pairs served by both: {common:?}"
-    );
-    for sequence in common {
-        assert_eq!(pipelined[&sequence], serial[&sequence], "pair {sequence}");
+fn every_schedule_serves_the_same_labels() {
+    let served =
+        ["shared", "per-branch", "serial"].map(|schedule| (schedule, labels_served(schedule)));
+    let (_, shared) = &served[0];
+    for (schedule, labels) in &served[1..] {
+        let common: Vec<u64> = shared
+            .keys()
+            .filter(|sequence| labels.contains_key(sequence))
+            .copied()
+            .collect();
+        assert!(
+            common.len() >= 4,
+            "too few pairs served by both shared and {schedule}: {common:?}"
+        );
+        for sequence in common {
+            assert_eq!(
+                shared[&sequence], labels[&sequence],
+                "{schedule}: pair {sequence}"
+            );
+        }
     }
     let distinct: std::collections::BTreeSet<&str> =
-        serial.values().map(|pair| pair.cam120.as_str()).collect();
+        shared.values().map(|pair| pair.cam120.as_str()).collect();
     assert!(distinct.len() > 1, "every pair got the same CAM-120 labels");
 }

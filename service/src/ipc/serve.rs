@@ -236,10 +236,12 @@ impl Daemon<'_> {
         }
     }
 
-    /// Takes frame pairs while a slot is free: the subscriber holds only the newest pair, so
-    /// pairs superseded meanwhile are dropped by iceoryx2 and counted here by sequence gaps.
+    /// Takes frame pairs while a slot is free (the schedule's `pairs_in_flight` of them): the
+    /// subscriber holds only the newest pair, so pairs superseded meanwhile are dropped by
+    /// iceoryx2 and counted here by sequence gaps, and a pair taken later is a newer one.
     fn take_frames(&mut self) -> Result<(), ServeError> {
-        while let Some(slot) = self.slots.iter().position(Option::is_none) {
+        let slots = self.ctx.config.schedule.pairs_in_flight();
+        while let Some(slot) = self.slots[..slots].iter().position(Option::is_none) {
             let sample = match self.ctx.ports.frames.receive() {
                 Ok(Some(sample)) => sample,
                 Ok(None) => return Ok(()),

@@ -1,14 +1,15 @@
 //! A branch of a plain segmentation file: the whole network on one camera, with its own
-//! workspace and its own rayon pool (the kernels parallelise inside whatever pool is
-//! installed), writing that camera's labels itself. Pipelined, each branch has a thread;
-//! serial, one thread runs both branches in turn ([`run_branch`] and [`run_serial`] serve the
-//! dual-camera branches of `dual_branch` too).
+//! workspace, on the engine pool it was given (the shared one, or its own: the kernels
+//! parallelise inside whatever pool is installed), writing that camera's labels itself. Shared
+//! and per-branch, each branch has a thread; serial, one thread runs both branches in turn
+//! ([`run_branch`] and [`run_serial`] serve the dual-camera branches of `dual_branch` too).
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use crossbeam_channel::{Receiver, Sender};
 use semshare_proto::{CameraId, monotonic_now_ns};
 
+use super::pools::EnginePool;
 use super::{BranchFailure, BranchJob, BranchReport, JoinInput, StageWarmUpError};
 use crate::engine::{CameraImage, Isa, Rgb8Image};
 use crate::model::LrasppMobileNetV3;
@@ -31,23 +32,6 @@ pub fn stage_name(camera: CameraId) -> &'static str {
     }
 }
 
-/// Builds a rayon pool of `threads` engine threads for `stage`, its threads named after `tag`.
-pub fn engine_pool(
-    stage: &'static str,
-    tag: &'static str,
-    threads: usize,
-) -> Result<rayon::ThreadPool, StageWarmUpError> {
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .thread_name(move |i| format!("engine-{tag}-{i}"))
-        .build()
-        .map_err(|err| StageWarmUpError::ThreadPool {
-            stage,
-            threads,
-            reason: err.to_string(),
-        })
-}
-
 /// What a branch runs.
 #[derive(Debug)]
 pub struct BranchSetup<'a> {
@@ -57,8 +41,8 @@ pub struct BranchSetup<'a> {
     pub model: &'a LrasppMobileNetV3,
     /// The kernel path.
     pub isa: Isa,
-    /// Engine threads of this branch's pool.
-    pub threads: usize,
+    /// The pool the branch's kernels run on.
+    pub pool: EnginePool,
     /// The camera's image width.
     pub width: usize,
     /// The camera's image height.
@@ -68,7 +52,6 @@ pub struct BranchSetup<'a> {
 /// One camera's network with its pool and planned workspace, serving [`BranchJob`]s.
 pub struct Branch<'a> {
     setup: BranchSetup<'a>,
-    pool: rayon::ThreadPool,
     ws: SegmentationWorkspace,
     /// The `Forward` result, start and end time of the pair whose labels are awaited.
     forwarded: Option<(usize, u64, u64, Result<(), BranchFailure>)>,
@@ -81,7 +64,7 @@ impl std::fmt::Debug for Branch<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Branch")
             .field("camera", &self.setup.camera)
-            .field("threads", &self.setup.threads)
+            .field("threads", &self.setup.pool.current_num_threads())
             .finish_non_exhaustive()
     }
 }
@@ -90,21 +73,21 @@ impl<'a> Branch<'a> {
     /// Builds the pool, plans the workspace and runs one warm-up pass on a black image.
     pub fn new(setup: BranchSetup<'a>) -> Result<Branch<'a>, StageWarmUpError> {
         let camera = setup.camera;
-        let pool = engine_pool(stage_name(camera), camera.name(), setup.threads)?;
         let (width, height) = (setup.width, setup.height);
         let mut ws = setup.model.workspace(height, width);
         let image = vec![0u8; 3 * width * height];
         let mut labels = vec![0u8; width * height];
         let view = Rgb8Image::packed(&image, width, height).expect("a packed image fits");
-        pool.install(|| {
-            setup
-                .model
-                .segment(setup.isa, view, &mut ws, &mut labels, width)
-        })
-        .map_err(|source| StageWarmUpError::WarmUp { camera, source })?;
+        setup
+            .pool
+            .install(|| {
+                setup
+                    .model
+                    .segment(setup.isa, view, &mut ws, &mut labels, width)
+            })
+            .map_err(|source| StageWarmUpError::WarmUp { camera, source })?;
         Ok(Branch {
             setup,
-            pool,
             ws,
             forwarded: None,
             #[cfg(test)]
@@ -183,7 +166,7 @@ impl<'a> Branch<'a> {
         let inject = std::mem::take(&mut self.panic_next);
         let ws = &mut self.ws;
         let outcome = catch_unwind(AssertUnwindSafe(|| {
-            self.pool.install(|| {
+            self.setup.pool.install(|| {
                 #[cfg(test)]
                 if inject {
                     panic!("injected fault");
@@ -360,7 +343,7 @@ mod tests {
             camera: CameraId::Cam60,
             model: &model,
             isa: Isa::from_env().unwrap(),
-            threads: 1,
+            pool: super::super::pools::engine_pool("test", "test", 1, 0).unwrap(),
             width: WIDTH,
             height: HEIGHT,
         })

@@ -9,7 +9,8 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use crossbeam_channel::{Receiver, Sender};
 use semshare_proto::{CameraId, PixelFormat, monotonic_now_ns};
 
-use super::branch::{BranchWorker, engine_pool, panic_message, stage_name};
+use super::branch::{BranchWorker, panic_message, stage_name};
+use super::pools::EnginePool;
 use super::{BranchFailure, BranchJob, BranchReport, BranchWorkspace, StageWarmUpError};
 use crate::engine::{CameraImage, ImageViewError, Isa};
 use crate::model::dual::DualModel;
@@ -25,8 +26,8 @@ pub struct DualBranchSetup<'a> {
     pub model: &'a DualModel,
     /// The kernel path.
     pub isa: Isa,
-    /// Engine threads of this branch's pool.
-    pub threads: usize,
+    /// The pool the branch's kernels run on.
+    pub pool: EnginePool,
     /// The rig the CAM-60 workspace plans stage I for.
     pub geometry: &'a RigGeometry,
     /// `(width, height)` of each camera's images, in [`CameraId`] order.
@@ -47,7 +48,6 @@ struct Plan<'a> {
     camera: CameraId,
     model: &'a DualModel,
     isa: Isa,
-    threads: usize,
     geometry: &'a RigGeometry,
     sizes: [(u32, u32); 2],
     workspaces: usize,
@@ -57,14 +57,14 @@ struct Plan<'a> {
 /// One camera's part of a dual model, serving [`BranchJob::Forward`]s.
 pub struct DualBranch<'a> {
     setup: Plan<'a>,
-    pool: rayon::ThreadPool,
+    pool: EnginePool,
 }
 
 impl std::fmt::Debug for DualBranch<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("DualBranch")
             .field("camera", &self.setup.camera)
-            .field("threads", &self.setup.threads)
+            .field("threads", &self.pool.current_num_threads())
             .field("workspaces", &self.setup.workspaces)
             .finish_non_exhaustive()
     }
@@ -78,7 +78,7 @@ impl<'a> DualBranch<'a> {
             camera,
             model,
             isa,
-            threads,
+            pool,
             geometry,
             sizes,
             workspaces,
@@ -86,13 +86,11 @@ impl<'a> DualBranch<'a> {
             free_rx,
         } = setup;
         let stage = stage_name(camera);
-        let pool = engine_pool(stage, camera.name(), threads)?;
         let branch = DualBranch {
             setup: Plan {
                 camera,
                 model,
                 isa,
-                threads,
                 geometry,
                 sizes,
                 workspaces,

@@ -13,7 +13,8 @@ use crossbeam_channel::{Receiver, Sender};
 use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 use semshare_proto::{CameraId, monotonic_now_ns};
 
-use super::branch::{engine_pool, panic_message};
+use super::branch::panic_message;
+use super::pools::EnginePool;
 use super::{
     BranchFailure, BranchReport, BranchWorkspace, JoinInput, PAIRS_IN_FLIGHT, PairDone,
     StageWarmUpError,
@@ -74,8 +75,8 @@ pub struct DualJoinSetup<'a> {
     pub model: &'a DualModel,
     /// The kernel path.
     pub isa: Isa,
-    /// Engine threads of the join's pool.
-    pub threads: usize,
+    /// The pool the join's kernels run on.
+    pub pool: EnginePool,
     /// The rig.
     pub geometry: &'a RigGeometry,
     /// `(width, height)` of each camera's images, in [`CameraId`] order.
@@ -104,7 +105,6 @@ struct Joined {
 /// between their reports and their labels.
 pub struct DualJoin<'a> {
     setup: DualJoinSetup<'a>,
-    pool: rayon::ThreadPool,
     ws: JoinWorkspace,
     reports: [[Option<BranchReport>; 2]; PAIRS_IN_FLIGHT],
     labels: [Option<LabelsJob>; PAIRS_IN_FLIGHT],
@@ -118,7 +118,7 @@ pub struct DualJoin<'a> {
 impl std::fmt::Debug for DualJoin<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("DualJoin")
-            .field("threads", &self.setup.threads)
+            .field("threads", &self.setup.pool.current_num_threads())
             .field("order", &self.order)
             .finish_non_exhaustive()
     }
@@ -128,7 +128,6 @@ impl<'a> DualJoin<'a> {
     /// Builds the pool, plans the join workspace and runs one warm-up join and label write on
     /// freshly planned (zero) branch workspaces, which are dropped afterwards.
     pub fn new(setup: DualJoinSetup<'a>) -> Result<DualJoin<'a>, StageWarmUpError> {
-        let pool = engine_pool(STAGE, STAGE, setup.threads)?;
         let [size120, size60] = setup.sizes;
         let geometry = |source| StageWarmUpError::Geometry {
             stage: STAGE,
@@ -145,7 +144,7 @@ impl<'a> DualJoin<'a> {
         let mut labels120 = vec![0u8; size120.0 as usize * size120.1 as usize];
         let mut labels60 = vec![0u8; size60.0 as usize * size60.1 as usize];
         let warm_up = catch_unwind(AssertUnwindSafe(|| {
-            pool.install(|| {
+            setup.pool.install(|| {
                 model.join(setup.isa, &cam120, &cam60, &mut ws);
                 model.write_labels(
                     setup.isa,
@@ -165,7 +164,6 @@ impl<'a> DualJoin<'a> {
         }
         Ok(DualJoin {
             setup,
-            pool,
             ws,
             reports: Default::default(),
             labels: Default::default(),
@@ -265,7 +263,9 @@ impl<'a> DualJoin<'a> {
     fn run_join(&mut self, cam120: &Cam120Workspace, cam60: &Cam60Workspace) {
         let (model, isa) = (self.setup.model, self.setup.isa);
         let ws = &mut self.ws;
-        self.pool.install(|| model.join(isa, cam120, cam60, ws));
+        self.setup
+            .pool
+            .install(|| model.join(isa, cam120, cam60, ws));
     }
 
     /// Writes (or discards) both label maps of the joined pair and makes its [`PairDone`].
@@ -277,7 +277,7 @@ impl<'a> DualJoin<'a> {
                 self.contained(slot, |join| {
                     let (model, isa, ws) = (join.setup.model, join.setup.isa, &join.ws);
                     let [labels120, labels60] = &mut buffers;
-                    join.pool.install(|| {
+                    join.setup.pool.install(|| {
                         model.write_labels_120(isa, ws, labels120.bytes_mut(), width120);
                         model.write_labels_60(isa, ws, labels60.bytes_mut(), width60);
                     });
@@ -519,7 +519,7 @@ mod tests {
         let mut join = DualJoin::new(DualJoinSetup {
             model: &model,
             isa,
-            threads: 1,
+            pool: super::super::pools::engine_pool("test", "join", 1, 0).unwrap(),
             geometry: &RigGeometry::AUTHORS,
             sizes: SIZES,
             free: [free120_tx, free60_tx],

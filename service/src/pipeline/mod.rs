@@ -32,6 +32,7 @@
 mod branch;
 mod dual_branch;
 mod join;
+pub mod pools;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -55,6 +56,7 @@ use crate::model::dual::{
 use crate::model::lraspp::SegmentError;
 use crate::model::rig::RigGeometryError;
 use crate::model::{LrasppMobileNetV3, ModelLoadError};
+use pools::{EnginePool, StagePools};
 
 /// Frame pairs in the pipeline at once: one in the join stage while the next is in the
 /// branches. Equal to the frames service's `subscriber_max_borrowed_samples`.
@@ -166,6 +168,18 @@ pub enum ServeError {
     /// The waker socket pair could not be made.
     #[error("cannot create the pipeline's waker socket pair: {0}")]
     Waker(String),
+    /// The OS refused `SCHED_FIFO` for the IPC thread.
+    #[error(
+        "config key `threads.ipc_realtime_priority` = {priority}: the OS refused SCHED_FIFO for \
+         the IPC thread ({source}); run with CAP_SYS_NICE (or as root), raise RLIMIT_RTPRIO \
+         (`ulimit -r`), or set it to 0"
+    )]
+    RealtimePriority {
+        /// The priority asked for.
+        priority: u8,
+        /// The OS's answer.
+        source: std::io::Error,
+    },
     /// A branch or the join stage failed to start or warm up.
     #[error(transparent)]
     WarmUp(#[from] StageWarmUpError),
@@ -578,6 +592,21 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
     let (done_tx, done_rx) = bounded::<PairDone>(PAIRS_IN_FLIGHT);
     let (ready_tx, ready_rx) = bounded::<Result<&'static str, StageWarmUpError>>(3);
 
+    let pools = StagePools::build(config, matches!(model, ServedModel::Dual(_)))?;
+    tracing::info!(
+        schedule = config.schedule.name(),
+        engine_threads = pools.branches[0].current_num_threads(),
+        shared = Arc::ptr_eq(&pools.branches[0], &pools.branches[1]),
+        engine_nice = config.engine_nice,
+        pairs_in_flight = config.schedule.pairs_in_flight(),
+        "engine pools built"
+    );
+    if let Some(priority) = config.ipc_realtime_priority {
+        pools::set_realtime(priority)
+            .map_err(|source| ServeError::RealtimePriority { priority, source })?;
+        tracing::info!(priority, "IPC thread under SCHED_FIFO");
+    }
+
     let alarm = PipelineAlarm::default();
     std::thread::scope(|scope| {
         let mut threads = Vec::with_capacity(3);
@@ -591,6 +620,7 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
                         config,
                         model,
                         isa,
+                        pools: &pools,
                         jobs: [job_rx_120, job_rx_60],
                         reports: join_tx.clone(),
                         ready: ready_tx.clone(),
@@ -611,6 +641,7 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
                         config,
                         model,
                         isa,
+                        pools: &pools,
                         jobs: [job_rx_120, job_rx_60],
                         join_tx: join_tx.clone(),
                         join_rx,
@@ -660,12 +691,14 @@ struct SegmentationStages<'a> {
     config: &'a ServeConfig,
     model: &'a LrasppMobileNetV3,
     isa: Isa,
+    pools: &'a StagePools,
     jobs: [Receiver<BranchJob>; 2],
     reports: Sender<JoinInput>,
     ready: Sender<Result<&'static str, StageWarmUpError>>,
 }
 
-/// Spawns the branch threads of a plain segmentation file (one per camera, or one serial).
+/// Spawns the branch threads of a plain segmentation file (one per camera, shared or
+/// per-branch; or one serial).
 fn spawn_segmentation<'scope>(
     scope: &'scope std::thread::Scope<'scope, '_>,
     alarm: &PipelineAlarm,
@@ -676,6 +709,7 @@ fn spawn_segmentation<'scope>(
         config,
         model,
         isa,
+        pools,
         jobs: [jobs_120, jobs_60],
         reports,
         ready,
@@ -686,13 +720,13 @@ fn spawn_segmentation<'scope>(
             camera,
             model,
             isa,
-            threads: config.threads[camera.index()],
+            pool: EnginePool::clone(&pools.branches[camera.index()]),
             width: width as usize,
             height: height as usize,
         }
     };
     match config.schedule {
-        Schedule::Pipelined => {
+        Schedule::Shared | Schedule::PerBranch => {
             let (reports_120, ready_120) = (reports.clone(), ready.clone());
             let cam120 = setup(CameraId::Cam120);
             threads.push(spawn(scope, alarm, "branch-cam120", move || {
@@ -730,6 +764,7 @@ struct DualStages<'a> {
     config: &'a ServeConfig,
     model: &'a DualModel,
     isa: Isa,
+    pools: &'a StagePools,
     jobs: [Receiver<BranchJob>; 2],
     join_tx: Sender<JoinInput>,
     join_rx: Receiver<JoinInput>,
@@ -741,10 +776,11 @@ struct DualStages<'a> {
 /// Spawns the branch threads (one per camera, or one serial) and the join stage of a dual
 /// model, with the channels its branch workspaces circulate through.
 ///
-/// Each branch owns a channel of free workspace boxes: pipelined, it is filled with
+/// Each branch owns a channel of free workspace boxes: per-branch, it is filled with
 /// [`PAIRS_IN_FLIGHT`] boxes, so frame n+1's branches run while the join reads frame n's;
 /// serial, with one, so a branch waits until the join has read the previous pair's (the
-/// same work with no overlap, apart from the label writes).
+/// same work with no overlap, apart from the label writes); shared, with one, as one pair is
+/// computed at a time.
 fn spawn_dual<'scope>(
     scope: &'scope std::thread::Scope<'scope, '_>,
     alarm: &PipelineAlarm,
@@ -755,6 +791,7 @@ fn spawn_dual<'scope>(
         config,
         model,
         isa,
+        pools,
         jobs: [jobs_120, jobs_60],
         join_tx,
         join_rx,
@@ -763,8 +800,8 @@ fn spawn_dual<'scope>(
         ready,
     } = stages;
     let workspaces = match config.schedule {
-        Schedule::Pipelined => PAIRS_IN_FLIGHT,
-        Schedule::Serial => 1,
+        Schedule::PerBranch => PAIRS_IN_FLIGHT,
+        Schedule::Shared | Schedule::Serial => 1,
     };
     let (free_tx_120, free_rx_120) = bounded::<BranchWorkspace>(workspaces);
     let (free_tx_60, free_rx_60) = bounded::<BranchWorkspace>(workspaces);
@@ -773,7 +810,7 @@ fn spawn_dual<'scope>(
             camera,
             model,
             isa,
-            threads: config.threads[camera.index()],
+            pool: EnginePool::clone(&pools.branches[camera.index()]),
             geometry: &config.geometry,
             sizes: [
                 config.camera_size(CameraId::Cam120),
@@ -787,7 +824,7 @@ fn spawn_dual<'scope>(
     let cam120 = setup(CameraId::Cam120, free_tx_120.clone(), free_rx_120);
     let cam60 = setup(CameraId::Cam60, free_tx_60.clone(), free_rx_60);
     match config.schedule {
-        Schedule::Pipelined => {
+        Schedule::Shared | Schedule::PerBranch => {
             let (reports_120, ready_120) = (join_tx.clone(), ready.clone());
             threads.push(spawn(scope, alarm, "branch-cam120", move || {
                 branch::run_branch(
@@ -825,7 +862,7 @@ fn spawn_dual<'scope>(
     let join = join::DualJoinSetup {
         model,
         isa,
-        threads: config.join_threads,
+        pool: EnginePool::clone(pools.join.as_ref().expect("a dual model's join has a pool")),
         geometry: &config.geometry,
         sizes: [
             config.camera_size(CameraId::Cam120),
