@@ -3,7 +3,8 @@
 //! name, pixel formats, the class table, and the validation of untrusted frame headers.
 //!
 //! `README.md` next to this crate documents every byte of it for clients in other languages.
-//! This crate holds no iceoryx2 port code: it only names, sizes and checks what travels.
+//! This crate holds no iceoryx2 port code: it only names, sizes and checks what travels, and
+//! the rule of how a receiver waits for it ([`WaitStrategy`], shared by clients and daemon).
 
 #[cfg(not(target_endian = "little"))]
 compile_error!(
@@ -17,6 +18,7 @@ mod frame;
 mod labels;
 mod names;
 mod status;
+mod wait;
 
 pub use camera::CameraId;
 pub use clock::monotonic_now_ns;
@@ -40,6 +42,7 @@ pub use status::{
     REJECTED_FRAME_VERSION, RejectReason, RejectedFrameEvent, STATUS_HEARTBEAT_MAGIC,
     STATUS_HEARTBEAT_VERSION, StatusHeartbeat,
 };
+pub use wait::{ArrivalPeriod, Idle, WaitStep, WaitStrategy, WaitStrategyParseError, WaitTuning};
 
 /// Reads the little-endian `u32` at `offset` of `bytes` (callers checked the length).
 fn read_u32(bytes: &[u8], offset: usize) -> u32 {
