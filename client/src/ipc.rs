@@ -89,6 +89,9 @@ pub enum IpcSetupError {
 }
 
 /// A node whose shared-memory files start with `prefix`, named `name` in iceoryx2's tools.
+///
+/// Its signal handling is off: its `wait` must not consume SIGINT/SIGTERM, which
+/// [`crate::termination_requested`] reads for every client.
 pub(crate) fn create_node(prefix: &str, name: &str) -> Result<Node<ipc::Service>, IpcSetupError> {
     let invalid_prefix = || IpcSetupError::InvalidPrefix {
         prefix: prefix.to_owned(),
@@ -99,8 +102,18 @@ pub(crate) fn create_node(prefix: &str, name: &str) -> Result<Node<ipc::Service>
     NodeBuilder::new()
         .config(&config)
         .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(IpcSetupError::Node)
+}
+
+/// A WaitSet that leaves SIGINT/SIGTERM to [`crate::termination_requested`] (a signal during a
+/// wait ends it with `WaitSetRunResult::Interrupt`).
+pub(crate) fn create_waitset() -> Result<WaitSet<ipc::Service>, IpcSetupError> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(IpcSetupError::WaitSet)
 }
 
 /// `name` as an iceoryx2 service name.

@@ -9,10 +9,15 @@
 //! Every service is opened (or created, whoever comes first) with the settings of
 //! `semshare-proto`, so a client and the daemon always agree on sizes and overflow behaviour.
 //! [`stats`] holds the latency statistics the `semshare` CLI reports.
+//!
+//! Waits idle as a [`proto::WaitStrategy`] says (block, backoff, spin, predictive) and end with
+//! an `Interrupted` error once SIGINT or SIGTERM has been received: [`termination_requested`]
+//! is the one reader of iceoryx2's signal flag for the whole process.
 
 mod ipc;
 mod planner;
 mod sensor;
+mod signal;
 pub mod stats;
 mod status;
 
@@ -24,6 +29,9 @@ pub use planner::{
 pub use sensor::{
     FramePairPublishError, FramePairWriter, ImageGeometry, ImageWriteError, ImageWriter,
     PublishedPair, SensorClient, SensorClientCreateError, SensorGeometry, SensorGeometryError,
+};
+pub use signal::{
+    TerminationSignal, catch_termination_signals, sleep_until, termination_requested,
 };
 pub use status::{StatusClient, StatusClientCreateError, StatusReceiveError};
 

@@ -9,14 +9,15 @@ use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use iceoryx2::waitset::{WaitSetAttachmentError, WaitSetRunError};
+use iceoryx2::waitset::{WaitSetAttachmentError, WaitSetRunError, WaitSetRunResult};
 use semshare_proto::{
-    CameraId, InferenceMode, LABELS_EVENT, LABELS_SERVICE, LabelFlags, LabelMapHeader,
-    LabelMapValidationError, RigName, WakeEvent, labels_event_service_name, labels_service_name,
-    monotonic_now_ns,
+    ArrivalPeriod, CameraId, Idle, InferenceMode, LABELS_EVENT, LABELS_SERVICE, LabelFlags,
+    LabelMapHeader, LabelMapValidationError, RigName, WaitStep, WaitStrategy, WaitTuning,
+    WakeEvent, labels_event_service_name, labels_service_name, monotonic_now_ns,
 };
 
-use crate::ipc::{IpcSetupError, create_node, service_name, with_pubsub_settings};
+use crate::ipc::{IpcSetupError, create_node, create_waitset, service_name, with_pubsub_settings};
+use crate::signal::{TerminationSignal, termination_requested};
 
 /// The longest a wait sleeps between polls of the subscriber: a daemon that sends without
 /// notifying is still seen, with this much extra latency.
@@ -33,6 +34,13 @@ pub enum PlannerClientCreateError {
 /// Waiting for one camera's label map failed. The offending sample is released.
 #[derive(Debug, thiserror::Error)]
 pub enum LabelMapWaitError {
+    /// SIGINT or SIGTERM was received, during this wait or before it (a termination request
+    /// stays requested, so every later wait returns this at once); nothing was received.
+    #[error("interrupted by {signal}")]
+    Interrupted {
+        /// The signal.
+        signal: TerminationSignal,
+    },
     /// iceoryx2 could not receive (e.g. the subscriber holds its maximum of borrowed samples).
     #[error("receiving a {camera} label map failed: {source:?}")]
     Receive {
@@ -83,12 +91,32 @@ pub enum LabelMapWaitError {
     },
 }
 
+impl LabelMapWaitError {
+    /// The signal, if the wait ended because SIGINT or SIGTERM was received.
+    pub fn termination_signal(&self) -> Option<TerminationSignal> {
+        match self {
+            LabelMapWaitError::Interrupted { signal } => Some(*signal),
+            _ => None,
+        }
+    }
+}
+
 /// Waiting for a matched pair of label maps failed.
 #[derive(Debug, thiserror::Error)]
 pub enum LabelPairWaitError {
-    /// Receiving one of the maps failed.
+    /// Receiving one of the maps failed, or the wait was interrupted
+    /// ([`LabelMapWaitError::Interrupted`]).
     #[error(transparent)]
     LabelMap(#[from] LabelMapWaitError),
+}
+
+impl LabelPairWaitError {
+    /// The signal, if the wait ended because SIGINT or SIGTERM was received.
+    pub fn termination_signal(&self) -> Option<TerminationSignal> {
+        match self {
+            LabelPairWaitError::LabelMap(error) => error.termination_signal(),
+        }
+    }
 }
 
 /// A received, validated label map, still in shared memory: holding it keeps the sample
@@ -196,12 +224,65 @@ impl LabelPair<'_> {
 ///
 /// Latest map wins: a planner that falls behind gets the newest map of each camera, older ones
 /// are dropped. Ports are not `Send`: create and use the client on one thread.
+///
+/// Every wait idles between polls as its [`WaitStrategy`] says ([`PlannerClient::set_wait`];
+/// default [`WaitStrategy::Block`]) and ends with [`LabelMapWaitError::Interrupted`] once SIGINT
+/// or SIGTERM has been received ([`crate::termination_requested`]).
 #[derive(Debug)]
 pub struct PlannerClient {
     subscribers: [Subscriber<ipc::Service, [u8], LabelMapHeader>; 2],
     listeners: [Listener<ipc::Service>; 2],
     waitset: WaitSet<ipc::Service>,
+    strategy: WaitStrategy,
+    tuning: WaitTuning,
+    arrivals: Arrivals,
     node: Node<ipc::Service>,
+}
+
+/// What a [`WaitStrategy::Predictive`] wait knows of the stream: the period of frame pairs (the
+/// arrival of the first map of each new sequence), each camera's newest sequence, and the
+/// caller's expected time.
+#[derive(Clone, Copy, Debug, Default)]
+struct Arrivals {
+    pairs: ArrivalPeriod,
+    newest: [Option<u64>; 2],
+    expected_ns: Option<u64>,
+}
+
+impl Arrivals {
+    fn record(&mut self, camera: CameraId, sequence: u64, at_ns: u64) {
+        if self.newest[camera.index()].is_some_and(|newest| sequence < newest) {
+            // The sensor restarted its count: forget which maps were outstanding.
+            self.newest = [None, None];
+        }
+        if self
+            .newest
+            .iter()
+            .flatten()
+            .all(|&newest| sequence > newest)
+        {
+            self.pairs.observe(at_ns);
+        }
+        self.newest[camera.index()] = Some(sequence);
+        self.expected_ns = None;
+    }
+
+    /// When the next map of one of `cameras` is due: the caller's expected time; else, if one
+    /// of them still lacks the newest pair's map, when that pair's first map came (its partner
+    /// follows closely); else one pair period after it.
+    fn due_ns(&self, cameras: &[CameraId]) -> Option<u64> {
+        if self.expected_ns.is_some() {
+            return self.expected_ns;
+        }
+        let newest = self.newest.iter().flatten().max();
+        if cameras
+            .iter()
+            .any(|camera| self.newest[camera.index()].as_ref() < newest)
+        {
+            return self.pairs.last_ns();
+        }
+        self.pairs.next_due_ns()
+    }
 }
 
 impl PlannerClient {
@@ -255,20 +336,44 @@ impl PlannerClient {
         };
         let subscribers = [subscriber(CameraId::Cam120)?, subscriber(CameraId::Cam60)?];
         let listeners = [listener(CameraId::Cam120)?, listener(CameraId::Cam60)?];
-        let waitset = WaitSetBuilder::new()
-            .create::<ipc::Service>()
-            .map_err(IpcSetupError::WaitSet)?;
+        let waitset = create_waitset()?;
         Ok(PlannerClient {
             subscribers,
             listeners,
             waitset,
+            strategy: WaitStrategy::Block,
+            tuning: WaitTuning::DEFAULT,
+            arrivals: Arrivals::default(),
             node,
         })
     }
 
-    /// The iceoryx2 node (e.g. for `node.wait(period)`, which returns on SIGINT/SIGTERM).
+    /// The iceoryx2 node. It is created with iceoryx2's signal handling disabled, so its
+    /// `wait` does not report SIGINT/SIGTERM: use [`crate::termination_requested`] or
+    /// [`crate::sleep_until`].
     pub fn node(&self) -> &Node<ipc::Service> {
         &self.node
+    }
+
+    /// How the waits idle from now on, with the default [`WaitTuning`].
+    pub fn set_wait(&mut self, strategy: WaitStrategy) {
+        self.strategy = strategy;
+    }
+
+    /// The time bounds of [`WaitStrategy::Backoff`] and [`WaitStrategy::Predictive`].
+    pub fn set_wait_tuning(&mut self, tuning: WaitTuning) {
+        self.tuning = tuning;
+    }
+
+    /// The strategy the waits use.
+    pub fn wait_strategy(&self) -> WaitStrategy {
+        self.strategy
+    }
+
+    /// For [`WaitStrategy::Predictive`]: the next map is due at `at_ns` (`CLOCK_MONOTONIC`),
+    /// instead of the time learned from the stream's period; holds until a map arrives.
+    pub fn expect_next_map_at(&mut self, at_ns: u64) {
+        self.arrivals.expected_ns = Some(at_ns);
     }
 
     /// The newest unreceived map of `camera`, without waiting; `None` if there is none.
@@ -287,11 +392,13 @@ impl PlannerClient {
         timeout: Duration,
     ) -> Result<Option<LabelMap<'_>>, LabelMapWaitError> {
         let deadline = Instant::now().checked_add(timeout);
+        let idle = self.start_idle();
         loop {
+            check_termination()?;
             if let Some(received) = self.receive(camera)? {
                 return Ok(Some(LabelMap::new(received)));
             }
-            if !self.wait_for_event(camera, deadline)? {
+            if !self.idle(&idle, &[camera], deadline)? {
                 return Ok(None);
             }
         }
@@ -304,49 +411,16 @@ impl PlannerClient {
         timeout: Duration,
     ) -> Result<Option<LabelMap<'_>>, LabelMapWaitError> {
         let deadline = Instant::now().checked_add(timeout);
+        let idle = self.start_idle();
         loop {
+            check_termination()?;
             for camera in CameraId::ALL {
                 if let Some(received) = self.receive(camera)? {
                     return Ok(Some(LabelMap::new(received)));
                 }
             }
-            let wait = match deadline {
-                Some(deadline) => {
-                    let now = Instant::now();
-                    if now >= deadline {
-                        return Ok(None);
-                    }
-                    (deadline - now).min(POLL_FALLBACK)
-                }
-                None => POLL_FALLBACK,
-            };
-            let attach = |camera: CameraId| {
-                self.waitset
-                    .attach_notification(&self.listeners[camera.index()])
-                    .map_err(|source| LabelMapWaitError::Attach { camera, source })
-            };
-            let guards = [attach(CameraId::Cam120)?, attach(CameraId::Cam60)?];
-            let mut failure = None;
-            self.waitset
-                .wait_and_process_once_with_timeout(
-                    |attachment| {
-                        for camera in CameraId::ALL {
-                            if attachment.has_event_from(&guards[camera.index()]) {
-                                // Consume the ids so the WaitSet does not fire again for them.
-                                if let Err(source) = self.listeners[camera.index()].try_wait(|_| {})
-                                {
-                                    failure = Some(LabelMapWaitError::Wait { camera, source });
-                                }
-                            }
-                        }
-                        CallbackProgression::Continue
-                    },
-                    wait,
-                )
-                .map_err(|source| LabelMapWaitError::WaitSet { source })?;
-            drop(guards);
-            if let Some(failure) = failure {
-                return Err(failure);
+            if !self.idle(&idle, &CameraId::ALL, deadline)? {
+                return Ok(None);
             }
         }
     }
@@ -358,8 +432,10 @@ impl PlannerClient {
         timeout: Duration,
     ) -> Result<Option<LabelPair<'_>>, LabelPairWaitError> {
         let deadline = Instant::now().checked_add(timeout);
+        let idle = self.start_idle();
         let mut held: [Option<ReceivedMap>; 2] = [None, None];
         loop {
+            check_termination()?;
             let mut progressed = true;
             while progressed {
                 progressed = false;
@@ -396,14 +472,14 @@ impl PlannerClient {
                 [Some(_), Some(_)] | [None, _] => CameraId::Cam120,
                 [Some(_), None] => CameraId::Cam60,
             };
-            if !self.wait_for_event(missing, deadline)? {
+            if !self.idle(&idle, &[missing], deadline)? {
                 return Ok(None);
             }
         }
     }
 
     /// Takes the newest map of `camera` from its subscriber and validates a copy of its header.
-    fn receive(&self, camera: CameraId) -> Result<Option<ReceivedMap>, LabelMapWaitError> {
+    fn receive(&mut self, camera: CameraId) -> Result<Option<ReceivedMap>, LabelMapWaitError> {
         let Some(sample) = self.subscribers[camera.index()]
             .receive()
             .map_err(|source| LabelMapWaitError::Receive { camera, source })?
@@ -425,6 +501,8 @@ impl PlannerClient {
                 found: geometry.camera,
             });
         }
+        self.arrivals
+            .record(camera, header.sequence, received_timestamp_ns);
         Ok(Some(ReceivedMap {
             sample,
             header,
@@ -436,27 +514,97 @@ impl PlannerClient {
         }))
     }
 
-    /// Sleeps until `camera`'s labels event fires, the poll fallback passes, or `deadline`
-    /// (none: forever); `false` when the deadline has passed.
-    fn wait_for_event(
+    /// A wait that starts now.
+    fn start_idle(&self) -> Idle {
+        Idle::new(self.strategy, self.tuning, monotonic_now_ns())
+    }
+
+    /// Spends the time until the next poll as `idle` says: spins once, yields, or blocks on the
+    /// labels events of `cameras` (until one fires, the plan's limit, the poll fallback, a
+    /// signal, or `deadline`; none: forever). `false` when the deadline has passed.
+    fn idle(
         &self,
-        camera: CameraId,
+        idle: &Idle,
+        cameras: &[CameraId],
         deadline: Option<Instant>,
     ) -> Result<bool, LabelMapWaitError> {
-        let timeout = match deadline {
-            Some(deadline) => {
-                let now = Instant::now();
-                if now >= deadline {
-                    return Ok(false);
-                }
-                (deadline - now).min(POLL_FALLBACK)
+        let now = Instant::now();
+        let mut timeout = POLL_FALLBACK;
+        if let Some(deadline) = deadline {
+            if now >= deadline {
+                return Ok(false);
             }
-            None => POLL_FALLBACK,
-        };
-        // Every id wakes us: label maps, the daemon's death, or ids added later.
-        self.listeners[camera.index()]
-            .timed_wait(|_| {}, timeout)
-            .map_err(|source| LabelMapWaitError::Wait { camera, source })?;
+            timeout = timeout.min(deadline - now);
+        }
+        match idle.step(monotonic_now_ns(), self.arrivals.due_ns(cameras)) {
+            WaitStep::Spin => core::hint::spin_loop(),
+            WaitStep::Yield => std::thread::yield_now(),
+            WaitStep::Block(at_most) => {
+                let timeout = at_most.map_or(timeout, |at_most| at_most.min(timeout));
+                match cameras {
+                    [camera] => self.block_on(*camera, timeout)?,
+                    _ => self.block_on_all(timeout)?,
+                }
+            }
+        }
         Ok(true)
+    }
+
+    /// Sleeps until `camera`'s labels event fires, `timeout` passes, or a signal arrives.
+    fn block_on(&self, camera: CameraId, timeout: Duration) -> Result<(), LabelMapWaitError> {
+        // Every id wakes us: label maps, the daemon's death, or ids added later.
+        match self.listeners[camera.index()].timed_wait(|_| {}, timeout) {
+            // A signal woke us: the caller's next round looks at what it was.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(source) => Err(LabelMapWaitError::Wait { camera, source }),
+        }
+    }
+
+    /// Sleeps until either camera's labels event fires, `timeout` passes, or a signal arrives.
+    fn block_on_all(&self, timeout: Duration) -> Result<(), LabelMapWaitError> {
+        let attach = |camera: CameraId| {
+            self.waitset
+                .attach_notification(&self.listeners[camera.index()])
+                .map_err(|source| LabelMapWaitError::Attach { camera, source })
+        };
+        let guards = [attach(CameraId::Cam120)?, attach(CameraId::Cam60)?];
+        let mut failure = None;
+        let outcome = self
+            .waitset
+            .wait_and_process_once_with_timeout(
+                |attachment| {
+                    for camera in CameraId::ALL {
+                        if attachment.has_event_from(&guards[camera.index()]) {
+                            // Consume the ids so the WaitSet does not fire again for them.
+                            if let Err(source) = self.listeners[camera.index()].try_wait(|_| {}) {
+                                failure = Some(LabelMapWaitError::Wait { camera, source });
+                            }
+                        }
+                    }
+                    CallbackProgression::Continue
+                },
+                timeout,
+            )
+            .map_err(|source| LabelMapWaitError::WaitSet { source })?;
+        drop(guards);
+        if let Some(failure) = failure {
+            return Err(failure);
+        }
+        match outcome {
+            // A signal woke us (the WaitSet's own signal handling is off, so it reports every
+            // interrupted wait as `Interrupt`): the caller's next round looks at what it was.
+            WaitSetRunResult::Interrupt
+            | WaitSetRunResult::TerminationRequest
+            | WaitSetRunResult::StopRequest
+            | WaitSetRunResult::AllEventsHandled => Ok(()),
+        }
+    }
+}
+
+/// [`LabelMapWaitError::Interrupted`] once SIGINT or SIGTERM was received.
+fn check_termination() -> Result<(), LabelMapWaitError> {
+    match termination_requested() {
+        Some(signal) => Err(LabelMapWaitError::Interrupted { signal }),
+        None => Ok(()),
     }
 }

@@ -530,7 +530,8 @@ impl SensorClient {
         self.next_sequence
     }
 
-    /// The iceoryx2 node (e.g. for `node.wait(period)`, which returns on SIGINT/SIGTERM).
+    /// The iceoryx2 node. It is created with iceoryx2's signal handling disabled, so its
+    /// `wait` does not report SIGINT/SIGTERM: pace with [`crate::sleep_until`], which does.
     pub fn node(&self) -> &Node<ipc::Service> {
         &self.node
     }

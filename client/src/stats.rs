@@ -5,6 +5,8 @@ use core::fmt::Write as _;
 
 use serde_json::{Value, json};
 
+use crate::TerminationSignal;
+
 /// Percentiles of a set of samples, in the samples' unit.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Percentiles {
@@ -229,12 +231,24 @@ pub struct BenchReport {
     /// The daemon's inference mode as its label maps name it (`baseline`, `loosely`,
     /// `tightly`); empty before the first map.
     pub mode: String,
+    /// The planner's wait strategy (`block`, `backoff`, `spin`, `predictive`).
+    pub wait: String,
+    /// CPU time the receiving thread spent in the planner's waits (polling, spinning, the
+    /// wake-ups and receives), summed over the run, µs.
+    pub receive_cpu_us: f64,
+    /// The signal that ended the run early, if one did; pairs in flight then count as dropped.
+    pub interrupted: Option<TerminationSignal>,
 }
 
 impl BenchReport {
     /// Pairs sent whose labels never (completely) arrived.
     pub fn dropped(&self) -> u64 {
         self.frames_sent.saturating_sub(self.frames_received)
+    }
+
+    /// [`BenchReport::receive_cpu_us`] per completed pair; `None` without one.
+    pub fn receive_cpu_us_per_pair(&self) -> Option<f64> {
+        (self.frames_received > 0).then(|| self.receive_cpu_us / self.frames_received as f64)
     }
 
     /// Completed pairs per second.
@@ -250,7 +264,9 @@ impl BenchReport {
     /// objects, `null` without samples), `latency_by_camera_us`, `stages_ms` (per-stage
     /// medians: `fill`, `ipc_in`, `queue`, `cam120_branch`, `cam60_branch`, `join`,
     /// `labels_write`, `ipc_out`, `total`), `throughput_fps`, `frames_sent`, `frames_received`,
-    /// `dropped`, `rate_hz`, `resolution`, `mode`, `elapsed_s`.
+    /// `dropped`, `rate_hz`, `resolution`, `mode`, `elapsed_s`, `wait`,
+    /// `receive_cpu_us_per_pair` (`null` without a pair), `interrupted` (`"SIGINT"`,
+    /// `"SIGTERM"` or `null`).
     pub fn to_json(&self) -> Value {
         let percentiles =
             |samples: &[f64]| Percentiles::of(samples).map_or(Value::Null, |p| p.to_json());
@@ -283,6 +299,9 @@ impl BenchReport {
             "resolution": self.resolution,
             "mode": self.mode,
             "elapsed_s": self.elapsed_s,
+            "wait": self.wait,
+            "receive_cpu_us_per_pair": self.receive_cpu_us_per_pair(),
+            "interrupted": self.interrupted.map(TerminationSignal::name),
         })
     }
 }
@@ -348,8 +367,17 @@ mod tests {
             rate_hz: Some(30.0),
             resolution: "64x32".into(),
             mode: "loosely".into(),
+            wait: "spin".into(),
+            receive_cpu_us: 45.0,
+            interrupted: Some(TerminationSignal::Terminate),
         };
         let json = report.to_json();
+        assert_eq!(json["wait"], "spin");
+        assert_eq!(json["receive_cpu_us_per_pair"], 15.0);
+        assert_eq!(json["interrupted"], "SIGTERM");
+        let idle = BenchReport::default().to_json();
+        assert_eq!(idle["receive_cpu_us_per_pair"], Value::Null);
+        assert_eq!(idle["interrupted"], Value::Null);
         for key in ["latency_us", "fill_us", "ipc_in_us", "ipc_out_us"] {
             for field in ["p50", "p90", "p99", "max"] {
                 assert!(json[key][field].is_number(), "{key}.{field}");

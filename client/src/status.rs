@@ -15,6 +15,7 @@ use semshare_proto::{
 };
 
 use crate::ipc::{IpcSetupError, create_node, service_name, with_pubsub_settings};
+use crate::signal::{TerminationSignal, termination_requested};
 
 /// The longest a wait sleeps between polls when no event arrives.
 const POLL_FALLBACK: Duration = Duration::from_millis(100);
@@ -41,6 +42,9 @@ pub enum StatusReceiveError {
     /// Waiting on the status event failed.
     #[error("waiting on the status event failed: {0:?}")]
     Wait(ListenerWaitError),
+    /// SIGINT or SIGTERM was received, during this wait or before it; nothing was received.
+    #[error("interrupted by {0}")]
+    Interrupted(TerminationSignal),
     /// A heartbeat has a wrong magic or version; it was dropped.
     #[error("a heartbeat has magic {magic:#010x} and version {version}")]
     BadHeartbeat {
@@ -190,13 +194,17 @@ impl StatusClient {
         Ok(Some(report))
     }
 
-    /// Waits up to `timeout` for a heartbeat; `None` when the time ran out.
+    /// Waits up to `timeout` for a heartbeat; `None` when the time ran out,
+    /// [`StatusReceiveError::Interrupted`] once SIGINT or SIGTERM was received.
     pub fn wait_heartbeat(
         &self,
         timeout: Duration,
     ) -> Result<Option<StatusHeartbeat>, StatusReceiveError> {
         let deadline = Instant::now().checked_add(timeout);
         loop {
+            if let Some(signal) = termination_requested() {
+                return Err(StatusReceiveError::Interrupted(signal));
+            }
             if let Some(heartbeat) = self.try_heartbeat()? {
                 return Ok(Some(heartbeat));
             }
@@ -210,9 +218,11 @@ impl StatusClient {
                 }
                 None => POLL_FALLBACK,
             };
-            self.listener
-                .timed_wait(|_| {}, wait)
-                .map_err(StatusReceiveError::Wait)?;
+            match self.listener.timed_wait(|_| {}, wait) {
+                // A signal woke us: the next round looks at what it was.
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(error) => return Err(StatusReceiveError::Wait(error)),
+            }
         }
     }
 }

@@ -325,3 +325,62 @@ fn bench_reports_latency_json_and_svg_against_an_echo() {
     let _ = std::fs::remove_dir_all(dir);
     remove_leftovers(&prefix);
 }
+
+#[test]
+fn bench_receives_every_pair_with_every_wait_strategy() {
+    for strategy in ["block", "backoff", "spin", "predictive"] {
+        // Paced at 50 Hz, the predictive wait learns the period (the echo keeps up with it on
+        // a loaded machine: a frame is lost only if it stalls for 20 ms).
+        for rate in [None, Some("50")] {
+            let prefix = isolated_prefix(&format!("cli_wait_{strategy}"));
+            let dir = scratch_dir(&format!("wait_{strategy}"));
+            let json = dir.join("bench.json");
+            {
+                let echo = Echo::new(&prefix, 32 * 16);
+                let mut command = Command::new(env!("CARGO_BIN_EXE_semshare"));
+                command
+                    .args(["bench", "--prefix", &prefix, "--rig", "client-test"])
+                    .args(["--count", "30", "--pattern", "32x16", "--wait", strategy])
+                    .args(["--json", json.to_str().unwrap()])
+                    .stdout(std::process::Stdio::piped());
+                if let Some(rate) = rate {
+                    command.args(["--rate", rate]);
+                }
+                let mut child = command.spawn().unwrap();
+                echo.serve_until(|| child.try_wait().unwrap().is_some());
+                let output = child.wait_with_output().unwrap();
+                assert!(output.status.success(), "{strategy} {rate:?}");
+                let text = String::from_utf8_lossy(&output.stdout);
+                assert!(
+                    text.contains(&format!("µs per pair ({strategy} wait)")),
+                    "{text}"
+                );
+            }
+            let report: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+            assert_eq!(report["wait"], strategy);
+            assert_eq!(
+                report["frames_received"], 30,
+                "{strategy} {rate:?}: {report}"
+            );
+            assert_eq!(report["dropped"], 0, "{strategy} {rate:?}");
+            assert!(report["receive_cpu_us_per_pair"].as_f64().unwrap() > 0.0);
+            assert_eq!(report["interrupted"], serde_json::Value::Null);
+            let _ = std::fs::remove_dir_all(dir);
+            remove_leftovers(&prefix);
+        }
+    }
+}
+
+#[test]
+fn a_bad_wait_strategy_is_named_with_the_allowed_ones() {
+    let output = semshare(&["watch", "--rig", "t", "--wait", "busy"]);
+    assert_eq!(output.status.code(), Some(2));
+    assert!(
+        stderr(&output).contains(
+            "unknown wait strategy \"busy\": expected one of block, backoff, spin, predictive"
+        ),
+        "{}",
+        stderr(&output)
+    );
+}

@@ -5,7 +5,7 @@
 use core::time::Duration;
 
 use semshare_client::proto::{
-    CameraId, LabelMapValidationError, PixelFormat, RigLimits, monotonic_now_ns,
+    CameraId, LabelMapValidationError, PixelFormat, RigLimits, WaitStrategy, monotonic_now_ns,
 };
 use semshare_client::{
     FramePairPublishError, ImageGeometry, LabelMapWaitError, LabelPairWaitError, PlannerClient,
@@ -278,6 +278,112 @@ fn wait_any_takes_maps_of_either_camera_as_they_come() {
         echo.publish(CameraId::Cam120, 4, (2, 1), 1, |_| {});
         let map = planner.wait_any(Duration::from_secs(5)).unwrap().unwrap();
         assert_eq!((map.camera(), map.sequence()), (CameraId::Cam120, 4));
+    }
+    remove_leftovers(&prefix);
+}
+
+/// Each strategy receives every pair of a stream paced by the planner's acknowledgements (so
+/// latest-wins never drops one), the echo pausing between pairs so that each wait idles: spins,
+/// yields and blocks are all taken, and the predictive wait learns the stream's period.
+#[test]
+fn every_wait_strategy_receives_every_pair() {
+    for strategy in WaitStrategy::ALL {
+        let prefix = isolated_prefix(&format!("strategy_{strategy}"));
+        {
+            let mut planner = PlannerClient::new(&prefix, &rig()).unwrap();
+            planner.set_wait(strategy);
+            assert_eq!(planner.wait_strategy(), strategy);
+            let (ack, acks) = std::sync::mpsc::channel::<u64>();
+            let echo_prefix = prefix.clone();
+            let echo = std::thread::spawn(move || {
+                let echo = Echo::new(&echo_prefix, 64);
+                std::thread::sleep(Duration::from_millis(50));
+                for sequence in 1..=24u64 {
+                    // Alternate the pause: a short gap ends inside backoff's spin, a long one
+                    // in its block; the maps of a pair come 0.3 ms apart.
+                    std::thread::sleep(Duration::from_micros(if sequence % 2 == 0 {
+                        20
+                    } else {
+                        3_000
+                    }));
+                    echo.publish(CameraId::Cam120, sequence, (2, 2), 1, |_| {});
+                    std::thread::sleep(Duration::from_micros(300));
+                    echo.publish(CameraId::Cam60, sequence, (2, 2), 2, |_| {});
+                    let acked = acks.recv_timeout(Duration::from_secs(10)).unwrap();
+                    assert_eq!(acked, sequence);
+                }
+            });
+            for sequence in 1..=24u64 {
+                // Three ways to wait: matched pairs, one camera after the other, either camera.
+                let got = match sequence % 3 {
+                    0 => planner
+                        .wait_pair(Duration::from_secs(10))
+                        .unwrap()
+                        .expect("a pair")
+                        .sequence(),
+                    1 => {
+                        let cam120 = planner
+                            .wait_label_map(CameraId::Cam120, Duration::from_secs(10))
+                            .unwrap()
+                            .expect("a CAM-120 map")
+                            .sequence();
+                        let cam60 = planner
+                            .wait_label_map(CameraId::Cam60, Duration::from_secs(10))
+                            .unwrap()
+                            .expect("a CAM-60 map")
+                            .sequence();
+                        assert_eq!(cam120, cam60, "{strategy}");
+                        cam60
+                    }
+                    _ => {
+                        let first = planner
+                            .wait_any(Duration::from_secs(10))
+                            .unwrap()
+                            .expect("a map");
+                        let (camera, first_sequence) = (first.camera(), first.sequence());
+                        drop(first);
+                        let second = planner
+                            .wait_any(Duration::from_secs(10))
+                            .unwrap()
+                            .expect("its partner");
+                        assert_ne!(second.camera(), camera, "{strategy}");
+                        assert_eq!(second.sequence(), first_sequence, "{strategy}");
+                        first_sequence
+                    }
+                };
+                assert_eq!(got, sequence, "{strategy}");
+                ack.send(sequence).unwrap();
+            }
+            echo.join().unwrap();
+        }
+        remove_leftovers(&prefix);
+    }
+}
+
+#[test]
+fn a_caller_given_due_time_is_only_a_hint() {
+    let prefix = isolated_prefix("expected");
+    {
+        let echo = Echo::new(&prefix, 64);
+        let mut planner = PlannerClient::new(&prefix, &rig()).unwrap();
+        planner.set_wait(WaitStrategy::Predictive);
+        // Due in an hour: the wait blocks, and a map that comes sooner still ends it.
+        planner.expect_next_map_at(monotonic_now_ns() + 3_600_000_000_000);
+        echo.publish(CameraId::Cam60, 1, (2, 2), 3, |_| {});
+        let map = planner
+            .wait_label_map(CameraId::Cam60, Duration::from_secs(10))
+            .unwrap()
+            .expect("a map");
+        assert_eq!(map.labels(), [3; 4]);
+        drop(map);
+        // Due long ago: past the spin budget, the wait blocks and times out.
+        planner.expect_next_map_at(1);
+        assert!(
+            planner
+                .wait_any(Duration::from_millis(30))
+                .unwrap()
+                .is_none()
+        );
     }
     remove_leftovers(&prefix);
 }

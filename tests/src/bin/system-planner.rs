@@ -57,6 +57,8 @@ fn main() -> Result<()> {
                 }
             }
             Ok(None) => {}
+            // SIGINT/SIGTERM: stop (the waits would return it again at once).
+            Err(error) if error.termination_signal().is_some() => return Ok(()),
             Err(error) => {
                 print_json(&serde_json::json!({"event": "error", "message": error.to_string()}));
                 std::thread::sleep(Duration::from_millis(50));

@@ -5,12 +5,12 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use semshare_client::proto::{CameraId, InferenceMode, LabelMapHeader};
+use semshare_client::proto::{CameraId, InferenceMode, LabelMapHeader, WaitStrategy};
 use semshare_client::stats::{BenchReport, Histogram, Percentiles};
-use semshare_client::{PlannerClient, SensorClient};
+use semshare_client::{PlannerClient, SensorClient, catch_termination_signals};
 
-use crate::Common;
 use crate::source::FrameSource;
+use crate::{Common, Ended};
 
 #[derive(Debug)]
 pub struct Options {
@@ -19,6 +19,13 @@ pub struct Options {
     pub timeout: Duration,
     pub json: Option<PathBuf>,
     pub plot: Option<PathBuf>,
+    pub wait: WaitStrategy,
+}
+
+/// CPU time this thread has used (`CLOCK_THREAD_CPUTIME_ID`), ns.
+fn thread_cpu_ns() -> u64 {
+    let time = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
+    time.tv_sec as u64 * 1_000_000_000 + time.tv_nsec as u64
 }
 
 /// A pair sent whose maps are not all in yet.
@@ -33,31 +40,39 @@ fn us(later_ns: u64, earlier_ns: u64) -> f64 {
     later_ns.saturating_sub(earlier_ns) as f64 / 1000.0
 }
 
-pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()> {
+/// Publishes `options.count` pairs and collects their maps; SIGINT/SIGTERM ends the run at once
+/// with the report of the pairs received so far.
+pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<Ended> {
     // The planner first, so no map of the first pair can be missed.
     let mut planner = PlannerClient::new(&common.prefix, &common.rig)
         .context("cannot open the labels services")?;
+    planner.set_wait(options.wait);
     let mut sensor = SensorClient::new(&common.prefix, &common.rig, frames.geometry())
         .context("cannot open the frames service")?;
+    // From here on SIGINT/SIGTERM end the run with its summary.
+    catch_termination_signals();
     let mut report = BenchReport {
         rate_hz: options.rate,
         resolution: frames.describe(),
+        wait: options.wait.name().to_owned(),
         ..BenchReport::default()
     };
     let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
     let period = options.rate.map(|rate| Duration::from_secs_f64(1.0 / rate));
     eprintln!(
-        "bench: {} pairs of {} {} {}",
+        "bench: {} pairs of {} {} {}, {} wait",
         options.count,
         report.resolution,
         frames.format(),
         period.map_or(String::from("closed loop"), |_| format!(
             "at {} Hz",
             options.rate.unwrap_or(0.0)
-        ))
+        )),
+        options.wait
     );
     let start = Instant::now();
     let mut last_received = start;
+    let mut ended = Ended::Complete;
     loop {
         let now = Instant::now();
         // Pairs whose labels did not come in time count as dropped.
@@ -94,16 +109,24 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()
             );
             continue;
         }
-        if planner.node().wait(Duration::ZERO).is_err() {
-            eprintln!("interrupted");
-            break;
-        }
         let wait = match due {
             Some(due) => due.saturating_duration_since(now),
             None => Duration::from_millis(100),
         };
-        let Some(map) = planner.wait_any(wait)? else {
-            continue;
+        let cpu_before_ns = thread_cpu_ns();
+        let waited = planner.wait_any(wait);
+        report.receive_cpu_us += thread_cpu_ns().saturating_sub(cpu_before_ns) as f64 / 1000.0;
+        let map = match waited {
+            Ok(Some(map)) => map,
+            Ok(None) => continue,
+            Err(error) => match error.termination_signal() {
+                Some(signal) => {
+                    report.interrupted = Some(signal);
+                    ended = Ended::Interrupted(signal);
+                    break;
+                }
+                None => return Err(error.into()),
+            },
         };
         let header: LabelMapHeader = *map.header();
         let received_ns = map.received_timestamp_ns();
@@ -183,7 +206,7 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<()
         std::fs::write(path, histogram.to_svg(&title, "µs", &marks))
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
-    Ok(())
+    Ok(ended)
 }
 
 fn print_report(report: &BenchReport) {
@@ -205,8 +228,15 @@ fn print_report(report: &BenchReport) {
     line("join", &report.join_us);
     line("labels write", &report.labels_write_us);
     line("ipc out", &report.ipc_out_us);
+    match report.receive_cpu_us_per_pair() {
+        Some(cpu_us) => println!(
+            "{:<22} {cpu_us:>9.1} µs per pair ({} wait)",
+            "receive CPU", report.wait
+        ),
+        None => println!("{:<22} no pairs ({} wait)", "receive CPU", report.wait),
+    }
     println!(
-        "mode {}  sent {}  received {}  dropped {}  throughput {:.2} pairs/s",
+        "mode {}  sent {}  received {}  dropped {}  throughput {:.2} pairs/s{}",
         if report.mode.is_empty() {
             "?"
         } else {
@@ -215,7 +245,10 @@ fn print_report(report: &BenchReport) {
         report.frames_sent,
         report.frames_received,
         report.dropped(),
-        report.throughput_fps()
+        report.throughput_fps(),
+        report
+            .interrupted
+            .map_or(String::new(), |signal| format!("  interrupted by {signal}"))
     );
     if let Some(histogram) = Histogram::of(&report.latency_us) {
         println!("capture→labels latency histogram:");

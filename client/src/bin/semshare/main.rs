@@ -13,8 +13,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use semshare_client::DEFAULT_PREFIX;
-use semshare_client::proto::{PixelFormat, RigName};
+use semshare_client::proto::{PixelFormat, RigName, WaitStrategy};
+use semshare_client::{DEFAULT_PREFIX, TerminationSignal};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -126,6 +126,9 @@ enum Command {
         /// Stop after this many seconds (default: until interrupted).
         #[arg(long)]
         duration: Option<f64>,
+        /// How the planner waits for label maps: block, backoff, spin or predictive.
+        #[arg(long, value_parser = parse_wait, default_value = "block")]
+        wait: WaitStrategy,
     },
     /// Latency harness: publish N pairs, collect their label maps, report percentiles.
     Bench {
@@ -156,6 +159,9 @@ enum Command {
         /// Write the latency histogram as SVG.
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// How the planner waits for label maps: block, backoff, spin or predictive.
+        #[arg(long, value_parser = parse_wait, default_value = "block")]
+        wait: WaitStrategy,
     },
     /// The synthetic dual-camera rig (semshare-sim).
     Sim {
@@ -225,6 +231,32 @@ fn parse_rig(text: &str) -> Result<RigName, String> {
     RigName::new(text).map_err(|error| error.to_string())
 }
 
+fn parse_wait(text: &str) -> Result<WaitStrategy, String> {
+    text.parse()
+        .map_err(|error: semshare_client::proto::WaitStrategyParseError| error.to_string())
+}
+
+/// How a command that ran ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Ended {
+    /// It did all it was asked, or it was asked to run until interrupted and was.
+    Complete,
+    /// A signal stopped it before it was done; its summary covers what it got so far.
+    Interrupted(TerminationSignal),
+}
+
+impl Ended {
+    /// 0 when complete; 128 + the signal's number when interrupted, as a shell reports a
+    /// command killed by it (130 for SIGINT, 143 for SIGTERM).
+    fn exit_code(self) -> ExitCode {
+        match self {
+            Ended::Complete => ExitCode::SUCCESS,
+            Ended::Interrupted(TerminationSignal::Interrupt) => ExitCode::from(130),
+            Ended::Interrupted(TerminationSignal::Terminate) => ExitCode::from(143),
+        }
+    }
+}
+
 fn parse_rate(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
         Ok(rate) if rate.is_finite() && rate > 0.0 => Ok(rate),
@@ -260,7 +292,8 @@ fn main() -> ExitCode {
             overlay_every,
             overlay_dir,
             duration,
-        } => watch::run(&common, overlay_every.zip(overlay_dir), duration),
+            wait,
+        } => watch::run(&common, overlay_every.zip(overlay_dir), duration, wait),
         Command::Bench {
             common,
             count,
@@ -271,6 +304,7 @@ fn main() -> ExitCode {
             timeout,
             json,
             plot,
+            wait,
         } => source::FrameSource::new(
             images.as_deref(),
             Some(pattern),
@@ -287,6 +321,7 @@ fn main() -> ExitCode {
                     timeout: std::time::Duration::from_secs_f64(timeout.max(0.001)),
                     json,
                     plot,
+                    wait,
                 },
             )
         }),
@@ -312,6 +347,7 @@ fn main() -> ExitCode {
                 out,
                 color_labels,
             })
+            .map(|()| Ended::Complete)
         }),
         Command::Sim {
             command:
@@ -321,10 +357,17 @@ fn main() -> ExitCode {
                     pairs,
                     threads,
                 },
-        } => set_threads(threads).and_then(|()| sim::bench(seed, size, pairs)),
+        } => set_threads(threads)
+            .and_then(|()| sim::bench(seed, size, pairs))
+            .map(|()| Ended::Complete),
     };
     match result {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(ended) => {
+            if let Ended::Interrupted(signal) = ended {
+                eprintln!("semshare: stopped by {signal} before the run was complete");
+            }
+            ended.exit_code()
+        }
         Err(error) => {
             eprintln!("semshare: error: {error:#}");
             ExitCode::FAILURE

@@ -3,21 +3,26 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use semshare_client::{SensorClient, StatusClient};
+use semshare_client::{SensorClient, StatusClient, catch_termination_signals, sleep_until};
 
-use crate::Common;
 use crate::progress::StatusLine;
 use crate::source::FrameSource;
+use crate::{Common, Ended};
 
-pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Result<()> {
+/// Publishes `count` pairs (0: until SIGINT/SIGTERM) at `rate`; a signal ends the run within
+/// 50 ms with the summary line.
+pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Result<Ended> {
     let mut sensor = SensorClient::new(&common.prefix, &common.rig, frames.geometry())
         .context("cannot open the frames service")?;
     let status = StatusClient::new(&common.prefix, &common.rig).ok();
+    // From here on SIGINT/SIGTERM end the run with its summary.
+    catch_termination_signals();
     let period = Duration::from_secs_f64(1.0 / rate);
     let mut line = StatusLine::new();
     let start = Instant::now();
     let (mut sent, mut undelivered) = (0u64, 0u64);
     let mut daemon = None;
+    let mut ended = Ended::Complete;
     eprintln!(
         "publishing {} {} pairs to semshare/{}/frames at {rate} Hz{}",
         frames.describe(),
@@ -30,10 +35,10 @@ pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Resu
         }
     );
     while count == 0 || sent < count {
-        let due = start + period.mul_f64(sent as f64);
-        let wait = due.saturating_duration_since(Instant::now());
-        // Returns an error on SIGINT/SIGTERM: stop cleanly.
-        if sensor.node().wait(wait).is_err() {
+        if let Err(signal) = sleep_until(start + period.mul_f64(sent as f64)) {
+            if count != 0 {
+                ended = Ended::Interrupted(signal);
+            }
             break;
         }
         let (published, _fill_ns) = frames.publish(&mut sensor, sent)?;
@@ -68,5 +73,5 @@ pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Resu
     }
     line.finish();
     eprintln!("sent {sent} frame pairs, {undelivered} reached no subscriber");
-    Ok(())
+    Ok(ended)
 }

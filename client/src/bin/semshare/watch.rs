@@ -8,17 +8,18 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use semshare_client::PlannerClient;
 use semshare_client::proto::color::ycbcr_to_rgb;
 use semshare_client::proto::{
-    CameraId, Class, FRAMES_SERVICE, FramePairHeader, PixelFormat, RigLimits, frames_service_name,
+    CameraId, Class, FRAMES_SERVICE, FramePairHeader, PixelFormat, RigLimits, WaitStrategy,
+    frames_service_name,
 };
 use semshare_client::stats::Percentiles;
+use semshare_client::{PlannerClient, catch_termination_signals};
 
-use crate::Common;
 use crate::images::write_rgb_png;
+use crate::{Common, Ended};
 
-/// Per camera, what arrived in the current one-second window.
+/// Per camera, what arrived in the current one-second window and in the whole run.
 #[derive(Debug, Default)]
 struct Window {
     maps: u64,
@@ -27,11 +28,22 @@ struct Window {
     last_sequence: Option<u64>,
     total_maps: u64,
     total_dropped: u64,
+    total_latencies_ms: Vec<f64>,
 }
 
-pub fn run(common: &Common, overlays: Option<(u64, PathBuf)>, duration: Option<f64>) -> Result<()> {
+/// Watches until `duration` seconds have passed or, without one, until SIGINT/SIGTERM; either
+/// way it ends with a summary of the whole run on stdout.
+pub fn run(
+    common: &Common,
+    overlays: Option<(u64, PathBuf)>,
+    duration: Option<f64>,
+    wait: WaitStrategy,
+) -> Result<Ended> {
     let mut planner = PlannerClient::new(&common.prefix, &common.rig)
         .context("cannot open the labels services")?;
+    planner.set_wait(wait);
+    // From here on SIGINT/SIGTERM end the run with its summary.
+    catch_termination_signals();
     let tap = match &overlays {
         Some((_, dir)) => {
             std::fs::create_dir_all(dir)
@@ -48,18 +60,27 @@ pub fn run(common: &Common, overlays: Option<(u64, PathBuf)>, duration: Option<f
     let mut windows: [Window; 2] = Default::default();
     let start = Instant::now();
     let mut window_start = Instant::now();
-    eprintln!("watching semshare/{}/labels/{{cam120,cam60}}", common.rig);
-    loop {
+    eprintln!(
+        "watching semshare/{}/labels/{{cam120,cam60}} ({wait} wait)",
+        common.rig
+    );
+    let ended = loop {
         if duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d) {
-            break;
-        }
-        if planner.node().wait(Duration::ZERO).is_err() {
-            break;
+            break Ended::Complete;
         }
         if let (Some(tap), Some((every, _))) = (&tap, &overlays) {
             tap.collect(*every, &mut sources);
         }
-        if let Some(map) = planner.wait_any(Duration::from_millis(100))? {
+        let map = match planner.wait_any(Duration::from_millis(100)) {
+            Ok(map) => map,
+            Err(error) => match error.termination_signal() {
+                // Without --duration, a signal is how a watch is meant to end.
+                Some(signal) if duration.is_some() => break Ended::Interrupted(signal),
+                Some(_) => break Ended::Complete,
+                None => return Err(error.into()),
+            },
+        };
+        if let Some(map) = map {
             let window = &mut windows[map.camera().index()];
             window.maps += 1;
             window.total_maps += 1;
@@ -67,6 +88,7 @@ pub fn run(common: &Common, overlays: Option<(u64, PathBuf)>, duration: Option<f
                 .received_timestamp_ns()
                 .saturating_sub(map.header().capture_timestamp_ns);
             window.latencies_ms.push(latency_ns as f64 / 1e6);
+            window.total_latencies_ms.push(latency_ns as f64 / 1e6);
             if let Some(last) = window.last_sequence
                 && map.sequence() > last + 1
             {
@@ -89,18 +111,10 @@ pub fn run(common: &Common, overlays: Option<(u64, PathBuf)>, duration: Option<f
                 .iter()
                 .map(|&camera| {
                     let window = &mut windows[camera.index()];
-                    let latency = Percentiles::of(&window.latencies_ms).map_or(
-                        String::from("latency -"),
-                        |p| {
-                            format!(
-                                "latency p50 {:.1} p90 {:.1} p99 {:.1} ms",
-                                p.p50, p.p90, p.p99
-                            )
-                        },
-                    );
                     let line = format!(
-                        "{camera}: {:.1} Hz {latency} dropped {} (total {} maps, {} dropped)",
+                        "{camera}: {:.1} Hz {} dropped {} (total {} maps, {} dropped)",
                         window.maps as f64 / seconds,
+                        latency_text(&window.latencies_ms),
                         window.dropped,
                         window.total_maps,
                         window.total_dropped
@@ -114,8 +128,32 @@ pub fn run(common: &Common, overlays: Option<(u64, PathBuf)>, duration: Option<f
             println!("{}", text.join(" | "));
             window_start = Instant::now();
         }
-    }
-    Ok(())
+    };
+    let seconds = start.elapsed().as_secs_f64();
+    let text: Vec<String> = CameraId::ALL
+        .iter()
+        .map(|&camera| {
+            let window = &windows[camera.index()];
+            format!(
+                "{camera}: {} maps {} dropped {}",
+                window.total_maps,
+                latency_text(&window.total_latencies_ms),
+                window.total_dropped
+            )
+        })
+        .collect();
+    println!("watched {seconds:.1} s: {}", text.join(" | "));
+    Ok(ended)
+}
+
+/// `latency p50 … p90 … p99 … ms`, or `latency -` without samples.
+fn latency_text(latencies_ms: &[f64]) -> String {
+    Percentiles::of(latencies_ms).map_or(String::from("latency -"), |p| {
+        format!(
+            "latency p50 {:.1} p90 {:.1} p99 {:.1} ms",
+            p.p50, p.p90, p.p99
+        )
+    })
 }
 
 /// `DIR/<sequence>_<camera>.png`: the label colours blended over the camera image, or the
@@ -159,6 +197,8 @@ impl FrameTap {
         config.global.prefix = FileName::new(common.prefix.as_bytes()).ok()?;
         let node = NodeBuilder::new()
             .config(&config)
+            // The planner's waits read SIGINT/SIGTERM; this node must not take it first.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .ok()?;
         let settings = FRAMES_SERVICE;
