@@ -6,11 +6,14 @@
 //!
 //! 1. `unix`: a blocking `recv` on a Unix datagram socket: what the kernel (here: the VM) costs
 //!    to wake an idle thread in another process.
-//! 2. `iceoryx2`: a publish-subscribe sample plus an event notification, the receiver blocked in
-//!    a WaitSet and taking the sample after the wake-up: the daemon's path without the daemon.
+//! 2. `iceoryx2`: a publish-subscribe sample plus an event notification, the receiver idling
+//!    by a wait strategy (`semshare_proto::wait`, as `semshare watch|bench --wait`): `block` in a
+//!    WaitSet and taking the sample after the wake-up (the daemon's path without the daemon),
+//!    `backoff`, `spin` or `predictive` polling the subscriber as the strategy says. Each line
+//!    also gives the receiving thread's CPU time per message (`CLOCK_THREAD_CPUTIME_ID`).
 //!
 //! ```sh
-//! cargo run --release -p semshare-client --example ipc_floor -- [COUNT] [PERIOD_MS]
+//! cargo run --release -p semshare-client --example ipc_floor -- [COUNT] [PERIOD_MS] [STRATEGY|all]
 //! ```
 
 use std::os::unix::net::UnixDatagram;
@@ -18,7 +21,8 @@ use std::process::{Command, ExitCode};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use semshare_proto::monotonic_now_ns;
+use iceoryx2::waitset::WaitSetRunResult;
+use semshare_proto::{ArrivalPeriod, Idle, WaitStep, WaitStrategy, WaitTuning, monotonic_now_ns};
 
 const SERVICE: &str = "semshare/ipc-floor/stamps";
 const EVENT: &str = "semshare/ipc-floor/wake";
@@ -38,34 +42,65 @@ fn main() -> ExitCode {
         Some(Ok(n)) => n,
         Some(_) => return usage("PERIOD_MS must be a non-negative integer"),
     };
+    let strategies = match args.get(3).map(String::as_str) {
+        None | Some("all") => WaitStrategy::ALL.to_vec(),
+        Some(name) => match name.parse::<WaitStrategy>() {
+            Ok(strategy) => vec![strategy],
+            Err(error) => return usage(&error.to_string()),
+        },
+    };
     let period = Duration::from_millis(period_ms);
     println!("{count} messages, one every {period_ms} ms; one-way latency in µs");
-    report("unix datagram", unix_floor(count, period));
-    match iceoryx2_floor(count, period_ms) {
-        Ok(latencies) => report("iceoryx2 sample + event, WaitSet", latencies),
-        Err(err) => {
-            eprintln!("iceoryx2 measurement failed: {err}");
-            return ExitCode::FAILURE;
+    let cpu_before_ns = thread_cpu_ns();
+    let latencies = unix_floor(count, period);
+    report(
+        "unix datagram",
+        latencies,
+        thread_cpu_ns() - cpu_before_ns,
+        count,
+    );
+    for strategy in strategies {
+        match iceoryx2_floor(count, period_ms, strategy) {
+            Ok((latencies, cpu_ns)) => report(
+                &format!("iceoryx2 sample + event, {strategy}"),
+                latencies,
+                cpu_ns,
+                count,
+            ),
+            Err(err) => {
+                eprintln!("iceoryx2 measurement ({strategy}) failed: {err}");
+                return ExitCode::FAILURE;
+            }
         }
     }
     ExitCode::SUCCESS
 }
 
 fn usage(why: &str) -> ExitCode {
-    eprintln!("{why}\nusage: ipc_floor [COUNT] [PERIOD_MS]");
+    eprintln!("{why}\nusage: ipc_floor [COUNT] [PERIOD_MS] [block|backoff|spin|predictive|all]");
     ExitCode::from(2)
 }
 
-fn report(name: &str, mut us: Vec<f64>) {
+/// CPU time this thread has used (`CLOCK_THREAD_CPUTIME_ID`), ns.
+fn thread_cpu_ns() -> u64 {
+    let time = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
+    time.tv_sec as u64 * 1_000_000_000 + time.tv_nsec as u64
+}
+
+/// One line: the latency percentiles, the receiving thread's CPU µs per message, and how many
+/// of `count` messages were lost.
+fn report(name: &str, mut us: Vec<f64>, cpu_ns: u64, count: usize) {
     us.sort_by(f64::total_cmp);
     let at = |q: f64| us[((us.len() - 1) as f64 * q).round() as usize];
     println!(
-        "{name:<34} p50 {:7.1}  p90 {:7.1}  p99 {:7.1}  max {:8.1}  min {:6.1}",
+        "{name:<36} p50 {:7.1}  p90 {:7.1}  p99 {:7.1}  max {:8.1}  min {:6.1}  cpu/msg {:7.1}  lost {}",
         at(0.5),
         at(0.9),
         at(0.99),
         us[us.len() - 1],
-        us[0]
+        us[0],
+        cpu_ns as f64 / 1000.0 / us.len() as f64,
+        count - us.len()
     );
 }
 
@@ -132,8 +167,14 @@ fn open_services(node: &Node<ipc::Service>) -> Result<Services, String> {
     Ok((stamps, event))
 }
 
-fn iceoryx2_floor(count: usize, period_ms: u64) -> Result<Vec<f64>, String> {
-    let prefix = format!("ipcfloor_{}_", std::process::id());
+/// The latencies and the receiving thread's CPU time (ns) of `count` messages received by
+/// `strategy`.
+fn iceoryx2_floor(
+    count: usize,
+    period_ms: u64,
+    strategy: WaitStrategy,
+) -> Result<(Vec<f64>, u64), String> {
+    let prefix = format!("ipcfloor_{}_{strategy}_", std::process::id());
     let node = node(&prefix)?;
     let (service, event) = open_services(&node)?;
     let subscriber = service
@@ -163,35 +204,70 @@ fn iceoryx2_floor(count: usize, period_ms: u64) -> Result<Vec<f64>, String> {
         .spawn()
         .map_err(|e| e.to_string())?;
     let mut latencies = Vec::with_capacity(count);
-    while latencies.len() < count {
-        let mut woke = false;
-        waitset
-            .wait_and_process_once_with_timeout(
-                |id| {
-                    if id.has_event_from(&guard) {
-                        woke = true;
+    let mut arrivals = ArrivalPeriod::new();
+    let cpu_before_ns = thread_cpu_ns();
+    'messages: while latencies.len() < count {
+        let idle = Idle::new(strategy, WaitTuning::DEFAULT, monotonic_now_ns());
+        let started = std::time::Instant::now();
+        loop {
+            // Latest wins: a receiver descheduled for a whole period loses a message; once the
+            // sender is done, report what arrived.
+            if started.elapsed() > Duration::from_millis(4 * period_ms + 100)
+                && child.try_wait().map_err(|e| e.to_string())?.is_some()
+            {
+                break 'messages;
+            }
+            if let Some(sample) = subscriber.receive().map_err(|e| format!("{e:?}"))? {
+                let now = monotonic_now_ns();
+                latencies.push(now.saturating_sub(*sample) as f64 / 1000.0);
+                arrivals.observe(now);
+                break;
+            }
+            if started.elapsed() > Duration::from_secs(10) {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err("no message within 10 s".into());
+            }
+            match idle.step(monotonic_now_ns(), arrivals.next_due_ns()) {
+                WaitStep::Spin => core::hint::spin_loop(),
+                WaitStep::Yield => std::thread::yield_now(),
+                // The WaitSet rounds a timeout up to whole ms (epoll): block for the whole ms
+                // of a planned block and sleep the rest, as PlannerClient does.
+                WaitStep::Block(Some(at_most)) if at_most < Duration::from_millis(1) => {
+                    std::thread::sleep(at_most)
+                }
+                WaitStep::Block(at_most) => {
+                    let timeout = at_most.map_or(Duration::from_secs(1), |d| {
+                        Duration::from_millis(d.min(Duration::from_secs(1)).as_millis() as u64)
+                    });
+                    let outcome = waitset
+                        .wait_and_process_once_with_timeout(
+                            |id| {
+                                if id.has_event_from(&guard) {
+                                    let _ = listener.try_wait(|_| {});
+                                }
+                                CallbackProgression::Continue
+                            },
+                            timeout,
+                        )
+                        .map_err(|e| format!("{e:?}"))?;
+                    if let WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest =
+                        outcome
+                    {
+                        let _ = child.kill();
+                        let _ = child.wait();
+                        return Err("interrupted".into());
                     }
-                    CallbackProgression::Continue
-                },
-                Duration::from_secs(10),
-            )
-            .map_err(|e| format!("{e:?}"))?;
-        if !woke {
-            let _ = child.kill();
-            let _ = child.wait();
-            return Err("no message within 10 s".into());
-        }
-        listener.try_wait(|_| {}).map_err(|e| format!("{e:?}"))?;
-        while let Some(sample) = subscriber.receive().map_err(|e| format!("{e:?}"))? {
-            let now = monotonic_now_ns();
-            latencies.push(now.saturating_sub(*sample) as f64 / 1000.0);
+                }
+            }
         }
     }
+    let cpu_ns = thread_cpu_ns() - cpu_before_ns;
     let status = child.wait().map_err(|e| e.to_string())?;
     if !status.success() {
         return Err(format!("the sending process failed: {status}"));
     }
-    Ok(latencies)
+    Ok((latencies, cpu_ns))
 }
 
 fn child_iceoryx2(prefix: &str, count: usize, period_ms: u64) -> ExitCode {

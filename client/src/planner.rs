@@ -539,11 +539,20 @@ impl PlannerClient {
         match idle.step(monotonic_now_ns(), self.arrivals.due_ns(cameras)) {
             WaitStep::Spin => core::hint::spin_loop(),
             WaitStep::Yield => std::thread::yield_now(),
-            WaitStep::Block(at_most) => {
-                let timeout = at_most.map_or(timeout, |at_most| at_most.min(timeout));
-                match cameras {
-                    [camera] => self.block_on(*camera, timeout)?,
-                    _ => self.block_on_all(timeout)?,
+            WaitStep::Block(None) => match cameras {
+                [camera] => self.block_on(*camera, timeout)?,
+                _ => self.block_on_events(cameras, timeout)?,
+            },
+            WaitStep::Block(Some(at_most)) => {
+                // The plan wants us back on time to spin. iceoryx2's WaitSet rounds a timeout
+                // up to whole milliseconds (epoll): block for the whole milliseconds of it and
+                // sleep the rest (a map arriving during that sleep waits < 1 ms).
+                let at_most = at_most.min(timeout);
+                let whole_ms = Duration::from_millis(at_most.as_millis() as u64);
+                if whole_ms.is_zero() {
+                    std::thread::sleep(at_most);
+                } else {
+                    self.block_on_events(cameras, whole_ms)?;
                 }
             }
         }
@@ -560,21 +569,29 @@ impl PlannerClient {
         }
     }
 
-    /// Sleeps until either camera's labels event fires, `timeout` passes, or a signal arrives.
-    fn block_on_all(&self, timeout: Duration) -> Result<(), LabelMapWaitError> {
-        let attach = |camera: CameraId| {
-            self.waitset
+    /// Sleeps until the labels event of one of `cameras` fires, `timeout` (rounded up to whole
+    /// milliseconds) passes, or a signal arrives.
+    fn block_on_events(
+        &self,
+        cameras: &[CameraId],
+        timeout: Duration,
+    ) -> Result<(), LabelMapWaitError> {
+        let mut guards = Vec::with_capacity(cameras.len());
+        for &camera in cameras {
+            let guard = self
+                .waitset
                 .attach_notification(&self.listeners[camera.index()])
-                .map_err(|source| LabelMapWaitError::Attach { camera, source })
-        };
-        let guards = [attach(CameraId::Cam120)?, attach(CameraId::Cam60)?];
+                .map_err(|source| LabelMapWaitError::Attach { camera, source })?;
+            guards.push((camera, guard));
+        }
         let mut failure = None;
         let outcome = self
             .waitset
             .wait_and_process_once_with_timeout(
                 |attachment| {
-                    for camera in CameraId::ALL {
-                        if attachment.has_event_from(&guards[camera.index()]) {
+                    for (camera, guard) in &guards {
+                        let camera = *camera;
+                        if attachment.has_event_from(guard) {
                             // Consume the ids so the WaitSet does not fire again for them.
                             if let Err(source) = self.listeners[camera.index()].try_wait(|_| {}) {
                                 failure = Some(LabelMapWaitError::Wait { camera, source });
