@@ -16,6 +16,7 @@ from .planner import (
 )
 from .proto import CameraId, LabelMapInvalid
 from .sensor import PublishedPair, Sensor
+from .wait import WaitStrategy, WaitTuning
 
 __all__ = [
     "DEFAULT_PREFIX",
@@ -29,4 +30,6 @@ __all__ = [
     "Planner",
     "PublishedPair",
     "Sensor",
+    "WaitStrategy",
+    "WaitTuning",
 ]

@@ -15,6 +15,7 @@ from .ipc import DEFAULT_PREFIX, IPC_ERRORS
 from .planner import FramePairRejected, LabelMapSuperseded, LabelMapWrongCamera, Planner
 from .proto import CameraId, LabelMapInvalid
 from .sensor import Sensor
+from .wait import WaitStrategy
 
 
 class CliError(Exception):
@@ -41,7 +42,7 @@ def roundtrip(args: argparse.Namespace) -> None:
     images = [read_rgb_png(args.cam120), read_rgb_png(args.cam60)]
     sizes = [(image.shape[1], image.shape[0]) for image in images]
     # The planner subscribes first: the labels services keep no history.
-    planner = Planner(args.prefix, args.rig)
+    planner = Planner(args.prefix, args.rig, wait=args.wait)
     sensor = Sensor(args.prefix, args.rig, sizes[0], sizes[1])
     published = sensor.publish(images[0], images[1])
     if published.delivered_to == 0:
@@ -86,6 +87,14 @@ def roundtrip(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}/cam120.png, cam60.png, roundtrip.json")
 
 
+def wait_strategy(text: str) -> WaitStrategy:
+    """``--wait``'s value; a bad name is refused with the allowed ones."""
+    try:
+        return WaitStrategy.parse(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
 def parser() -> argparse.ArgumentParser:
     """The command line."""
     cli = argparse.ArgumentParser(prog="python -m semshare_client", description=__doc__)
@@ -102,6 +111,12 @@ def parser() -> argparse.ArgumentParser:
     trip.add_argument("--out", type=Path, required=True, help="folder for the label maps")
     trip.add_argument(
         "--timeout", type=float, default=60.0, help="seconds to wait for the maps (default 60)"
+    )
+    trip.add_argument(
+        "--wait",
+        type=wait_strategy,
+        default=WaitStrategy.BLOCK,
+        help="how to wait for the maps: block (default), backoff, spin, predictive",
     )
     trip.set_defaults(run=roundtrip)
     return cli

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -26,6 +27,7 @@ from .proto import (
     rejected_frames_service_name,
     validate_label_map,
 )
+from .wait import ArrivalPeriod, Idle, WaitStrategy, WaitTuning
 
 #: The longest a wait sleeps between polls of a subscriber: a daemon that sends without
 #: notifying is still seen, this much later.
@@ -120,10 +122,23 @@ class Planner:
 
     Latest map wins: a planner that falls behind gets the newest map of each camera. Create the
     planner before the pair it waits for is published: the labels services keep no history.
+    :meth:`wait_pair` idles between polls as ``wait`` says (:class:`WaitStrategy`; the
+    predictive one learns the period of frame pairs and expects a pair's second map when its
+    first came).
     """
 
-    def __init__(self, prefix: str, rig: str) -> None:
+    def __init__(
+        self,
+        prefix: str,
+        rig: str,
+        wait: WaitStrategy = WaitStrategy.BLOCK,
+        tuning: WaitTuning | None = None,
+    ) -> None:
         """Opens (or creates) the services with the contract's settings under ``prefix``."""
+        self.wait = wait
+        self.tuning = tuning or WaitTuning()
+        self._pairs = ArrivalPeriod()
+        self._newest: list[int | None] = [None, None]
         self._node = create_node(prefix, "semshare-py-planner")
         self._subscribers = []
         self._listeners = []
@@ -184,7 +199,23 @@ class Planner:
         finally:
             # Each labels subscriber may borrow one sample: release it before the next receive.
             sample.delete()
+        self._record(camera, int(header.sequence), received_ns)
         return LabelMap(header, labels, received_ns)
+
+    def _record(self, camera: CameraId, sequence: int, at_ns: int) -> None:
+        mine = self._newest[camera]
+        if mine is not None and sequence < mine:
+            self._newest = [None, None]  # the sensor restarted its count
+        if all(newest is None or sequence > newest for newest in self._newest):
+            self._pairs.observe(at_ns)
+        self._newest[camera] = sequence
+
+    def _due_ns(self, camera: CameraId) -> int | None:
+        newest = max((n for n in self._newest if n is not None), default=None)
+        mine = self._newest[camera]
+        if newest is not None and (mine is None or mine < newest):
+            return self._pairs.last_ns
+        return self._pairs.next_due_ns()
 
     def wait_pair(self, timeout_s: float, sequence: int | None = None) -> LabelPair | None:
         """Waits up to ``timeout_s`` for both maps of frame pair ``sequence`` (``None``: of any
@@ -195,6 +226,7 @@ class Planner:
         errors of :meth:`try_label_map`.
         """
         deadline = time.monotonic() + timeout_s
+        idle = Idle(self.wait, self.tuning, time.monotonic_ns())
         held: list[LabelMap | None] = [None, None]
         while True:
             if sequence is not None:
@@ -223,10 +255,22 @@ class Planner:
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
-            # Any id wakes us: a label map, the daemon's death, or ids added later.
-            self._listeners[missing].timed_wait(
-                iox2.Duration.from_secs_f64(min(left, POLL_FALLBACK_S))
-            )
+            action, block_ns = idle.step(time.monotonic_ns(), self._due_ns(missing))
+            if action == "yield":
+                os.sched_yield()
+            elif action == "block":
+                seconds = min(left, POLL_FALLBACK_S)
+                if block_ns is not None:
+                    # Back on time to spin: the event wait's timeout has a coarse grain, so
+                    # block for whole milliseconds and sleep the rest.
+                    seconds = min(seconds, block_ns / 1e9)
+                    whole_ms = int(seconds * 1000) / 1000
+                    if whole_ms == 0:
+                        time.sleep(seconds)
+                        continue
+                    seconds = whole_ms
+                # Any id wakes us: a label map, the daemon's death, or ids added later.
+                self._listeners[missing].timed_wait(iox2.Duration.from_secs_f64(seconds))
 
     def _raise_if_rejected(self, sequence: int) -> None:
         while (sample := self._rejected.receive()) is not None:
