@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use semshare_proto::{CameraId, InferenceMode, RigLimits, RigName};
+use semshare_proto::{CameraId, InferenceMode, RigLimits, RigName, WaitStrategy};
 
 use crate::model::rig::{Intrinsics, RigGeometry};
 
@@ -40,6 +40,10 @@ pub struct ServeConfig {
     pub prefix: String,
     /// After this long without a frame pair, the heartbeat reports `sensor_silent`.
     pub sensor_timeout: Duration,
+    /// How the IPC thread waits for the next frame pair while no pair is in flight (`ipc.wait`,
+    /// `--wait`): `block` sleeps in the WaitSet, the others spin for bounded times
+    /// ([`semshare_proto::wait`]).
+    pub ipc_wait: WaitStrategy,
     /// How the stages of a pair share the cores (`threads.schedule`).
     pub schedule: Schedule,
     /// Engine threads of the one pool every stage runs on with [`Schedule::Shared`]
@@ -113,6 +117,8 @@ pub struct ConfigOverrides {
     pub prefix: Option<String>,
     /// `--rig`.
     pub rig: Option<String>,
+    /// `--wait`.
+    pub ipc_wait: Option<String>,
 }
 
 /// Loading or checking the configuration failed.
@@ -197,6 +203,12 @@ impl ServeConfig {
         }
         if let Some(prefix) = &overrides.prefix {
             config.prefix = check_prefix("--prefix", prefix)?;
+        }
+        if let Some(wait) = &overrides.ipc_wait {
+            config.ipc_wait = wait.parse().map_err(|err| ConfigLoadError::Invalid {
+                key: "--wait".into(),
+                reason: format!("{err}"),
+            })?;
         }
         if let Some(rig) = &overrides.rig {
             config.rig = RigName::new(rig).map_err(|err| ConfigLoadError::Invalid {
@@ -505,9 +517,16 @@ fn from_table(
     }
 
     let ipc = root.required_table("ipc")?;
-    ipc.allow_only(&["prefix", "sensor_timeout_ms"])?;
+    ipc.allow_only(&["prefix", "sensor_timeout_ms", "wait"])?;
     let prefix = check_prefix(&ipc.key("prefix"), ipc.required_string("prefix")?)?;
     let sensor_timeout_ms = ipc.required_integer("sensor_timeout_ms", 1, 3_600_000)?;
+    let ipc_wait = ipc
+        .required_string("wait")?
+        .parse::<WaitStrategy>()
+        .map_err(|err| ConfigLoadError::Invalid {
+            key: ipc.key("wait"),
+            reason: format!("{err}"),
+        })?;
 
     let threads = root.required_table("threads")?;
     threads.allow_only(&[
@@ -574,6 +593,7 @@ fn from_table(
         mode,
         prefix,
         sensor_timeout: Duration::from_millis(sensor_timeout_ms as u64),
+        ipc_wait,
         schedule,
         engine_threads,
         threads,
@@ -636,6 +656,33 @@ mod tests {
         let renamed = error("[threads]\nschedule = \"pipelined\"");
         assert!(renamed.contains("now called \"per-branch\""), "{renamed}");
         assert!(error("[threads]\nschedule = 2").contains("`threads.schedule` must be a string"));
+    }
+
+    #[test]
+    fn the_ipc_wait_is_a_strategy_from_the_file_or_the_command_line() {
+        assert_eq!(
+            ServeConfig::from_toml_str("", None).unwrap().ipc_wait,
+            WaitStrategy::Block
+        );
+        let config = ServeConfig::from_toml_str("[ipc]\nwait = \"predictive\"", None).unwrap();
+        assert_eq!(config.ipc_wait, WaitStrategy::Predictive);
+        let message = error("[ipc]\nwait = \"busy\"");
+        assert!(message.contains("`ipc.wait`"), "{message}");
+        assert!(message.contains("\"busy\""), "{message}");
+        let overrides = ConfigOverrides {
+            ipc_wait: Some("spin".into()),
+            ..ConfigOverrides::default()
+        };
+        assert_eq!(
+            ServeConfig::load(None, &overrides).unwrap().ipc_wait,
+            WaitStrategy::Spin
+        );
+        let overrides = ConfigOverrides {
+            ipc_wait: Some("fast".into()),
+            ..ConfigOverrides::default()
+        };
+        let message = ServeConfig::load(None, &overrides).unwrap_err().to_string();
+        assert!(message.contains("`--wait`"), "{message}");
     }
 
     #[test]

@@ -60,6 +60,10 @@ struct ServeArgs {
     /// Rig name, root of the service names; overrides `rig.name`.
     #[arg(long)]
     rig: Option<String>,
+    /// How the IPC thread waits for frame pairs: block, backoff, spin or predictive; overrides
+    /// `ipc.wait`.
+    #[arg(long)]
+    wait: Option<String>,
 }
 
 /// The networks `semshared infer` runs.
@@ -154,6 +158,7 @@ fn serve(args: &ServeArgs) -> ExitCode {
         weights: args.weights.clone(),
         prefix: args.prefix.clone(),
         rig: args.rig.clone(),
+        ipc_wait: args.wait.clone(),
     };
     let config = match ServeConfig::load(args.config.as_deref(), &overrides) {
         Ok(config) => config,

@@ -8,9 +8,9 @@ use crossbeam_channel::{Receiver, Sender};
 use iceoryx2::prelude::*;
 use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 use semshare_proto::{
-    CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, InferenceMode, LABEL_MAP_MAGIC,
-    LABEL_MAP_VERSION, LabelMapHeader, RejectedFrameEvent, StatusHeartbeat, ValidatedFramePair,
-    WakeEvent, monotonic_now_ns,
+    ArrivalPeriod, CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, Idle, InferenceMode,
+    LABEL_MAP_MAGIC, LABEL_MAP_VERSION, LabelMapHeader, RejectedFrameEvent, StatusHeartbeat,
+    ValidatedFramePair, WaitStep, WaitStrategy, WaitTuning, WakeEvent, monotonic_now_ns,
 };
 
 use super::{DaemonPorts, FrameBytes, FrameSample, Ipc, LabelBuffer, LabelLoan};
@@ -70,6 +70,41 @@ struct Daemon<'a> {
     heartbeat: StatusHeartbeat,
     last_valid_sequence: Option<u64>,
     rejection_log: RejectionLog,
+    arrivals: FrameArrivals,
+}
+
+/// What the IPC thread knows of when the next frame pair will come, for
+/// [`WaitStrategy::Predictive`]: the period of the pairs that arrived while it was idle (a
+/// pair taken late, after the daemon was busy, says nothing about the period), and when it
+/// last published labels (a closed-loop sensor sends its next pair right after it got them).
+#[derive(Debug, Default)]
+struct FrameArrivals {
+    period: ArrivalPeriod,
+    /// When the last pair in flight was published and the daemon became idle.
+    idle_since_ns: Option<u64>,
+}
+
+impl FrameArrivals {
+    /// A pair captured at `capture_ns` was taken at `receive_ns`.
+    fn taken(&mut self, capture_ns: u64, receive_ns: u64) {
+        // Arrived while the daemon waited for it: its arrival time is the sensor's rhythm.
+        if self.idle_since_ns.is_none_or(|idle| capture_ns >= idle) {
+            self.period.observe(receive_ns);
+        }
+        self.idle_since_ns = None;
+    }
+
+    /// When the next pair is due, seen at `now_ns`: right after the daemon's own publish (for
+    /// `predictive_late` after it), else one learned period after the last idle arrival.
+    fn due_ns(&self, now_ns: u64, tuning: &WaitTuning) -> Option<u64> {
+        if let Some(idle) = self.idle_since_ns {
+            let late = u64::try_from(tuning.predictive_late.as_nanos()).unwrap_or(u64::MAX);
+            if now_ns <= idle.saturating_add(late) {
+                return Some(idle);
+            }
+        }
+        self.period.next_due_ns()
+    }
 }
 
 /// Serves until the shutdown is requested and the pipeline is drained.
@@ -101,6 +136,7 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServeError> {
         labels_holder: None,
         last_valid_sequence: None,
         rejection_log: RejectionLog::default(),
+        arrivals: FrameArrivals::default(),
     };
     daemon.publish_heartbeat();
     tracing::info!(
@@ -108,14 +144,40 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServeError> {
         prefix = %daemon.ctx.config.prefix,
         mode = daemon.ctx.mode.name(),
         schedule = daemon.ctx.config.schedule.name(),
+        wait = daemon.ctx.config.ipc_wait.name(),
         "ready"
     );
 
+    let cpu_start_ns = thread_cpu_ns();
     let result = daemon.serve_loop(&waitset, &frames_guard, &waker_guard, &heartbeat_guard);
     if result.is_err() {
         daemon.abandon_in_flight();
     }
+    let cpu_ns = thread_cpu_ns().saturating_sub(cpu_start_ns);
+    let pairs = daemon.heartbeat.frames_received.max(1);
+    tracing::info!(
+        wait = daemon.ctx.config.ipc_wait.name(),
+        pairs_received = daemon.heartbeat.frames_received,
+        ipc_thread_cpu_ms = format_args!("{:.1}", cpu_ns as f64 / 1e6),
+        ipc_thread_cpu_us_per_pair = format_args!("{:.1}", cpu_ns as f64 / 1e3 / pairs as f64),
+        "IPC thread CPU time"
+    );
     result
+}
+
+/// CPU time the calling thread has used, ns (`CLOCK_THREAD_CPUTIME_ID`; 0 if unavailable).
+fn thread_cpu_ns() -> u64 {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `now` is a valid, writable timespec for the duration of the call.
+    if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) } != 0 {
+        return 0;
+    }
+    (now.tv_sec as u64)
+        .saturating_mul(1_000_000_000)
+        .saturating_add(now.tv_nsec as u64)
 }
 
 impl Daemon<'_> {
@@ -130,7 +192,7 @@ impl Daemon<'_> {
         loop {
             let (mut frames_event, mut sensor_silent, mut pair_done, mut heartbeat_due) =
                 (false, false, false, false);
-            let run = waitset.wait_and_process_once(|id| {
+            self.wait(waitset, |id| {
                 if id.has_event_from(frames_guard) {
                     frames_event = true;
                 }
@@ -143,12 +205,7 @@ impl Daemon<'_> {
                 if id.has_event_from(heartbeat_guard) {
                     heartbeat_due = true;
                 }
-                CallbackProgression::Continue
-            });
-            match run {
-                Ok(_) => {}
-                Err(err) => return Err(ServeError::WaitSet(format!("{err:?}"))),
-            }
+            })?;
             if let Some(thread) = self.ctx.alarm.raised() {
                 return Err(ServeError::PipelinePanicked(thread));
             }
@@ -188,6 +245,63 @@ impl Daemon<'_> {
             } else {
                 self.take_frames()?;
             }
+        }
+    }
+
+    /// Waits until the wait set reports at least one event and hands each to `on_event`. While
+    /// a pair is in flight the thread blocks (the join's waker ends the wait); while idle it
+    /// waits for the next frame pair the way `ipc.wait` says, polling the wait set without
+    /// blocking in the phases that spin.
+    fn wait(
+        &self,
+        waitset: &WaitSet<Ipc>,
+        mut on_event: impl FnMut(WaitSetAttachmentId<Ipc>),
+    ) -> Result<(), ServeError> {
+        let strategy = self.ctx.config.ipc_wait;
+        let failed = |err| ServeError::WaitSet(format!("{err:?}"));
+        let mut callback = |id: WaitSetAttachmentId<Ipc>, any: &mut bool| {
+            *any = true;
+            on_event(id);
+            CallbackProgression::Continue
+        };
+        if strategy == WaitStrategy::Block || self.in_flight() > 0 {
+            let mut any = false;
+            waitset
+                .wait_and_process_once(|id| callback(id, &mut any))
+                .map_err(failed)?;
+            return Ok(());
+        }
+        let tuning = WaitTuning::DEFAULT;
+        let idle = Idle::new(strategy, tuning, monotonic_now_ns());
+        loop {
+            let now_ns = monotonic_now_ns();
+            let timeout = match idle.step(now_ns, self.arrivals.due_ns(now_ns, &tuning)) {
+                WaitStep::Spin => Duration::ZERO,
+                WaitStep::Yield => {
+                    std::thread::yield_now();
+                    Duration::ZERO
+                }
+                // The WaitSet rounds its timeout up to whole milliseconds (epoll): block for the
+                // whole milliseconds of the plan and poll through the rest.
+                WaitStep::Block(Some(timeout)) => {
+                    Duration::from_millis(u64::try_from(timeout.as_millis()).unwrap_or(u64::MAX))
+                }
+                WaitStep::Block(None) => {
+                    let mut any = false;
+                    waitset
+                        .wait_and_process_once(|id| callback(id, &mut any))
+                        .map_err(failed)?;
+                    return Ok(());
+                }
+            };
+            let mut any = false;
+            waitset
+                .wait_and_process_once_with_timeout(|id| callback(id, &mut any), timeout)
+                .map_err(failed)?;
+            if any {
+                return Ok(());
+            }
+            std::hint::spin_loop();
         }
     }
 
@@ -258,6 +372,10 @@ impl Daemon<'_> {
     fn accept(&mut self, slot: usize, sample: FrameSample) -> Result<(), ServeError> {
         let receive_ns = monotonic_now_ns();
         let header = *sample.user_header();
+        self.arrivals.taken(
+            header.camera(CameraId::Cam120).capture_timestamp_ns,
+            receive_ns,
+        );
         let heartbeat = &mut self.heartbeat;
         heartbeat.frames_received = heartbeat.frames_received.saturating_add(1);
         heartbeat.last_sequence = header.sequence;
@@ -447,6 +565,9 @@ impl Daemon<'_> {
         }
         // The branches and the join are done with the frame: release it to the sensor.
         drop(sample);
+        if self.in_flight() == 0 {
+            self.arrivals.idle_since_ns = Some(monotonic_now_ns());
+        }
         match self.awaiting_labels.pop_front() {
             Some(next) => self.hand_out_labels(next),
             None => Ok(()),
