@@ -99,15 +99,17 @@ for m in models:
               f"{r['throughput_fps']:.2f} | {r['throughput_fps']*offline/1000:.2f} | {r['throughput_fps']/b['throughput_fps']:.2f} | "
               f"{g('queue')} | {r['ipc_in_us']['p50']:.0f} | {g('cam120_branch')} | {g('cam60_branch')} | {g('join')} |")
 print(f"\nOpen loop at {rate} Hz ({first}): latency against the closed loop's p50.\n")
-print("| model | sent | received | pairs/s | ÷ offline rate | ÷ baseline pairs/s | latency p50 | p99 | p99 ÷ closed p50 | queue | ipc in p50 / p99 µs | ipc out p50 / p99 µs |")
-print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+print("| model | sent | received | pairs/s | ÷ offline rate | ÷ baseline pairs/s | latency p50 | p99 | p99 ÷ closed p50 | p50 by third of the run | last ÷ first third | queue | ipc in p50 / p99 µs | ipc out p50 / p99 µs |")
+print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
 for m in models:
     offline = float((out / f"{m}.offline").read_text())
     r, c, b = load(f"{m}_{first}_open"), load(f"{m}_{first}"), load(f"{base}_{first}_open")
     l, i, o = r["latency_us"], r["ipc_in_us"], r["ipc_out_us"]
     q = r["stages_ms"].get("queue")
+    t = r.get("latency_p50_by_third_us") or [float("nan")] * 3
     print(f"| {m} | {r['frames_sent']} | {r['frames_received']} | {r['throughput_fps']:.2f} | {r['throughput_fps']*offline/1000:.2f} | "
-          f"{r['throughput_fps']/b['throughput_fps']:.2f} | {l['p50']/1000:.1f} | {l['p99']/1000:.1f} | {l['p99']/c['latency_us']['p50']:.2f} | {q:.1f} | "
+          f"{r['throughput_fps']/b['throughput_fps']:.2f} | {l['p50']/1000:.1f} | {l['p99']/1000:.1f} | {l['p99']/c['latency_us']['p50']:.2f} | "
+          f"{' / '.join(f'{x/1000:.1f}' for x in t)} | {t[2]/t[0]:.2f} | {q:.1f} | "
           f"{i['p50']:.0f} / {i['p99']:.0f} | {o['p50']:.0f} / {o['p99']:.0f} |")
 PY
 cat "$out/table.md"

@@ -546,11 +546,12 @@ impl PlannerClient {
             WaitStep::Block(Some(at_most)) => {
                 // The plan wants us back on time to spin. iceoryx2's WaitSet rounds a timeout
                 // up to whole milliseconds (epoll): block for the whole milliseconds of it and
-                // sleep the rest (a map arriving during that sleep waits < 1 ms).
+                // poll through the rest (under 1 ms of spinning more per wait; a sleep there
+                // would make a map that arrives during it wait up to 1 ms).
                 let at_most = at_most.min(timeout);
                 let whole_ms = Duration::from_millis(at_most.as_millis() as u64);
                 if whole_ms.is_zero() {
-                    std::thread::sleep(at_most);
+                    core::hint::spin_loop();
                 } else {
                     self.block_on_events(cameras, whole_ms)?;
                 }

@@ -251,6 +251,18 @@ impl BenchReport {
         (self.frames_received > 0).then(|| self.receive_cpu_us / self.frames_received as f64)
     }
 
+    /// The median pair latency (µs) of each third of the run, in the order the pairs completed:
+    /// a latency that grows over an open-loop run (a queue building up) shows as a last third
+    /// above the first. `None` with fewer than three pairs.
+    pub fn latency_p50_by_third_us(&self) -> Option<[f64; 3]> {
+        let n = self.latency_us.len();
+        if n < 3 {
+            return None;
+        }
+        let third = |k: usize| median(&self.latency_us[k * n / 3..(k + 1) * n / 3]);
+        Some([third(0)?, third(1)?, third(2)?])
+    }
+
     /// Completed pairs per second.
     pub fn throughput_fps(&self) -> f64 {
         if self.elapsed_s > 0.0 {
@@ -265,8 +277,9 @@ impl BenchReport {
     /// medians: `fill`, `ipc_in`, `queue`, `cam120_branch`, `cam60_branch`, `join`,
     /// `labels_write`, `ipc_out`, `total`), `throughput_fps`, `frames_sent`, `frames_received`,
     /// `dropped`, `rate_hz`, `resolution`, `mode`, `elapsed_s`, `wait`,
-    /// `receive_cpu_us_per_pair` (`null` without a pair), `interrupted` (`"SIGINT"`,
-    /// `"SIGTERM"` or `null`).
+    /// `receive_cpu_us_per_pair` (`null` without a pair), `latency_p50_by_third_us` (`[first,
+    /// middle, last]`, `null` below three pairs), `interrupted` (`"SIGINT"`, `"SIGTERM"` or
+    /// `null`).
     pub fn to_json(&self) -> Value {
         let percentiles =
             |samples: &[f64]| Percentiles::of(samples).map_or(Value::Null, |p| p.to_json());
@@ -301,6 +314,7 @@ impl BenchReport {
             "elapsed_s": self.elapsed_s,
             "wait": self.wait,
             "receive_cpu_us_per_pair": self.receive_cpu_us_per_pair(),
+            "latency_p50_by_third_us": self.latency_p50_by_third_us(),
             "interrupted": self.interrupted.map(TerminationSignal::name),
         })
     }
@@ -320,6 +334,22 @@ mod tests {
         );
         assert_eq!(p.mean, 50.5);
         assert_eq!(p.count, 100);
+    }
+
+    #[test]
+    fn latency_by_third_is_the_median_of_each_third_in_completion_order() {
+        let mut report = BenchReport {
+            latency_us: vec![1.0, 2.0],
+            ..BenchReport::default()
+        };
+        assert_eq!(report.latency_p50_by_third_us(), None);
+        // 1..=9: thirds 1..=3, 4..=6, 7..=9; a shuffled order within a third changes nothing.
+        report.latency_us = vec![3.0, 1.0, 2.0, 5.0, 6.0, 4.0, 9.0, 7.0, 8.0];
+        assert_eq!(report.latency_p50_by_third_us(), Some([2.0, 5.0, 8.0]));
+        assert_eq!(
+            report.to_json()["latency_p50_by_third_us"],
+            serde_json::json!([2.0, 5.0, 8.0])
+        );
     }
 
     #[test]

@@ -9,8 +9,8 @@ use crate::frame::FrameValidationError;
 
 /// [`StatusHeartbeat::magic`]: the ASCII bytes `SSHB` read as a little-endian `u32`.
 pub const STATUS_HEARTBEAT_MAGIC: u32 = u32::from_le_bytes(*b"SSHB");
-/// [`StatusHeartbeat::version`] of this layout.
-pub const STATUS_HEARTBEAT_VERSION: u32 = 1;
+/// [`StatusHeartbeat::version`] of this layout; it is also the `.v2` of the type name.
+pub const STATUS_HEARTBEAT_VERSION: u32 = 2;
 /// [`RejectedFrameEvent::magic`]: the ASCII bytes `SSRJ` read as a little-endian `u32`.
 pub const REJECTED_FRAME_MAGIC: u32 = u32::from_le_bytes(*b"SSRJ");
 /// [`RejectedFrameEvent::version`] of this layout.
@@ -113,11 +113,16 @@ impl core::fmt::Display for RejectReason {
     }
 }
 
-/// The payload of the heartbeat service (208 bytes, align 8), published every
+/// The payload of the heartbeat service (224 bytes, align 8), published every
 /// [`HEARTBEAT_INTERVAL_NS`]. Counters count since the daemon started and never decrease.
+///
+/// The frame counters add up in every heartbeat (`proto/README.md`, [`Self::accounted`]):
+/// `frames_received = frames_rejected + frames_processed + frames_failed + frames_in_flight`,
+/// and for a sensor that numbers its pairs 1, 2, 3, … without restarting, the pairs it sent
+/// up to `last_sequence` are `frames_received + frames_dropped_stale`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("semshare.StatusHeartbeat.v1")]
+#[type_name("semshare.StatusHeartbeat.v2")]
 pub struct StatusHeartbeat {
     /// [`STATUS_HEARTBEAT_MAGIC`].
     pub magic: u32,
@@ -129,14 +134,16 @@ pub struct StatusHeartbeat {
     pub publish_timestamp_ns: u64,
     /// `publish_timestamp_ns − daemon_start_timestamp_ns`.
     pub uptime_ns: u64,
-    /// Frame pairs taken from the frames service.
+    /// Frame pairs taken from the frames service, valid or not.
     pub frames_received: u64,
-    /// Frame pairs whose label maps were published.
+    /// Received pairs whose two label maps were both published.
     pub frames_processed: u64,
-    /// Frame pairs valid but dropped unprocessed because a newer pair arrived or they were older
-    /// than the daemon's staleness limit.
+    /// Pairs the sensor published that the daemon never took: a newer pair replaced them in
+    /// the latest-wins buffer while the daemon was busy. Counted from the sequence gap between
+    /// two valid pairs taken one after the other, less the pairs taken (and rejected) between
+    /// them.
     pub frames_dropped_stale: u64,
-    /// Frame pairs rejected by validation; the sum of `frames_rejected_by_reason`.
+    /// Received pairs rejected by validation; the sum of `frames_rejected_by_reason`.
     pub frames_rejected: u64,
     /// Rejected frame pairs per [`RejectReason`] code (index = code; index 0 stays 0).
     pub frames_rejected_by_reason: [u64; REJECT_REASON_SLOTS],
@@ -146,6 +153,13 @@ pub struct StatusHeartbeat {
     pub sensor_silent: u32,
     /// The daemon's [`InferenceMode`](crate::InferenceMode) code.
     pub mode: u32,
+    /// Received valid pairs that ended without both label maps published: an engine failure in
+    /// a branch or the join, no label sample to loan, or a send that failed (each logged).
+    pub frames_failed: u64,
+    /// Received valid pairs in the pipeline now: taken, not yet processed or failed.
+    pub frames_in_flight: u32,
+    /// Zero; keeps the size a multiple of 8.
+    pub reserved: u32,
 }
 
 impl StatusHeartbeat {
@@ -168,7 +182,19 @@ impl StatusHeartbeat {
             last_sequence: 0,
             sensor_silent: 0,
             mode,
+            frames_failed: 0,
+            frames_in_flight: 0,
+            reserved: 0,
         }
+    }
+
+    /// `frames_rejected + frames_processed + frames_failed + frames_in_flight`, which equals
+    /// `frames_received` in every heartbeat the daemon publishes.
+    pub fn accounted(&self) -> u64 {
+        self.frames_rejected
+            .saturating_add(self.frames_processed)
+            .saturating_add(self.frames_failed)
+            .saturating_add(u64::from(self.frames_in_flight))
     }
 
     /// Counts one rejection for `reason` (saturating).

@@ -65,7 +65,7 @@ fn label_map_header_layout() {
 fn status_heartbeat_layout() {
     assert_eq!(
         (size_of::<StatusHeartbeat>(), align_of::<StatusHeartbeat>()),
-        (208, 8)
+        (224, 8)
     );
     assert_eq!(REJECT_REASON_SLOTS, 16);
     assert_eq!(offset_of!(StatusHeartbeat, magic), 0);
@@ -81,6 +81,9 @@ fn status_heartbeat_layout() {
     assert_eq!(offset_of!(StatusHeartbeat, last_sequence), 192);
     assert_eq!(offset_of!(StatusHeartbeat, sensor_silent), 200);
     assert_eq!(offset_of!(StatusHeartbeat, mode), 204);
+    assert_eq!(offset_of!(StatusHeartbeat, frames_failed), 208);
+    assert_eq!(offset_of!(StatusHeartbeat, frames_in_flight), 216);
+    assert_eq!(offset_of!(StatusHeartbeat, reserved), 220);
 }
 
 #[test]
@@ -121,7 +124,7 @@ fn type_names_carry_the_version() {
     );
     assert_eq!(
         type_name_of::<StatusHeartbeat>(),
-        "semshare.StatusHeartbeat.v1"
+        "semshare.StatusHeartbeat.v2"
     );
     assert_eq!(
         type_name_of::<RejectedFrameEvent>(),

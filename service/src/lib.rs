@@ -12,6 +12,7 @@
 pub mod config;
 pub mod engine;
 pub mod flo;
+pub mod handoff;
 pub mod image;
 pub mod ipc;
 pub mod model;

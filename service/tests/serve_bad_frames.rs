@@ -175,11 +175,30 @@ fn bad_frames_are_rejected_with_their_reason_and_valid_frames_still_served() {
     );
 
     let total: u64 = rejected_by_reason.iter().sum();
-    let heartbeat = monitor.heartbeat_where(|heartbeat| heartbeat.frames_rejected >= total);
+    let heartbeat = monitor.heartbeat_where(|heartbeat| {
+        heartbeat.frames_rejected >= total
+            && heartbeat.frames_received == sequence
+            && heartbeat.frames_in_flight == 0
+    });
     assert_eq!(heartbeat.frames_rejected, total);
     assert_eq!(heartbeat.frames_rejected_by_reason, rejected_by_reason);
-    assert!(heartbeat.frames_processed >= 2 + (300 - rejected as u64));
-    assert_eq!(heartbeat.frames_received, sequence);
+    // The counters add up (proto/README.md): every pair sent was received (each was awaited),
+    // and each received one was rejected or processed.
+    assert_eq!(
+        heartbeat.accounted(),
+        heartbeat.frames_received,
+        "{heartbeat:?}"
+    );
+    assert_eq!(heartbeat.frames_failed, 0, "{heartbeat:?}");
+    assert_eq!(
+        heartbeat.frames_processed,
+        sequence - total,
+        "{heartbeat:?}"
+    );
+    assert_eq!(
+        heartbeat.frames_dropped_stale, 0,
+        "the rejected pairs between valid ones are not stale: {heartbeat:?}"
+    );
     drop((sensor, planner, monitor, node));
     drop(daemon);
 }

@@ -1,13 +1,15 @@
 //! The only place that talks to iceoryx2: the daemon's node, every port of every service sized
-//! exactly as `semshare-proto` says, the `/dev/shm` capacity check, and the `Send` handles that
-//! let branch threads read a frame sample and write a label sample the IPC thread keeps alive.
+//! exactly as `semshare-proto` says, the `/dev/shm` capacity check, the IPC thread's loop
+//! ([`serve`]) and the waker the join stage ends its waits with ([`PairWaker`]). It imports the
+//! messages it exchanges with the pipeline threads from [`crate::handoff`], never from
+//! [`crate::pipeline`], which calls it.
 //!
 //! Ports and samples of `ipc::Service` are not `Send`: everything in [`DaemonPorts`] lives and
 //! dies on the thread that created the node.
 
-mod borrow;
 mod serve;
 mod shm;
+mod waker;
 
 use std::mem::MaybeUninit;
 
@@ -27,9 +29,9 @@ use semshare_proto::{
     rejected_frames_service_name, status_event_service_name, status_service_name,
 };
 
-pub use borrow::{FrameBytes, LabelBuffer};
-pub use serve::{ServeContext, serve};
+pub use serve::{ServeContext, ServingError, serve};
 pub use shm::{ShmCheckError, check_shm_capacity, shm_bytes_needed};
+pub use waker::{PairWaker, PairWakeups, WakerError, waker_pair};
 
 use crate::config::ServeConfig;
 
@@ -107,6 +109,59 @@ pub fn create_node(config: &Config) -> Result<Node<Ipc>, IpcSetupError> {
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|err| IpcSetupError::Node(format!("{err:?}")))
+}
+
+/// The daemon's side of shared memory, opened by [`DaemonNode::open`] on the IPC thread: the
+/// iceoryx2 configuration of the prefix, the node and every port.
+#[derive(Debug)]
+pub struct DaemonNode {
+    // Declared before the node: ports are dropped first.
+    ports: DaemonPorts,
+    _node: Node<Ipc>,
+    iceoryx2_config: Config,
+}
+
+/// The daemon's side of shared memory could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcOpenError {
+    /// `/dev/shm` is too small.
+    #[error(transparent)]
+    SharedMemory(#[from] ShmCheckError),
+    /// The node, a service or a port could not be made.
+    #[error(transparent)]
+    Setup(#[from] IpcSetupError),
+}
+
+impl DaemonNode {
+    /// Removes the resources of dead nodes under `config.prefix`, checks that `/dev/shm` holds
+    /// every service at its size, then creates the node and opens every port.
+    pub fn open(config: &ServeConfig) -> Result<DaemonNode, IpcOpenError> {
+        let iceoryx2_config = iceoryx2_config(&config.prefix)?;
+        let removed = remove_dead_nodes(&iceoryx2_config);
+        if removed > 0 {
+            tracing::info!(removed, "removed the resources of dead iceoryx2 nodes");
+        }
+        let needed = shm_bytes_needed(config);
+        let available = check_shm_capacity(std::path::Path::new("/dev/shm"), needed)?;
+        tracing::info!(needed, available, "shared memory capacity checked");
+        let node = create_node(&iceoryx2_config)?;
+        let ports = DaemonPorts::open(&node, config)?;
+        Ok(DaemonNode {
+            ports,
+            _node: node,
+            iceoryx2_config,
+        })
+    }
+
+    /// Every port.
+    pub fn ports(&self) -> &DaemonPorts {
+        &self.ports
+    }
+
+    /// Removes the resources of dead nodes (a sensor that died) under the daemon's prefix.
+    pub fn remove_dead_nodes(&self) -> usize {
+        remove_dead_nodes(&self.iceoryx2_config)
+    }
 }
 
 /// The ports of one camera's labels service.

@@ -6,19 +6,32 @@ use std::time::Duration;
 
 use crossbeam_channel::{Receiver, Sender};
 use iceoryx2::prelude::*;
-use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 use semshare_proto::{
     ArrivalPeriod, CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, Idle, InferenceMode,
     LABEL_MAP_MAGIC, LABEL_MAP_VERSION, LabelMapHeader, RejectedFrameEvent, StatusHeartbeat,
     ValidatedFramePair, WaitStep, WaitStrategy, WaitTuning, WakeEvent, monotonic_now_ns,
 };
 
-use super::{DaemonPorts, FrameBytes, FrameSample, Ipc, LabelBuffer, LabelLoan};
+use super::{DaemonNode, FrameSample, Ipc, LabelLoan, PairWakeups};
 use crate::config::ServeConfig;
-use crate::pipeline::{
-    BranchJob, BranchReport, ImagePlacement, JoinInput, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm,
-    ServeError, Shutdown,
+use crate::handoff::{
+    BranchJob, BranchReport, FrameBytes, ImagePlacement, JoinInput, LabelBuffer, PAIRS_IN_FLIGHT,
+    PairDone, PipelineAlarm, Shutdown,
 };
+
+/// The IPC thread's loop stopped serving.
+#[derive(Debug, thiserror::Error)]
+pub enum ServingError {
+    /// The iceoryx2 wait set failed.
+    #[error("the wait set failed: {0}")]
+    WaitSet(String),
+    /// A pipeline thread ended unexpectedly.
+    #[error("pipeline thread {0} stopped unexpectedly")]
+    PipelineStopped(&'static str),
+    /// A pipeline thread panicked outside a network call.
+    #[error("pipeline thread {0} panicked")]
+    PipelinePanicked(String),
+}
 
 /// How often the loop looks at the shutdown flag when nothing else wakes it.
 const SHUTDOWN_POLL: Duration = Duration::from_millis(100);
@@ -28,10 +41,8 @@ const SHUTDOWN_POLL: Duration = Duration::from_millis(100);
 pub struct ServeContext<'a> {
     /// The configuration.
     pub config: &'a ServeConfig,
-    /// The node's iceoryx2 configuration (for dead-node cleanup).
-    pub iceoryx2_config: &'a Config,
-    /// The daemon's ports (this thread's).
-    pub ports: &'a DaemonPorts,
+    /// The daemon's node and ports (this thread's).
+    pub node: &'a DaemonNode,
     /// `model_id` of every label map.
     pub model_id: u64,
     /// The mode of the weights, in every label map and heartbeat.
@@ -39,7 +50,7 @@ pub struct ServeContext<'a> {
     /// Stop request.
     pub shutdown: &'a Shutdown,
     /// Readable when the join stage finished a pair.
-    pub waker: StreamingSocket,
+    pub waker: PairWakeups,
     /// Jobs for the CAM-120 and CAM-60 branches.
     pub jobs: [Sender<BranchJob>; 2],
     /// Dual models: the join stage, which gets the label buffers (it writes both maps);
@@ -69,6 +80,9 @@ struct Daemon<'a> {
     labels_holder: Option<usize>,
     heartbeat: StatusHeartbeat,
     last_valid_sequence: Option<u64>,
+    /// Pairs taken and rejected since the last valid one: they fill part of the next sequence
+    /// gap, which is not all stale then.
+    rejected_since_valid: u64,
     rejection_log: RejectionLog,
     arrivals: FrameArrivals,
 }
@@ -108,17 +122,17 @@ impl FrameArrivals {
 }
 
 /// Serves until the shutdown is requested and the pipeline is drained.
-pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServeError> {
+pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServingError> {
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
-        .map_err(|err| ServeError::WaitSet(format!("{err:?}")))?;
-    let attach_error = |err| ServeError::WaitSet(format!("{err:?}"));
+        .map_err(|err| ServingError::WaitSet(format!("{err:?}")))?;
+    let attach_error = |err| ServingError::WaitSet(format!("{err:?}"));
     let frames_guard = waitset
-        .attach_deadline(&ctx.ports.frames_listener, ctx.config.sensor_timeout)
+        .attach_deadline(&ctx.node.ports().frames_listener, ctx.config.sensor_timeout)
         .map_err(attach_error)?;
     let waker_guard = waitset
-        .attach_notification(&ctx.waker)
+        .attach_notification(&ctx.waker.0)
         .map_err(attach_error)?;
     let heartbeat_guard = waitset
         .attach_interval(Duration::from_nanos(HEARTBEAT_INTERVAL_NS))
@@ -135,6 +149,7 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServeError> {
         awaiting_labels: VecDeque::with_capacity(PAIRS_IN_FLIGHT),
         labels_holder: None,
         last_valid_sequence: None,
+        rejected_since_valid: 0,
         rejection_log: RejectionLog::default(),
         arrivals: FrameArrivals::default(),
     };
@@ -187,7 +202,7 @@ impl Daemon<'_> {
         frames_guard: &WaitSetGuard<'_, '_, Ipc>,
         waker_guard: &WaitSetGuard<'_, '_, Ipc>,
         heartbeat_guard: &WaitSetGuard<'_, '_, Ipc>,
-    ) -> Result<(), ServeError> {
+    ) -> Result<(), ServingError> {
         let mut draining = false;
         loop {
             let (mut frames_event, mut sensor_silent, mut pair_done, mut heartbeat_due) =
@@ -207,7 +222,7 @@ impl Daemon<'_> {
                 }
             })?;
             if let Some(thread) = self.ctx.alarm.raised() {
-                return Err(ServeError::PipelinePanicked(thread));
+                return Err(ServingError::PipelinePanicked(thread));
             }
             if frames_event {
                 self.drain_frames_listener();
@@ -256,9 +271,9 @@ impl Daemon<'_> {
         &self,
         waitset: &WaitSet<Ipc>,
         mut on_event: impl FnMut(WaitSetAttachmentId<Ipc>),
-    ) -> Result<(), ServeError> {
+    ) -> Result<(), ServingError> {
         let strategy = self.ctx.config.ipc_wait;
-        let failed = |err| ServeError::WaitSet(format!("{err:?}"));
+        let failed = |err| ServingError::WaitSet(format!("{err:?}"));
         let mut callback = |id: WaitSetAttachmentId<Ipc>, any: &mut bool| {
             *any = true;
             on_event(id);
@@ -322,41 +337,36 @@ impl Daemon<'_> {
 
     fn drain_frames_listener(&mut self) {
         let mut notifier_died = false;
-        let result = self.ctx.ports.frames_listener.try_wait(|activation| {
-            if activation.id.as_value() == WakeEvent::NotifierDied.id() {
-                notifier_died = true;
-            }
-        });
+        let result = self
+            .ctx
+            .node
+            .ports()
+            .frames_listener
+            .try_wait(|activation| {
+                if activation.id.as_value() == WakeEvent::NotifierDied.id() {
+                    notifier_died = true;
+                }
+            });
         if let Err(err) = result {
             tracing::warn!(?err, "cannot read the frames event");
         }
         if notifier_died {
             tracing::warn!("the sensor's notifier died; removing dead nodes");
-            super::remove_dead_nodes(self.ctx.iceoryx2_config);
+            self.ctx.node.remove_dead_nodes();
         }
     }
 
     fn drain_waker(&mut self) {
-        let mut bytes = [0u8; 64];
-        loop {
-            match self.ctx.waker.try_receive(&mut bytes) {
-                Ok(n) if n == bytes.len() => continue,
-                Ok(_) => break,
-                Err(err) => {
-                    tracing::warn!(?err, "cannot read the pipeline's waker");
-                    break;
-                }
-            }
-        }
+        self.ctx.waker.drain();
     }
 
     /// Takes frame pairs while a slot is free (the schedule's `pairs_in_flight` of them): the
     /// subscriber holds only the newest pair, so pairs superseded meanwhile are dropped by
     /// iceoryx2 and counted here by sequence gaps, and a pair taken later is a newer one.
-    fn take_frames(&mut self) -> Result<(), ServeError> {
+    fn take_frames(&mut self) -> Result<(), ServingError> {
         let slots = self.ctx.config.schedule.pairs_in_flight();
         while let Some(slot) = self.slots[..slots].iter().position(Option::is_none) {
-            let sample = match self.ctx.ports.frames.receive() {
+            let sample = match self.ctx.node.ports().frames.receive() {
                 Ok(Some(sample)) => sample,
                 Ok(None) => return Ok(()),
                 Err(err) => {
@@ -369,7 +379,7 @@ impl Daemon<'_> {
         Ok(())
     }
 
-    fn accept(&mut self, slot: usize, sample: FrameSample) -> Result<(), ServeError> {
+    fn accept(&mut self, slot: usize, sample: FrameSample) -> Result<(), ServingError> {
         let receive_ns = monotonic_now_ns();
         let header = *sample.user_header();
         self.arrivals.taken(
@@ -389,6 +399,7 @@ impl Daemon<'_> {
             Err(error) => {
                 let reason = error.reason();
                 self.heartbeat.count_rejection(reason);
+                self.rejected_since_valid = self.rejected_since_valid.saturating_add(1);
                 let now_ns = monotonic_now_ns();
                 if self.rejection_log.admit(now_ns) {
                     tracing::warn!(
@@ -397,21 +408,21 @@ impl Daemon<'_> {
                         "frame pair rejected: {error}"
                     );
                 }
-                self.ctx.ports.publish_rejection(RejectedFrameEvent::new(
-                    header.sequence,
-                    now_ns,
-                    &error,
-                ));
+                self.ctx
+                    .node
+                    .ports()
+                    .publish_rejection(RejectedFrameEvent::new(header.sequence, now_ns, &error));
                 return Ok(());
             }
         };
-        if let Some(last) = self.last_valid_sequence
-            && pair.sequence() > last.saturating_add(1)
-        {
-            let skipped = pair.sequence() - last - 1;
-            self.heartbeat.frames_dropped_stale =
-                self.heartbeat.frames_dropped_stale.saturating_add(skipped);
-            tracing::debug!(skipped, "superseded frame pairs dropped");
+        let rejected_between = std::mem::take(&mut self.rejected_since_valid);
+        if let Some(last) = self.last_valid_sequence {
+            let skipped = stale_between(last, pair.sequence(), rejected_between);
+            if skipped > 0 {
+                self.heartbeat.frames_dropped_stale =
+                    self.heartbeat.frames_dropped_stale.saturating_add(skipped);
+                tracing::debug!(skipped, "superseded frame pairs dropped");
+            }
         }
         self.last_valid_sequence = Some(pair.sequence());
 
@@ -448,31 +459,31 @@ impl Daemon<'_> {
     }
 
     /// Hands `job` to `camera`'s branch; a branch that is gone stops the daemon.
-    fn send_job(&self, camera: CameraId, job: BranchJob) -> Result<(), ServeError> {
+    fn send_job(&self, camera: CameraId, job: BranchJob) -> Result<(), ServingError> {
         // Never blocks: per branch at most `Forward` + labels of one pair and `Forward` of the
         // next are queued (dual models: the `Forward`s of both pairs), within the channel's
         // capacity.
         self.ctx.jobs[camera.index()].send(job).map_err(|_| {
             tracing::error!(%camera, "branch thread is gone");
-            ServeError::PipelineStopped("branch")
+            ServingError::PipelineStopped("branch")
         })
     }
 
     /// Hands `input` to the join stage; a join that is gone stops the daemon.
-    fn send_to_join(&self, join: &Sender<JoinInput>, input: JoinInput) -> Result<(), ServeError> {
+    fn send_to_join(&self, join: &Sender<JoinInput>, input: JoinInput) -> Result<(), ServingError> {
         // Never blocks: per pair in flight at most two reports and one labels message are
         // queued, within the channel's capacity of three per pair.
         join.send(input).map_err(|_| {
             tracing::error!("the join stage is gone");
-            ServeError::PipelineStopped("join")
+            ServingError::PipelineStopped("join")
         })
     }
 
     /// Loans both label samples of `slot` and hands their buffers to whoever writes them: the
     /// branches (plain segmentation files) or the join stage (dual models).
-    fn hand_out_labels(&mut self, slot: usize) -> Result<(), ServeError> {
+    fn hand_out_labels(&mut self, slot: usize) -> Result<(), ServingError> {
         let loan = |camera: CameraId| {
-            let publisher = &self.ctx.ports.labels[camera.index()].publisher;
+            let publisher = &self.ctx.node.ports().labels[camera.index()].publisher;
             let (width, height) = self.ctx.config.camera_size(camera);
             publisher
                 .loan_slice_uninit(width as usize * height as usize)
@@ -517,20 +528,20 @@ impl Daemon<'_> {
         Ok(())
     }
 
-    fn publish_finished(&mut self) -> Result<(), ServeError> {
+    fn publish_finished(&mut self) -> Result<(), ServingError> {
         loop {
             let done = match self.ctx.done.try_recv() {
                 Ok(done) => done,
                 Err(crossbeam_channel::TryRecvError::Empty) => return Ok(()),
                 Err(crossbeam_channel::TryRecvError::Disconnected) => {
-                    return Err(ServeError::PipelineStopped("join"));
+                    return Err(ServingError::PipelineStopped("join"));
                 }
             };
             self.publish_pair(done)?;
         }
     }
 
-    fn publish_pair(&mut self, done: PairDone) -> Result<(), ServeError> {
+    fn publish_pair(&mut self, done: PairDone) -> Result<(), ServingError> {
         let Some(in_flight) = self.slots[done.slot].take() else {
             tracing::error!(slot = done.slot, "the join stage finished an empty slot");
             return Ok(());
@@ -562,6 +573,8 @@ impl Daemon<'_> {
         }
         if published == CameraId::ALL.len() {
             self.heartbeat.frames_processed = self.heartbeat.frames_processed.saturating_add(1);
+        } else {
+            self.heartbeat.frames_failed = self.heartbeat.frames_failed.saturating_add(1);
         }
         // The branches and the join are done with the frame: release it to the sensor.
         drop(sample);
@@ -611,7 +624,7 @@ impl Daemon<'_> {
         // writes cover `width·height` bytes at row stride `width`, exactly the loaned length)
         // before the pair's `PairDone` reached this thread.
         let sample = unsafe { loan.assume_init() };
-        let ports = &self.ctx.ports.labels[camera.index()];
+        let ports = &self.ctx.node.ports().labels[camera.index()];
         if let Err(err) = sample.send() {
             tracing::error!(%camera, ?err, "cannot send a label map");
             return false;
@@ -623,9 +636,20 @@ impl Daemon<'_> {
     }
 
     fn publish_heartbeat(&mut self) {
+        self.heartbeat.frames_in_flight = self.in_flight() as u32;
+        debug_assert_eq!(self.heartbeat.accounted(), self.heartbeat.frames_received);
         self.heartbeat.stamp(monotonic_now_ns());
-        self.ctx.ports.publish_heartbeat(self.heartbeat);
+        self.ctx.node.ports().publish_heartbeat(self.heartbeat);
     }
+}
+
+/// Pairs the sensor sent between valid pairs `last` and `next` that the daemon never took:
+/// the sequence gap less the `rejected` pairs it did take (and reject) in between. A sequence
+/// that does not go forward (a restarted sensor) adds nothing.
+fn stale_between(last: u64, next: u64, rejected: u64) -> u64 {
+    next.saturating_sub(last)
+        .saturating_sub(1)
+        .saturating_sub(rejected)
 }
 
 /// Rejected frame pairs logged one by one before the log is rate-limited.
@@ -687,6 +711,16 @@ mod tests {
     use super::*;
 
     const SECOND: u64 = 1_000_000_000;
+
+    #[test]
+    fn stale_pairs_are_the_gap_less_the_rejected_pairs_taken_in_it() {
+        assert_eq!(stale_between(4, 5, 0), 0, "consecutive");
+        assert_eq!(stale_between(4, 9, 0), 4, "5..=8 superseded");
+        assert_eq!(stale_between(4, 9, 2), 2, "two of 5..=8 taken and rejected");
+        assert_eq!(stale_between(4, 6, 3), 0, "garbage-numbered rejections");
+        assert_eq!(stale_between(9, 2, 0), 0, "a restarted sensor");
+        assert_eq!(stale_between(3, 3, 0), 0, "a repeated sequence");
+    }
 
     #[test]
     fn the_first_rejections_are_logged_then_one_summary_per_second_counts_the_rest() {

@@ -9,9 +9,10 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use crossbeam_channel::{Receiver, Sender};
 use semshare_proto::{CameraId, monotonic_now_ns};
 
+use super::StageWarmUpError;
 use super::pools::EnginePool;
-use super::{BranchFailure, BranchJob, BranchReport, JoinInput, StageWarmUpError};
 use crate::engine::{CameraImage, Isa, Rgb8Image};
+use crate::handoff::{BranchFailure, BranchJob, BranchReport, JoinInput};
 use crate::model::LrasppMobileNetV3;
 use crate::model::lraspp::SegmentationWorkspace;
 
@@ -293,8 +294,7 @@ mod tests {
 
     use super::*;
     use crate::engine::weights::WeightFile;
-    use crate::ipc::{FrameBytes, LabelBuffer};
-    use crate::pipeline::ImagePlacement;
+    use crate::handoff::{FrameBytes, ImagePlacement, LabelBuffer};
 
     const WIDTH: usize = 40;
     const HEIGHT: usize = 24;

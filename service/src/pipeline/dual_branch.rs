@@ -9,13 +9,13 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use crossbeam_channel::{Receiver, Sender};
 use semshare_proto::{CameraId, PixelFormat, monotonic_now_ns};
 
+use super::StageWarmUpError;
 use super::branch::{BranchWorker, panic_message, stage_name};
 use super::pools::EnginePool;
-use super::{BranchFailure, BranchJob, BranchReport, BranchWorkspace, StageWarmUpError};
 use crate::engine::{CameraImage, ImageViewError, Isa};
+use crate::handoff::{BranchFailure, BranchJob, BranchReport, BranchWorkspace, ImagePlacement};
 use crate::model::dual::DualModel;
 use crate::model::rig::RigGeometry;
-use crate::pipeline::ImagePlacement;
 
 /// What a dual-model branch runs.
 #[derive(Debug)]

@@ -10,17 +10,16 @@ use std::collections::VecDeque;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use crossbeam_channel::{Receiver, Sender};
-use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 use semshare_proto::{CameraId, monotonic_now_ns};
 
+use super::StageWarmUpError;
 use super::branch::panic_message;
 use super::pools::EnginePool;
-use super::{
-    BranchFailure, BranchReport, BranchWorkspace, JoinInput, PAIRS_IN_FLIGHT, PairDone,
-    StageWarmUpError,
-};
 use crate::engine::Isa;
-use crate::ipc::LabelBuffer;
+use crate::handoff::{
+    BranchFailure, BranchReport, BranchWorkspace, JoinInput, LabelBuffer, PAIRS_IN_FLIGHT, PairDone,
+};
+use crate::ipc::PairWaker;
 use crate::model::dual::{Cam60Workspace, Cam120Workspace, DualModel, JoinWorkspace};
 use crate::model::rig::RigGeometry;
 
@@ -29,19 +28,17 @@ const STAGE: &str = "join";
 
 /// Sends `pair` to the IPC thread and writes one byte to `waker`, which wakes its wait set.
 /// `false` once the IPC thread is gone.
-fn hand_back(pair: PairDone, done: &Sender<PairDone>, waker: &StreamingSocket) -> bool {
+fn hand_back(pair: PairDone, done: &Sender<PairDone>, waker: &PairWaker) -> bool {
     if done.send(pair).is_err() {
         return false;
     }
-    if let Err(err) = waker.try_send(&[1]) {
-        tracing::warn!(?err, "cannot wake the IPC thread");
-    }
+    waker.wake();
     true
 }
 
 /// Plain segmentation files: pairs reports by slot and hands each complete pair back. Ends
 /// when both branches and the IPC thread are gone.
-pub fn run_join(inputs: Receiver<JoinInput>, done: Sender<PairDone>, waker: StreamingSocket) {
+pub fn run_join(inputs: Receiver<JoinInput>, done: Sender<PairDone>, waker: PairWaker) {
     let mut pending: [[Option<BranchReport>; 2]; PAIRS_IN_FLIGHT] = Default::default();
     for input in inputs {
         let JoinInput::Report(report) = input else {
@@ -336,7 +333,7 @@ pub fn run_dual_join(
     setup: DualJoinSetup<'_>,
     inputs: Receiver<JoinInput>,
     done: Sender<PairDone>,
-    waker: StreamingSocket,
+    waker: PairWaker,
     ready: Sender<Result<&'static str, StageWarmUpError>>,
 ) {
     let mut join = match DualJoin::new(setup) {

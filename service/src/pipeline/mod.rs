@@ -25,70 +25,37 @@
 //! thread stops the daemon with [`DaemonExitCode::Runtime`] instead of waiting forever.
 //!
 //! The IPC thread (the caller of [`run`]) owns the node, every port and every sample; the branch
-//! threads and the join stage only see [`FrameBytes`] and [`LabelBuffer`] handles into samples
-//! the IPC thread keeps alive until the pair's [`PairDone`] comes back. `service/README.md`
-//! draws the whole picture.
+//! threads and the join stage only see [`FrameBytes`](crate::handoff::FrameBytes) and
+//! [`LabelBuffer`](crate::handoff::LabelBuffer) handles into samples the IPC thread keeps alive
+//! until the pair's [`PairDone`] comes back. The messages live in [`crate::handoff`], all
+//! iceoryx2 code in [`crate::ipc`]. `service/README.md` draws the whole picture.
 
 mod branch;
 mod dual_branch;
 mod join;
 pub mod pools;
 
-use std::path::Path;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use crossbeam_channel::{Receiver, Sender, bounded};
-use iceoryx2_bb_posix::socket_pair::StreamingSocket;
-use semshare_proto::{
-    CLASS_TABLE_ID, CLASSES, CameraId, InferenceMode, PixelFormat, ValidatedImage,
-};
+use semshare_proto::{CLASS_TABLE_ID, CLASSES, CameraId, InferenceMode};
 use sha2::{Digest, Sha256};
 
 use crate::config::{Schedule, ServeConfig};
 use crate::engine::Isa;
 use crate::engine::isa::IsaSelectError;
 use crate::engine::weights::{WeightFile, WeightLoadError};
-use crate::ipc::{self, DaemonPorts, FrameBytes, IpcSetupError, LabelBuffer, ShmCheckError};
-use crate::model::dual::{
-    Cam60Workspace, Cam120Workspace, DualMode, DualModel, DualModelLoadError,
+use crate::handoff::{
+    BranchJob, BranchWorkspace, JoinInput, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm,
 };
+use crate::ipc::{self, DaemonNode, IpcOpenError, PairWaker, ServingError, WakerError};
+use crate::model::dual::{DualMode, DualModel, DualModelLoadError};
 use crate::model::lraspp::SegmentError;
 use crate::model::rig::RigGeometryError;
 use crate::model::{LrasppMobileNetV3, ModelLoadError};
 use pools::{EnginePool, StagePools};
 
-/// Frame pairs in the pipeline at once: one in the join stage while the next is in the
-/// branches. Equal to the frames service's `subscriber_max_borrowed_samples`.
-pub const PAIRS_IN_FLIGHT: usize = 2;
-
-/// A request that the daemon stop, shared between the signal handler (or a test) and [`run`].
-/// The first request drains the pair in flight and returns; the binary exits at once on a second
-/// signal.
-#[derive(Clone, Debug, Default)]
-pub struct Shutdown(Arc<AtomicBool>);
-
-impl Shutdown {
-    /// A handle nobody has requested yet.
-    pub fn new() -> Shutdown {
-        Shutdown::default()
-    }
-
-    /// Asks the daemon to drain and stop.
-    pub fn request(&self) {
-        self.0.store(true, Ordering::SeqCst);
-    }
-
-    /// Whether a stop was requested.
-    pub fn is_requested(&self) -> bool {
-        self.0.load(Ordering::SeqCst)
-    }
-
-    /// The flag itself, for a signal handler to set.
-    pub fn flag(&self) -> Arc<AtomicBool> {
-        Arc::clone(&self.0)
-    }
-}
+pub use crate::handoff::Shutdown;
 
 /// The process exit codes of `semshared`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -159,15 +126,12 @@ pub enum ServeError {
         /// segmentation file (baseline).
         source_key: &'static str,
     },
-    /// `/dev/shm` is too small.
+    /// `/dev/shm` is too small, or the node, a service or a port could not be made.
     #[error(transparent)]
-    SharedMemory(#[from] ShmCheckError),
-    /// The node, a service or a port could not be made.
-    #[error(transparent)]
-    Ipc(#[from] IpcSetupError),
+    Ipc(#[from] IpcOpenError),
     /// The waker socket pair could not be made.
-    #[error("cannot create the pipeline's waker socket pair: {0}")]
-    Waker(String),
+    #[error(transparent)]
+    Waker(#[from] WakerError),
     /// The OS refused `SCHED_FIFO` for the IPC thread.
     #[error(
         "config key `threads.ipc_realtime_priority` = {priority}: the OS refused SCHED_FIFO for \
@@ -183,180 +147,22 @@ pub enum ServeError {
     /// A branch or the join stage failed to start or warm up.
     #[error(transparent)]
     WarmUp(#[from] StageWarmUpError),
-    /// The iceoryx2 wait set failed while serving.
-    #[error("the wait set failed: {0}")]
-    WaitSet(String),
-    /// A pipeline thread ended unexpectedly.
+    /// A pipeline thread could not be started, or ended before it was warm.
     #[error("pipeline thread {0} stopped unexpectedly")]
     PipelineStopped(&'static str),
-    /// A pipeline thread panicked outside a network call.
-    #[error("pipeline thread {0} panicked")]
-    PipelinePanicked(String),
+    /// The IPC thread's loop stopped serving.
+    #[error(transparent)]
+    Serving(#[from] ServingError),
 }
 
 impl ServeError {
     /// The exit code this error ends the process with.
     pub fn exit_code(&self) -> DaemonExitCode {
         match self {
-            ServeError::WaitSet(_)
-            | ServeError::PipelineStopped(_)
-            | ServeError::PipelinePanicked(_) => DaemonExitCode::Runtime,
+            ServeError::PipelineStopped(_) | ServeError::Serving(_) => DaemonExitCode::Runtime,
             _ => DaemonExitCode::Startup,
         }
     }
-}
-
-/// Where a camera's image lies in the frame payload and how its bytes encode pixels (checked
-/// by `FramePairHeader::validate`).
-#[derive(Clone, Debug)]
-pub struct ImagePlacement {
-    /// The pixel format.
-    pub format: PixelFormat,
-    /// Byte range of the image in the payload (every plane, for NV12).
-    pub byte_range: std::ops::Range<usize>,
-    /// Bytes between rows.
-    pub row_stride: usize,
-    /// Pixels.
-    pub width: usize,
-    /// Pixels.
-    pub height: usize,
-}
-
-impl From<&ValidatedImage> for ImagePlacement {
-    fn from(image: &ValidatedImage) -> ImagePlacement {
-        ImagePlacement {
-            format: image.format(),
-            byte_range: image.byte_range(),
-            row_stride: image.row_stride(),
-            width: image.width(),
-            height: image.height(),
-        }
-    }
-}
-
-/// Work for one branch thread. With a plain segmentation file the jobs of a branch alternate
-/// `Forward`, then `WriteLabels` or `Discard`, for the same slot; with a dual-camera model a
-/// branch only gets `Forward` (the join stage writes the labels).
-#[derive(Debug)]
-pub enum BranchJob {
-    /// Run the branch's network on the pair in `slot`.
-    Forward {
-        /// In-flight slot of the pair.
-        slot: usize,
-        /// The pair's payload.
-        frame: FrameBytes,
-        /// Both cameras' images in it, in [`CameraId`] order (the CAM-60 branch of a dual
-        /// model reads the CAM-120 image too).
-        images: [ImagePlacement; 2],
-    },
-    /// Write the labels of the last `Forward` into the loaned sample (plain segmentation files).
-    WriteLabels {
-        /// In-flight slot of the pair.
-        slot: usize,
-        /// The loaned label sample's payload.
-        labels: LabelBuffer,
-    },
-    /// No label sample could be loaned: report the pair done without labels (plain
-    /// segmentation files).
-    Discard {
-        /// In-flight slot of the pair.
-        slot: usize,
-    },
-}
-
-/// Why a camera's map of a pair was not written.
-#[derive(Debug)]
-pub enum BranchFailure {
-    /// The image does not fit its bytes (ruled out by validation).
-    Image(crate::engine::ImageViewError),
-    /// The engine refused the image or the label buffer.
-    Segment(SegmentError),
-    /// The IPC thread could not loan a label sample.
-    Discarded,
-    /// The network call panicked (an engine bug); the branch planned a fresh workspace.
-    Panicked(String),
-    /// The other camera's branch failed, so the pair could not be joined.
-    OtherBranchFailed(CameraId),
-    /// The join stage panicked (an engine bug); it planned a fresh workspace.
-    JoinPanicked(String),
-}
-
-impl std::fmt::Display for BranchFailure {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            BranchFailure::Image(err) => write!(f, "{err}"),
-            BranchFailure::Segment(err) => write!(f, "{err}"),
-            BranchFailure::Discarded => f.write_str("no label sample"),
-            BranchFailure::Panicked(message) => write!(f, "the branch panicked: {message}"),
-            BranchFailure::OtherBranchFailed(camera) => {
-                write!(f, "the {camera} branch failed, so the pair was not joined")
-            }
-            BranchFailure::JoinPanicked(message) => {
-                write!(f, "the join stage panicked: {message}")
-            }
-        }
-    }
-}
-
-/// A dual-camera branch's workspace, travelling with its report to the join stage and back to
-/// its branch once the join has read it.
-#[derive(Debug)]
-pub enum BranchWorkspace {
-    /// The CAM-120 branch's.
-    Cam120(Box<Cam120Workspace>),
-    /// The CAM-60 branch's.
-    Cam60(Box<Cam60Workspace>),
-}
-
-/// A branch finished its part of a pair.
-#[derive(Debug)]
-pub struct BranchReport {
-    /// In-flight slot of the pair.
-    pub slot: usize,
-    /// Which branch.
-    pub camera: CameraId,
-    /// `CLOCK_MONOTONIC` ns when the branch started the network on the pair.
-    pub inference_start_ns: u64,
-    /// `CLOCK_MONOTONIC` ns when the branch's network finished on the pair.
-    pub branch_end_ns: u64,
-    /// Whether the branch's part succeeded (for plain segmentation files: the labels were
-    /// written; for dual models: the branch's network ran).
-    pub result: Result<(), BranchFailure>,
-    /// Dual models: the workspace holding the branch's results, for the join stage (`None`
-    /// for plain segmentation files, and in a [`PairDone`]: the join stage returned it).
-    pub workspace: Option<BranchWorkspace>,
-}
-
-/// What the join stage receives: branch reports, and (dual models) the pair's label buffers.
-#[derive(Debug)]
-pub enum JoinInput {
-    /// A branch finished its part of a pair.
-    Report(BranchReport),
-    /// The loaned label samples of the pair in `slot`, in [`CameraId`] order, for the join
-    /// stage to write (dual models).
-    Labels {
-        /// In-flight slot of the pair.
-        slot: usize,
-        /// The loaned samples' payloads.
-        labels: [LabelBuffer; 2],
-    },
-    /// No label samples could be loaned for the pair in `slot` (dual models).
-    Discard {
-        /// In-flight slot of the pair.
-        slot: usize,
-    },
-}
-
-/// The join stage finished a pair: both branches' reports, in [`CameraId`] order.
-#[derive(Debug)]
-pub struct PairDone {
-    /// In-flight slot of the pair.
-    pub slot: usize,
-    /// The branches' reports, each `result` saying whether its camera's labels were written.
-    pub reports: [BranchReport; 2],
-    /// `CLOCK_MONOTONIC` ns when sharing and fusion were done (dual models; `None` for plain
-    /// segmentation files, whose join shares nothing).
-    pub join_end_ns: Option<u64>,
 }
 
 /// A branch or the join stage could not start.
@@ -462,50 +268,6 @@ impl ServedModel {
     }
 }
 
-/// Raised when a pipeline thread unwinds: each thread holds a [`PipelineAlarmGuard`], and the
-/// IPC thread checks the alarm every time it wakes (at least every 100 ms).
-#[derive(Clone, Debug, Default)]
-pub struct PipelineAlarm(Arc<std::sync::Mutex<Option<String>>>);
-
-impl PipelineAlarm {
-    /// The name of the first thread that panicked, if any did.
-    pub fn raised(&self) -> Option<String> {
-        self.0
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .clone()
-    }
-
-    /// A guard for the calling thread, named `thread` in the alarm.
-    pub fn guard(&self, thread: &'static str) -> PipelineAlarmGuard {
-        PipelineAlarmGuard {
-            alarm: self.clone(),
-            thread,
-        }
-    }
-}
-
-/// Raises its [`PipelineAlarm`] when dropped during a panic.
-#[derive(Debug)]
-pub struct PipelineAlarmGuard {
-    alarm: PipelineAlarm,
-    thread: &'static str,
-}
-
-impl Drop for PipelineAlarmGuard {
-    fn drop(&mut self) {
-        if std::thread::panicking() {
-            tracing::error!(thread = self.thread, "pipeline thread panicked");
-            let mut raised = self
-                .alarm
-                .0
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner);
-            raised.get_or_insert_with(|| self.thread.to_owned());
-        }
-    }
-}
-
 /// The first 8 bytes (little-endian) of the SHA-256 of the weights file: the `model_id` of every
 /// label map.
 pub fn model_id(weights: &[u8]) -> u64 {
@@ -571,19 +333,8 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
     }
     drop(file);
 
-    let iceoryx2_config = ipc::iceoryx2_config(&config.prefix)?;
-    let removed = ipc::remove_dead_nodes(&iceoryx2_config);
-    if removed > 0 {
-        tracing::info!(removed, "removed the resources of dead iceoryx2 nodes");
-    }
-    let needed = ipc::shm_bytes_needed(config);
-    let available = ipc::check_shm_capacity(Path::new("/dev/shm"), needed)?;
-    tracing::info!(needed, available, "shared memory capacity checked");
-
-    let node = ipc::create_node(&iceoryx2_config)?;
-    let ports = DaemonPorts::open(&node, config)?;
-    let (waker_tx, waker_rx) =
-        StreamingSocket::create_pair().map_err(|err| ServeError::Waker(format!("{err:?}")))?;
+    let node = DaemonNode::open(config)?;
+    let (waker_tx, waker_rx) = ipc::waker_pair()?;
 
     let (job_tx_120, job_rx_120) = bounded::<BranchJob>(PAIRS_IN_FLIGHT);
     let (job_tx_60, job_rx_60) = bounded::<BranchJob>(PAIRS_IN_FLIGHT);
@@ -654,7 +405,7 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
             }
         };
         drop(ready_tx);
-        ports.warm_up_label_pages();
+        node.ports().warm_up_label_pages();
         for _ in 0..stages {
             match ready_rx.recv() {
                 Ok(Ok(stage)) => tracing::debug!(stage, "warmed up"),
@@ -665,8 +416,7 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
         let labels_to_join = matches!(model, ServedModel::Dual(_)).then_some(join_tx);
         let result = ipc::serve(ipc::ServeContext {
             config,
-            iceoryx2_config: &iceoryx2_config,
-            ports: &ports,
+            node: &node,
             model_id,
             mode,
             shutdown,
@@ -675,7 +425,8 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
             labels_to_join,
             done: done_rx,
             alarm: &alarm,
-        });
+        })
+        .map_err(ServeError::from);
         // Dropping the context's senders (in `serve`) ended the branches, then the join stage.
         // A thread that panicked was reported through the alarm; joining it here keeps the
         // scope from re-raising the panic, so the exit code stays the typed one.
@@ -769,7 +520,7 @@ struct DualStages<'a> {
     join_tx: Sender<JoinInput>,
     join_rx: Receiver<JoinInput>,
     done: Sender<PairDone>,
-    waker: StreamingSocket,
+    waker: PairWaker,
     ready: Sender<Result<&'static str, StageWarmUpError>>,
 }
 

@@ -235,6 +235,16 @@ fn print_report(report: &BenchReport) {
         ),
         None => println!("{:<22} no pairs ({} wait)", "receive CPU", report.wait),
     }
+    if let Some([first, middle, last]) = report.latency_p50_by_third_us() {
+        println!(
+            "{:<22} {:>9.1} {:>9.1} {:>9.1} ms (p50 of each third of the run: growth {:.2}×)",
+            "latency by third",
+            first / 1000.0,
+            middle / 1000.0,
+            last / 1000.0,
+            last / first
+        );
+    }
     println!(
         "mode {}  sent {}  received {}  dropped {}  throughput {:.2} pairs/s{}",
         if report.mode.is_empty() {

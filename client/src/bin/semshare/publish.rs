@@ -59,8 +59,8 @@ pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Resu
         };
         let daemon_text = daemon.map_or(String::from("daemon: no heartbeat"), |h| {
             format!(
-                "daemon: processed {} dropped {} rejected {}",
-                h.frames_processed, h.frames_dropped_stale, h.frames_rejected
+                "daemon: processed {} dropped {} rejected {} failed {}",
+                h.frames_processed, h.frames_dropped_stale, h.frames_rejected, h.frames_failed
             )
         });
         line.show(

@@ -1,0 +1,325 @@
+//! What the IPC thread and the pipeline threads hand each other: the leaf module that
+//! [`crate::ipc`] and [`crate::pipeline`] both import, and that imports neither.
+//!
+//! - [`FrameBytes`] and [`LabelBuffer`]: `Send` handles to bytes inside samples that the IPC
+//!   thread owns. iceoryx2's samples of `ipc::Service` cannot leave the thread of their node,
+//!   but the bytes they point at are plain shared memory. The IPC thread keeps each sample
+//!   alive and untouched while a branch thread reads (a frame) or writes (a label map) through
+//!   one of these handles, and takes the sample back only after the pipeline reported that
+//!   frame pair done.
+//! - The messages: [`BranchJob`] (IPC → branch), [`JoinInput`] (branch or IPC → join),
+//!   [`PairDone`] (join → IPC), drawn in [`crate::pipeline`]'s module documentation.
+//! - [`Shutdown`] (a stop request) and [`PipelineAlarm`] (a pipeline thread panicked), which
+//!   every thread of the daemon reads.
+//!
+//! The waker that tells the IPC thread's wait set a [`PairDone`] is queued is iceoryx2 code,
+//! and lives in [`crate::ipc`] ([`crate::ipc::PairWaker`]).
+
+use std::mem::MaybeUninit;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use semshare_proto::{CameraId, PixelFormat, ValidatedImage};
+
+use crate::engine::ImageViewError;
+use crate::model::dual::{Cam60Workspace, Cam120Workspace};
+use crate::model::lraspp::SegmentError;
+
+/// A read-only view of a frame pair's payload, handed from the IPC thread to the branch threads.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameBytes {
+    ptr: *const u8,
+    len: usize,
+}
+
+// SAFETY: a `FrameBytes` is only made by `FrameBytes::new` from a received frame sample, which the
+// IPC thread keeps alive (in its in-flight table) and never mutates until every thread holding a
+// copy of this handle has reported the frame pair done through the pipeline's channels; the
+// bytes are only read, so shared reads from several threads are sound.
+unsafe impl Send for FrameBytes {}
+
+impl FrameBytes {
+    /// A handle to `payload`.
+    ///
+    /// # Safety
+    /// `payload` must stay valid, unmoved and unmodified until the last copy of the handle
+    /// (and every slice made from it) is gone.
+    pub unsafe fn new(payload: &[u8]) -> FrameBytes {
+        FrameBytes {
+            ptr: payload.as_ptr(),
+            len: payload.len(),
+        }
+    }
+
+    /// The payload's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        // SAFETY: `new`'s contract keeps `ptr..ptr + len` valid and unmodified while the handle
+        // lives; the slice borrows the handle, so it cannot outlive it.
+        unsafe { std::slice::from_raw_parts(self.ptr, self.len) }
+    }
+}
+
+/// A writable view of a loaned label-map sample's payload, handed to exactly one branch thread.
+#[derive(Debug)]
+pub struct LabelBuffer {
+    ptr: *mut u8,
+    len: usize,
+}
+
+// SAFETY: a `LabelBuffer` is only made by `LabelBuffer::new` from a loaned label sample that the
+// IPC thread keeps alive and does not touch until the branch owning this (non-`Clone`) handle
+// has written it and reported the frame pair done; exactly one thread accesses the bytes at a
+// time, and the channel hand-over orders the accesses.
+unsafe impl Send for LabelBuffer {}
+
+impl LabelBuffer {
+    /// A handle to `payload`.
+    ///
+    /// # Safety
+    /// `payload` must stay valid and unmoved, and nothing else may read or write it, until the
+    /// handle is dropped.
+    pub unsafe fn new(payload: &mut [MaybeUninit<u8>]) -> LabelBuffer {
+        LabelBuffer {
+            ptr: payload.as_mut_ptr().cast(),
+            len: payload.len(),
+        }
+    }
+
+    /// The bytes, to be overwritten entirely.
+    pub fn bytes_mut(&mut self) -> &mut [u8] {
+        // SAFETY: `new`'s contract gives this handle exclusive access to `ptr..ptr + len`. The
+        // bytes live in an `mmap`ed shared-memory segment: the kernel filled them (with zeros
+        // or with earlier samples), so they are initialised memory to the compiler, and every
+        // bit pattern is a valid `u8`.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr, self.len) }
+    }
+}
+
+/// Frame pairs in the pipeline at once: one in the join stage while the next is in the
+/// branches. Equal to the frames service's `subscriber_max_borrowed_samples`.
+pub const PAIRS_IN_FLIGHT: usize = 2;
+
+/// A request that the daemon stop, shared between the signal handler (or a test) and [`run`].
+/// The first request drains the pair in flight and returns; the binary exits at once on a second
+/// signal.
+#[derive(Clone, Debug, Default)]
+pub struct Shutdown(Arc<AtomicBool>);
+
+impl Shutdown {
+    /// A handle nobody has requested yet.
+    pub fn new() -> Shutdown {
+        Shutdown::default()
+    }
+
+    /// Asks the daemon to drain and stop.
+    pub fn request(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether a stop was requested.
+    pub fn is_requested(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+
+    /// The flag itself, for a signal handler to set.
+    pub fn flag(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.0)
+    }
+}
+
+/// Where a camera's image lies in the frame payload and how its bytes encode pixels (checked
+/// by `FramePairHeader::validate`).
+#[derive(Clone, Debug)]
+pub struct ImagePlacement {
+    /// The pixel format.
+    pub format: PixelFormat,
+    /// Byte range of the image in the payload (every plane, for NV12).
+    pub byte_range: std::ops::Range<usize>,
+    /// Bytes between rows.
+    pub row_stride: usize,
+    /// Pixels.
+    pub width: usize,
+    /// Pixels.
+    pub height: usize,
+}
+
+impl From<&ValidatedImage> for ImagePlacement {
+    fn from(image: &ValidatedImage) -> ImagePlacement {
+        ImagePlacement {
+            format: image.format(),
+            byte_range: image.byte_range(),
+            row_stride: image.row_stride(),
+            width: image.width(),
+            height: image.height(),
+        }
+    }
+}
+
+/// Work for one branch thread. With a plain segmentation file the jobs of a branch alternate
+/// `Forward`, then `WriteLabels` or `Discard`, for the same slot; with a dual-camera model a
+/// branch only gets `Forward` (the join stage writes the labels).
+#[derive(Debug)]
+pub enum BranchJob {
+    /// Run the branch's network on the pair in `slot`.
+    Forward {
+        /// In-flight slot of the pair.
+        slot: usize,
+        /// The pair's payload.
+        frame: FrameBytes,
+        /// Both cameras' images in it, in [`CameraId`] order (the CAM-60 branch of a dual
+        /// model reads the CAM-120 image too).
+        images: [ImagePlacement; 2],
+    },
+    /// Write the labels of the last `Forward` into the loaned sample (plain segmentation files).
+    WriteLabels {
+        /// In-flight slot of the pair.
+        slot: usize,
+        /// The loaned label sample's payload.
+        labels: LabelBuffer,
+    },
+    /// No label sample could be loaned: report the pair done without labels (plain
+    /// segmentation files).
+    Discard {
+        /// In-flight slot of the pair.
+        slot: usize,
+    },
+}
+
+/// Why a camera's map of a pair was not written.
+#[derive(Debug)]
+pub enum BranchFailure {
+    /// The image does not fit its bytes (ruled out by validation).
+    Image(ImageViewError),
+    /// The engine refused the image or the label buffer.
+    Segment(SegmentError),
+    /// The IPC thread could not loan a label sample.
+    Discarded,
+    /// The network call panicked (an engine bug); the branch planned a fresh workspace.
+    Panicked(String),
+    /// The other camera's branch failed, so the pair could not be joined.
+    OtherBranchFailed(CameraId),
+    /// The join stage panicked (an engine bug); it planned a fresh workspace.
+    JoinPanicked(String),
+}
+
+impl std::fmt::Display for BranchFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            BranchFailure::Image(err) => write!(f, "{err}"),
+            BranchFailure::Segment(err) => write!(f, "{err}"),
+            BranchFailure::Discarded => f.write_str("no label sample"),
+            BranchFailure::Panicked(message) => write!(f, "the branch panicked: {message}"),
+            BranchFailure::OtherBranchFailed(camera) => {
+                write!(f, "the {camera} branch failed, so the pair was not joined")
+            }
+            BranchFailure::JoinPanicked(message) => {
+                write!(f, "the join stage panicked: {message}")
+            }
+        }
+    }
+}
+
+/// A dual-camera branch's workspace, travelling with its report to the join stage and back to
+/// its branch once the join has read it.
+#[derive(Debug)]
+pub enum BranchWorkspace {
+    /// The CAM-120 branch's.
+    Cam120(Box<Cam120Workspace>),
+    /// The CAM-60 branch's.
+    Cam60(Box<Cam60Workspace>),
+}
+
+/// A branch finished its part of a pair.
+#[derive(Debug)]
+pub struct BranchReport {
+    /// In-flight slot of the pair.
+    pub slot: usize,
+    /// Which branch.
+    pub camera: CameraId,
+    /// `CLOCK_MONOTONIC` ns when the branch started the network on the pair.
+    pub inference_start_ns: u64,
+    /// `CLOCK_MONOTONIC` ns when the branch's network finished on the pair.
+    pub branch_end_ns: u64,
+    /// Whether the branch's part succeeded (for plain segmentation files: the labels were
+    /// written; for dual models: the branch's network ran).
+    pub result: Result<(), BranchFailure>,
+    /// Dual models: the workspace holding the branch's results, for the join stage (`None`
+    /// for plain segmentation files, and in a [`PairDone`]: the join stage returned it).
+    pub workspace: Option<BranchWorkspace>,
+}
+
+/// What the join stage receives: branch reports, and (dual models) the pair's label buffers.
+#[derive(Debug)]
+pub enum JoinInput {
+    /// A branch finished its part of a pair.
+    Report(BranchReport),
+    /// The loaned label samples of the pair in `slot`, in [`CameraId`] order, for the join
+    /// stage to write (dual models).
+    Labels {
+        /// In-flight slot of the pair.
+        slot: usize,
+        /// The loaned samples' payloads.
+        labels: [LabelBuffer; 2],
+    },
+    /// No label samples could be loaned for the pair in `slot` (dual models).
+    Discard {
+        /// In-flight slot of the pair.
+        slot: usize,
+    },
+}
+
+/// The join stage finished a pair: both branches' reports, in [`CameraId`] order.
+#[derive(Debug)]
+pub struct PairDone {
+    /// In-flight slot of the pair.
+    pub slot: usize,
+    /// The branches' reports, each `result` saying whether its camera's labels were written.
+    pub reports: [BranchReport; 2],
+    /// `CLOCK_MONOTONIC` ns when sharing and fusion were done (dual models; `None` for plain
+    /// segmentation files, whose join shares nothing).
+    pub join_end_ns: Option<u64>,
+}
+
+/// Raised when a pipeline thread unwinds: each thread holds a [`PipelineAlarmGuard`], and the
+/// IPC thread checks the alarm every time it wakes (at least every 100 ms).
+#[derive(Clone, Debug, Default)]
+pub struct PipelineAlarm(Arc<std::sync::Mutex<Option<String>>>);
+
+impl PipelineAlarm {
+    /// The name of the first thread that panicked, if any did.
+    pub fn raised(&self) -> Option<String> {
+        self.0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
+    }
+
+    /// A guard for the calling thread, named `thread` in the alarm.
+    pub fn guard(&self, thread: &'static str) -> PipelineAlarmGuard {
+        PipelineAlarmGuard {
+            alarm: self.clone(),
+            thread,
+        }
+    }
+}
+
+/// Raises its [`PipelineAlarm`] when dropped during a panic.
+#[derive(Debug)]
+pub struct PipelineAlarmGuard {
+    alarm: PipelineAlarm,
+    thread: &'static str,
+}
+
+impl Drop for PipelineAlarmGuard {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            tracing::error!(thread = self.thread, "pipeline thread panicked");
+            let mut raised = self
+                .alarm
+                .0
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            raised.get_or_insert_with(|| self.thread.to_owned());
+        }
+    }
+}
