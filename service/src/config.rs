@@ -64,6 +64,14 @@ pub struct ServeConfig {
     /// `None` (0, the default): the normal time-sharing policy. Needs `CAP_SYS_NICE` or an
     /// `RLIMIT_RTPRIO` that allows it; the daemon refuses to start when the OS says no.
     pub ipc_realtime_priority: Option<u8>,
+    /// The most bytes the daemon may plan at startup (`limits.memory_mib`; `None` for 0: what
+    /// the host has, its `MemAvailable`).
+    pub memory_limit: Option<u64>,
+    /// The CPUs the IPC thread may run on (`threads.affinity.ipc`); empty: any the process may.
+    pub ipc_cpus: Vec<usize>,
+    /// The CPUs every engine thread may run on (`threads.affinity.engine`; of the shared pool
+    /// or of each stage's own); empty: any the process may.
+    pub engine_cpus: Vec<usize>,
 }
 
 /// How the stages of a pair share the cores (`threads.schedule`; `service/README.md` draws
@@ -404,6 +412,55 @@ impl<'a> Section<'a> {
         }
     }
 
+    /// An array of CPU numbers, each one this process may run on (its affinity mask), without
+    /// repeats; missing means `[]`.
+    fn cpu_list(&self, name: &str) -> Result<Vec<usize>, ConfigLoadError> {
+        let items = match self.table.get(name) {
+            None => return Ok(Vec::new()),
+            Some(toml::Value::Array(items)) => items,
+            Some(_) => {
+                return Err(ConfigLoadError::WrongType {
+                    key: self.key(name),
+                    expected: "an array of CPU numbers",
+                });
+            }
+        };
+        let allowed = crate::cpus::allowed_cpus().map_err(|err| ConfigLoadError::Invalid {
+            key: self.key(name),
+            reason: format!("the OS does not say which CPUs this process may use: {err}"),
+        })?;
+        let mut cpus = Vec::with_capacity(items.len());
+        for item in items {
+            let cpu = match item {
+                toml::Value::Integer(cpu) => usize::try_from(*cpu).ok(),
+                _ => None,
+            };
+            let Some(cpu) = cpu else {
+                return Err(ConfigLoadError::WrongType {
+                    key: self.key(name),
+                    expected: "an array of CPU numbers",
+                });
+            };
+            if !allowed.contains(&cpu) {
+                return Err(ConfigLoadError::Invalid {
+                    key: self.key(name),
+                    reason: format!(
+                        "CPU {cpu} is not one this process may run on ({})",
+                        cpu_ranges(&allowed)
+                    ),
+                });
+            }
+            if cpus.contains(&cpu) {
+                return Err(ConfigLoadError::Invalid {
+                    key: self.key(name),
+                    reason: format!("CPU {cpu} is listed twice"),
+                });
+            }
+            cpus.push(cpu);
+        }
+        Ok(cpus)
+    }
+
     fn size(&self) -> Result<(u32, u32), ConfigLoadError> {
         self.allow_only(&["width", "height"])?;
         self.dimensions()
@@ -445,7 +502,7 @@ fn from_table(
         path: String::new(),
         table,
     };
-    root.allow_only(&["rig", "model", "inference", "ipc", "threads"])?;
+    root.allow_only(&["rig", "model", "inference", "ipc", "threads", "limits"])?;
 
     let rig = root.required_table("rig")?;
     rig.allow_only(&["name", "cam120", "cam60", "extrinsics"])?;
@@ -528,6 +585,13 @@ fn from_table(
             reason: format!("{err}"),
         })?;
 
+    let limits = root.required_table("limits")?;
+    limits.allow_only(&["memory_mib"])?;
+    let memory_limit = match limits.required_integer("memory_mib", 0, 1 << 40)? {
+        0 => None,
+        mib => Some((mib as u64) << 20),
+    };
+
     let threads = root.required_table("threads")?;
     threads.allow_only(&[
         "schedule",
@@ -537,7 +601,15 @@ fn from_table(
         "join",
         "engine_nice",
         "ipc_realtime_priority",
+        "affinity",
     ])?;
+    let (ipc_cpus, engine_cpus) = match threads.table("affinity")? {
+        Some(affinity) => {
+            affinity.allow_only(&["ipc", "engine"])?;
+            (affinity.cpu_list("ipc")?, affinity.cpu_list("engine")?)
+        }
+        None => (Vec::new(), Vec::new()),
+    };
     let schedule = match threads.required_string("schedule")? {
         "shared" => Schedule::Shared,
         "per-branch" => Schedule::PerBranch,
@@ -557,7 +629,13 @@ fn from_table(
         }
     };
     let engine_threads = match threads.table.get("engine") {
-        Some(toml::Value::String(all)) if all == "all" => available_cpus(),
+        Some(toml::Value::String(all)) if all == "all" => {
+            if engine_cpus.is_empty() {
+                available_cpus()
+            } else {
+                engine_cpus.len()
+            }
+        }
         Some(toml::Value::Integer(_)) => {
             threads.required_integer("engine", 1, MAX_THREADS)? as usize
         }
@@ -600,7 +678,31 @@ fn from_table(
         join_threads,
         engine_nice,
         ipc_realtime_priority,
+        memory_limit,
+        ipc_cpus,
+        engine_cpus,
     })
+}
+
+/// `0-3, 6` for CPUs 0, 1, 2, 3 and 6 (sorted).
+fn cpu_ranges(cpus: &[usize]) -> String {
+    let mut ranges: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < cpus.len() {
+        let start = cpus[i];
+        let mut end = start;
+        while i + 1 < cpus.len() && cpus[i + 1] == end + 1 {
+            i += 1;
+            end = cpus[i];
+        }
+        ranges.push(if start == end {
+            start.to_string()
+        } else {
+            format!("{start}-{end}")
+        });
+        i += 1;
+    }
+    ranges.join(", ")
 }
 
 /// The CPUs this process may run on (its affinity mask; 1 if the OS cannot say).
@@ -714,6 +816,46 @@ mod tests {
             error("[threads]\nipc_realtime_priority = 100")
                 .contains("`threads.ipc_realtime_priority`")
         );
+    }
+
+    #[test]
+    fn the_memory_limit_is_in_mib_and_zero_means_the_host() {
+        let config = ServeConfig::from_toml_str("", None).unwrap();
+        assert_eq!(config.memory_limit, None);
+        let config = ServeConfig::from_toml_str("[limits]\nmemory_mib = 512", None).unwrap();
+        assert_eq!(config.memory_limit, Some(512 << 20));
+        assert!(error("[limits]\nmemory_mib = -1").contains("`limits.memory_mib`"));
+        assert!(error("[limits]\nmemory = 1").contains("limits.memory"));
+    }
+
+    #[test]
+    fn affinity_lists_cpus_the_process_may_use() {
+        let config = ServeConfig::from_toml_str("", None).unwrap();
+        assert!(config.ipc_cpus.is_empty() && config.engine_cpus.is_empty());
+        let allowed = crate::cpus::allowed_cpus().unwrap();
+        let first = allowed[0];
+        let config = ServeConfig::from_toml_str(
+            &format!("[threads.affinity]\nipc = [{first}]\nengine = [{first}]"),
+            None,
+        )
+        .unwrap();
+        assert_eq!(
+            (config.ipc_cpus, config.engine_cpus),
+            (vec![first], vec![first])
+        );
+        assert_eq!(config.engine_threads, 1, "\"all\" = the engine's CPUs");
+        let message = error("[threads.affinity]\nengine = [4096]");
+        assert!(
+            message.contains("`threads.affinity.engine`")
+                && message.contains("CPU 4096 is not one this process may run on"),
+            "{message}"
+        );
+        let twice = format!("[threads.affinity]\nipc = [{first}, {first}]");
+        assert!(error(&twice).contains("listed twice"));
+        assert!(error("[threads.affinity]\nipc = 0").contains("an array of CPU numbers"));
+        assert!(error("[threads.affinity]\nipc = [-1]").contains("an array of CPU numbers"));
+        assert!(error("[threads.affinity]\ncores = []").contains("threads.affinity.cores"));
+        assert_eq!(cpu_ranges(&[0, 1, 2, 3, 6, 8, 9]), "0-3, 6, 8-9");
     }
 
     #[test]

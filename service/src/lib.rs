@@ -10,10 +10,12 @@
 //! - [`pipeline`]: `semshared serve`: startup, branch threads, join stage, shutdown.
 
 pub mod config;
+pub mod cpus;
 pub mod engine;
 pub mod flo;
 pub mod handoff;
 pub mod image;
 pub mod ipc;
+pub mod memory;
 pub mod model;
 pub mod pipeline;

@@ -60,3 +60,21 @@ fn a_bad_config_exits_with_the_config_code_naming_the_key() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("`rig.colour`"), "{stderr}");
 }
+
+#[test]
+fn a_config_over_the_memory_limit_is_refused_before_it_allocates_naming_both_numbers() {
+    let prefix = unique_prefix("memlimit");
+    let text = format!(
+        "{}[limits]\nmemory_mib = 1\n",
+        config_text(&prefix, "memlimit", 1000)
+    );
+    let (status, stderr) = serve_until_exit(&prefix, &text);
+    assert_eq!(status.code(), Some(3), "{stderr}");
+    assert!(
+        stderr.contains("the daemon needs about")
+            && stderr.contains("MiB of engine workspaces")
+            && stderr.contains("more than `limits.memory_mib` allows: 1 MiB"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains(" ready"), "{stderr}");
+}

@@ -2,8 +2,8 @@
 //! go on without a restart, and nobody cleans `/dev/shm` by hand.
 
 use semshare_system_tests::{
-    Daemon, DaemonConfig, SensorOptions, ShmPrefix, start_planner, start_planner_holding,
-    start_sensor, wait_for_pair, wait_for_published,
+    Daemon, DaemonConfig, SensorOptions, ShmPrefix, semshare_bin, semshared_bin, start_planner,
+    start_planner_holding, start_sensor, wait_for_pair, wait_for_published,
 };
 
 /// The daemon is still serving and stops cleanly: SIGTERM drains it and it exits 0.
@@ -84,4 +84,88 @@ fn a_restarted_daemon_serves_the_same_sensor_and_planner_processes() {
     wait_for_pair(&planner, |pair| pair.sequence >= first.sequence + 3);
     drop((sensor, planner));
     assert_stops_cleanly(daemon);
+}
+
+#[test]
+fn a_second_daemon_on_the_rig_names_the_first_and_semshare_status_shows_it() {
+    let prefix = ShmPrefix::new("second_daemon");
+    let rig = "seconddaemon";
+    let first = Daemon::start(&prefix, &DaemonConfig::new(rig));
+
+    let mut second = Daemon::spawn(&prefix, &DaemonConfig::new(rig));
+    let refusal = second
+        .process
+        .wait_for_log("another semshared already serves rig");
+    assert!(
+        refusal.contains(&format!("rig \"{rig}\" on prefix \"{}\"", prefix.as_str()))
+            && refusal.contains("semshare status"),
+        "{refusal}"
+    );
+    assert_eq!(
+        second.process.wait_exit().code(),
+        Some(3),
+        "a startup failure"
+    );
+
+    let status = |rig: &str| {
+        std::process::Command::new(semshare_bin())
+            .args(["status", "--prefix", prefix.as_str(), "--rig", rig])
+            .args(["--timeout", "3"])
+            .output()
+            .expect("semshare runs")
+    };
+    let shown = status(rig);
+    let text = String::from_utf8_lossy(&shown.stdout);
+    assert!(shown.status.success(), "{shown:?}");
+    assert!(
+        text.contains("mode baseline")
+            && text
+                .contains("pairs received 0 = processed 0 + rejected 0 + failed 0 + in flight 0"),
+        "{text}"
+    );
+    let nobody = status("nodaemon");
+    assert_eq!(nobody.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&nobody.stderr).contains("no daemon serves rig \"nodaemon\""),
+        "{nobody:?}"
+    );
+    assert_stops_cleanly(first);
+}
+
+#[test]
+fn semshared_cleanup_leaves_a_live_daemon_alone_and_removes_everything_a_killed_one_left() {
+    let prefix = ShmPrefix::new("cleanup");
+    let mut daemon = Daemon::start(&prefix, &DaemonConfig::new("cleanup"));
+    let cleanup = || {
+        let output = std::process::Command::new(semshared_bin())
+            .args(["cleanup", "--prefix", prefix.as_str()])
+            .output()
+            .expect("semshared runs");
+        assert!(output.status.success(), "{output:?}");
+        String::from_utf8_lossy(&output.stdout).into_owned()
+    };
+
+    let pid = daemon.process.pid();
+    let files = prefix.files();
+    let report = cleanup();
+    assert!(
+        report.contains(&format!(
+            "alive, left alone: node \"semshared\" of process {pid}"
+        )),
+        "{report}"
+    );
+    assert_eq!(
+        prefix.files().len(),
+        files.len(),
+        "a live daemon's files stay"
+    );
+
+    daemon.process.kill9();
+    let report = cleanup();
+    assert!(
+        report.contains("removed the resources of 1 dead node(s)")
+            && report.contains("no node is left on the prefix"),
+        "{report}"
+    );
+    assert_eq!(prefix.files(), Vec::<std::path::PathBuf>::new());
 }

@@ -20,6 +20,12 @@ use semshare_service::model::pwcnet::{self, PwcNet};
 use semshare_service::pipeline::{self, DaemonExitCode, Shutdown};
 use signal_hook::consts::{SIGINT, SIGTERM};
 
+/// Counts the bytes each thread requests, so that the daemon measures its workspaces before it
+/// plans them (`semshare_service::memory`).
+#[global_allocator]
+static ALLOCATOR: semshare_service::memory::MeteredAllocator =
+    semshare_service::memory::MeteredAllocator;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "semshared",
@@ -43,6 +49,17 @@ enum Command {
     /// Evaluate a model on an exported split (`semshare sim export`): per-class IoU of CAM-60,
     /// CAM-120 and CAM-120's overlap, pixel accuracy, flow end-point error, parameters, fps.
     Eval(eval::EvalArgs),
+    /// Remove what dead daemons, sensors and planners left in shared memory under a prefix:
+    /// their nodes' resources and, once no node is alive on the prefix, every file of it in
+    /// /dev/shm. Live nodes are listed and left alone.
+    Cleanup(CleanupArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct CleanupArgs {
+    /// iceoryx2 prefix to clean (the daemon's `ipc.prefix`).
+    #[arg(long, default_value = "iox2_")]
+    prefix: String,
 }
 
 #[derive(Debug, clap::Args)]
@@ -143,6 +160,7 @@ fn main() -> ExitCode {
         Command::Infer(args) => infer(&args),
         Command::Eval(args) => eval::eval(&args),
         Command::Serve(args) => return serve(&args),
+        Command::Cleanup(args) => cleanup(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -151,6 +169,35 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+fn cleanup(args: &CleanupArgs) -> anyhow::Result<()> {
+    let shm = std::path::Path::new("/dev/shm");
+    let report = semshare_service::ipc::cleanup(&args.prefix, shm)?;
+    println!(
+        "prefix {:?}: removed the resources of {} dead node(s)",
+        args.prefix, report.dead_nodes_removed
+    );
+    for (name, pid) in &report.alive {
+        println!("alive, left alone: node {name:?} of process {pid}");
+    }
+    if report.unknown > 0 {
+        println!(
+            "{} node(s) of unknown state (no permission, or inconsistent), left alone",
+            report.unknown
+        );
+    }
+    for path in &report.files_removed {
+        println!("removed {}", path.display());
+    }
+    if report.alive.is_empty() && report.unknown == 0 {
+        println!(
+            "no node is left on the prefix: {} file(s) removed from {}",
+            report.files_removed.len(),
+            shm.display()
+        );
+    }
+    Ok(())
 }
 
 fn serve(args: &ServeArgs) -> ExitCode {

@@ -13,10 +13,11 @@ mod waker;
 
 use std::mem::MaybeUninit;
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::event_id::EventId;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
@@ -63,6 +64,20 @@ pub enum IpcSetupError {
         /// iceoryx2's error.
         reason: String,
     },
+    /// A publisher the daemon must hold alone exists already: another daemon serves the rig.
+    #[error(
+        "another semshared already serves rig {rig:?} on prefix {prefix:?} (it holds the only \
+         publisher of {service}); stop it, or give this one another --rig or --prefix. \
+         `semshare status --prefix {prefix} --rig {rig}` shows the running daemon's heartbeat"
+    )]
+    AnotherDaemon {
+        /// The rig.
+        rig: String,
+        /// The iceoryx2 prefix.
+        prefix: String,
+        /// The service whose publisher is taken.
+        service: String,
+    },
     /// iceoryx2 refused to create a port.
     #[error("cannot create a {port} port on {service}: {reason}")]
     Port {
@@ -99,6 +114,68 @@ pub fn remove_dead_nodes(config: &Config) -> usize {
         tracing::warn!(?err, "cannot list iceoryx2 nodes");
     }
     removed
+}
+
+/// What [`cleanup`] found and did under one prefix.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Cleanup {
+    /// Dead nodes whose resources were removed.
+    pub dead_nodes_removed: usize,
+    /// Nodes still alive, as `(node name, process id)`: nothing of theirs was touched.
+    pub alive: Vec<(String, i32)>,
+    /// Nodes iceoryx2 could not classify (no permission, or inconsistent), left alone.
+    pub unknown: usize,
+    /// Files under the shared-memory directory removed because no node was left to use them
+    /// (the prefix's global management segment, a dead node's remains).
+    pub files_removed: Vec<std::path::PathBuf>,
+}
+
+/// `semshared cleanup`: removes the resources of every dead node under `prefix` (what a daemon
+/// does at startup), then, when no node is alive or unknown under it, every file of the prefix
+/// left in `shm_dir` (`/dev/shm`), such as the 16-byte global management segment iceoryx2 keeps
+/// after the last node exits. A process that opens the prefix during the cleanup is the one
+/// race: run it while nothing is starting on the prefix.
+pub fn cleanup(prefix: &str, shm_dir: &std::path::Path) -> Result<Cleanup, IpcSetupError> {
+    let config = iceoryx2_config(prefix)?;
+    let mut report = Cleanup {
+        dead_nodes_removed: remove_dead_nodes(&config),
+        ..Cleanup::default()
+    };
+    Node::<Ipc>::list(&config, |state| {
+        match state {
+            NodeState::Alive(view) => {
+                let (name, pid) = view.details().as_ref().map_or((String::new(), -1), |d| {
+                    (d.name().as_str().to_owned(), d.process_id().value())
+                });
+                report.alive.push((name, pid));
+            }
+            NodeState::Dead(_) | NodeState::Inaccessible(_) | NodeState::Undefined(_) => {
+                report.unknown += 1;
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|err| IpcSetupError::Node(format!("cannot list the nodes: {err:?}")))?;
+    if report.alive.is_empty() && report.unknown == 0 {
+        let entries = std::fs::read_dir(shm_dir).map_err(|err| {
+            IpcSetupError::Node(format!("cannot list {}: {err}", shm_dir.display()))
+        })?;
+        for entry in entries.flatten() {
+            let path = entry.path();
+            let ours = entry
+                .file_name()
+                .to_str()
+                .is_some_and(|n| n.starts_with(prefix));
+            if ours && entry.file_type().is_ok_and(|t| t.is_file()) {
+                match std::fs::remove_file(&path) {
+                    Ok(()) => report.files_removed.push(path),
+                    Err(err) => tracing::warn!(path = %path.display(), "cannot remove: {err}"),
+                }
+            }
+        }
+        report.files_removed.sort();
+    }
+    Ok(report)
 }
 
 /// The daemon's node. Its own signal handling is off: shutdown is injected by the caller.
@@ -201,6 +278,23 @@ fn service_error(service: &str, err: impl std::fmt::Debug) -> IpcSetupError {
     }
 }
 
+/// A publisher of a service only the daemon publishes on could not be made: with
+/// `ExceedsMaxSupportedPublishers` (each allows one) another daemon holds it.
+fn publisher_error(
+    config: &ServeConfig,
+    service: &str,
+    err: PublisherCreateError,
+) -> IpcSetupError {
+    match err {
+        PublisherCreateError::ExceedsMaxSupportedPublishers => IpcSetupError::AnotherDaemon {
+            rig: config.rig.as_str().to_owned(),
+            prefix: config.prefix.clone(),
+            service: service.to_owned(),
+        },
+        err => port_error("publisher", service, err),
+    }
+}
+
 fn port_error(port: &'static str, service: &str, err: impl std::fmt::Debug) -> IpcSetupError {
     IpcSetupError::Port {
         port,
@@ -282,7 +376,7 @@ impl DaemonPorts {
         .publisher_builder()
         .max_loaned_samples(HEARTBEAT_SERVICE.publisher_max_loaned_samples)
         .create()
-        .map_err(|err| port_error("publisher", &name, err))?;
+        .map_err(|err| publisher_error(config, &name, err))?;
         let name = rejected_frames_service_name(rig);
         let rejected = pub_sub_service!(
             node.service_builder(&service_name(&name)?)
@@ -293,7 +387,7 @@ impl DaemonPorts {
         .publisher_builder()
         .max_loaned_samples(REJECTED_FRAMES_SERVICE.publisher_max_loaned_samples)
         .create()
-        .map_err(|err| port_error("publisher", &name, err))?;
+        .map_err(|err| publisher_error(config, &name, err))?;
         let name = status_event_service_name(rig);
         let status_notifier = event_service(node, &name, STATUS_EVENT)?
             .notifier_builder()
@@ -330,7 +424,7 @@ impl DaemonPorts {
         .allocation_strategy(AllocationStrategy::Static)
         .max_loaned_samples(LABELS_SERVICE.publisher_max_loaned_samples)
         .create()
-        .map_err(|err| port_error("publisher", &name, err))?;
+        .map_err(|err| publisher_error(config, &name, err))?;
         let name = labels_event_service_name(&config.rig, camera);
         let notifier = event_service(node, &name, LABELS_EVENT)?
             .notifier_builder()

@@ -343,7 +343,7 @@ mod tests {
             camera: CameraId::Cam60,
             model: &model,
             isa: Isa::from_env().unwrap(),
-            pool: super::super::pools::engine_pool("test", "test", 1, 0).unwrap(),
+            pool: super::super::pools::engine_pool("test", "test", 1, 0, &[]).unwrap(),
             width: WIDTH,
             height: HEIGHT,
         })

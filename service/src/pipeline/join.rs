@@ -516,7 +516,7 @@ mod tests {
         let mut join = DualJoin::new(DualJoinSetup {
             model: &model,
             isa,
-            pool: super::super::pools::engine_pool("test", "join", 1, 0).unwrap(),
+            pool: super::super::pools::engine_pool("test", "join", 1, 0, &[]).unwrap(),
             geometry: &RigGeometry::AUTHORS,
             sizes: SIZES,
             free: [free120_tx, free60_tx],

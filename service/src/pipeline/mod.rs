@@ -49,6 +49,7 @@ use crate::handoff::{
     BranchJob, BranchWorkspace, JoinInput, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm,
 };
 use crate::ipc::{self, DaemonNode, IpcOpenError, PairWaker, ServingError, WakerError};
+use crate::memory::{self, MemoryBudget, MemoryBudgetError, Planned};
 use crate::model::dual::{DualMode, DualModel, DualModelLoadError};
 use crate::model::lraspp::SegmentError;
 use crate::model::rig::RigGeometryError;
@@ -144,6 +145,20 @@ pub enum ServeError {
         /// The OS's answer.
         source: std::io::Error,
     },
+    /// The OS refused to pin the IPC thread to the CPUs of `threads.affinity.ipc`.
+    #[error(
+        "config key `threads.affinity.ipc` = {cpus:?}: the OS refused to pin the IPC thread ({source})"
+    )]
+    Affinity {
+        /// The CPUs asked for.
+        cpus: Vec<usize>,
+        /// The OS's answer.
+        source: std::io::Error,
+    },
+    /// The shared memory and engine workspaces would exceed the host's memory or
+    /// `limits.memory_mib`.
+    #[error(transparent)]
+    Memory(#[from] MemoryBudgetError),
     /// A branch or the join stage failed to start or warm up.
     #[error(transparent)]
     WarmUp(#[from] StageWarmUpError),
@@ -332,6 +347,7 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
         ),
     }
     drop(file);
+    check_memory(&model, config)?;
 
     let node = DaemonNode::open(config)?;
     let (waker_tx, waker_rx) = ipc::waker_pair()?;
@@ -356,6 +372,15 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
         pools::set_realtime(priority)
             .map_err(|source| ServeError::RealtimePriority { priority, source })?;
         tracing::info!(priority, "IPC thread under SCHED_FIFO");
+    }
+    if !config.ipc_cpus.is_empty() {
+        crate::cpus::pin_current_thread(&config.ipc_cpus).map_err(|source| {
+            ServeError::Affinity {
+                cpus: config.ipc_cpus.clone(),
+                source,
+            }
+        })?;
+        tracing::info!(cpus = ?config.ipc_cpus, "IPC thread pinned");
     }
 
     let alarm = PipelineAlarm::default();
@@ -435,6 +460,40 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
         }
         result
     })
+}
+
+/// Refuses a config whose shared memory and engine workspaces exceed the host's `MemAvailable`
+/// or `limits.memory_mib`, before any of it is allocated ([`crate::memory`]).
+fn check_memory(model: &ServedModel, config: &ServeConfig) -> Result<(), ServeError> {
+    let planned = match model {
+        ServedModel::Segmentation(net) => Planned::Segmentation(net),
+        ServedModel::Dual(dual) => Planned::Dual(dual),
+    };
+    let budget = MemoryBudget::estimate(planned, config, ipc::shm_bytes_needed(config)).map_err(
+        |source| StageWarmUpError::Geometry {
+            stage: "memory budget",
+            source,
+        },
+    )?;
+    let available = memory::mem_available()
+        .inspect_err(|err| tracing::warn!("cannot read MemAvailable: {err}"))
+        .ok();
+    let needed = budget.check(config.cameras, available, config.memory_limit)?;
+    match budget.workspaces {
+        Some(workspaces) => tracing::info!(
+            needed_mib = needed >> 20,
+            shared_memory_mib = budget.shared_memory >> 20,
+            workspaces_mib = workspaces >> 20,
+            available_mib = available.map(|bytes| bytes >> 20),
+            limit_mib = config.memory_limit.map(|bytes| bytes >> 20),
+            "memory budget checked"
+        ),
+        None => tracing::info!(
+            shared_memory_mib = budget.shared_memory >> 20,
+            "memory budget: workspaces not measured (no metered allocator), shared memory checked"
+        ),
+    }
+    Ok(())
 }
 
 /// What the threads of a plain segmentation file run with.

@@ -31,10 +31,10 @@ pub struct StagePools {
 impl StagePools {
     /// The pools `config.schedule` asks for; `join` says whether the join stage computes.
     pub fn build(config: &ServeConfig, join: bool) -> Result<StagePools, StageWarmUpError> {
-        let nice = config.engine_nice;
+        let (nice, cpus) = (config.engine_nice, &config.engine_cpus);
         match config.schedule {
             Schedule::Shared => {
-                let pool = engine_pool("engine", "shared", config.engine_threads, nice)?;
+                let pool = engine_pool("engine", "shared", config.engine_threads, nice, cpus)?;
                 Ok(StagePools {
                     branches: [Arc::clone(&pool), Arc::clone(&pool)],
                     join: join.then_some(pool),
@@ -42,11 +42,17 @@ impl StagePools {
             }
             Schedule::PerBranch | Schedule::Serial => Ok(StagePools {
                 branches: [
-                    engine_pool("cam120 branch", "cam120", config.threads[0], nice)?,
-                    engine_pool("cam60 branch", "cam60", config.threads[1], nice)?,
+                    engine_pool("cam120 branch", "cam120", config.threads[0], nice, cpus)?,
+                    engine_pool("cam60 branch", "cam60", config.threads[1], nice, cpus)?,
                 ],
                 join: if join {
-                    Some(engine_pool("join", "join", config.join_threads, nice)?)
+                    Some(engine_pool(
+                        "join",
+                        "join",
+                        config.join_threads,
+                        nice,
+                        cpus,
+                    )?)
                 } else {
                     None
                 },
@@ -56,13 +62,16 @@ impl StagePools {
 }
 
 /// A pool of `threads` engine threads for `stage`, named `engine-{tag}-{i}`, each
-/// `nice` steps below the priority of the thread that builds it.
+/// `nice` steps below the priority of the thread that builds it and, unless `cpus` is empty,
+/// allowed on those CPUs only.
 pub fn engine_pool(
     stage: &'static str,
     tag: &'static str,
     threads: usize,
     nice: i32,
+    cpus: &[usize],
 ) -> Result<EnginePool, StageWarmUpError> {
+    let cpus: Arc<[usize]> = cpus.into();
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(move |i| format!("engine-{tag}-{i}"))
@@ -72,6 +81,14 @@ pub fn engine_pool(
                     thread = format_args!("engine-{tag}-{i}"),
                     nice,
                     "cannot lower the engine thread's priority (threads.engine_nice): {err}"
+                );
+            }
+            // The config loader checked that the process may use every CPU listed.
+            if let Err(err) = crate::cpus::pin_current_thread(&cpus) {
+                tracing::warn!(
+                    thread = format_args!("engine-{tag}-{i}"),
+                    cpus = ?cpus,
+                    "cannot pin the engine thread (threads.affinity.engine): {err}"
                 );
             }
         })
@@ -170,9 +187,23 @@ mod tests {
     use super::*;
 
     #[test]
+    fn engine_threads_run_on_the_engine_cpus_only() {
+        let allowed = crate::cpus::allowed_cpus().unwrap();
+        let last = *allowed.last().unwrap();
+        let pool = engine_pool("test", "pinned", 2, 0, &[last]).unwrap();
+        let masks = pool.broadcast(|_| crate::cpus::allowed_cpus().unwrap());
+        assert_eq!(masks, vec![vec![last]; 2]);
+        let free = engine_pool("test", "free", 1, 0, &[]).unwrap();
+        assert_eq!(
+            free.install(|| crate::cpus::allowed_cpus().unwrap()),
+            allowed
+        );
+    }
+
+    #[test]
     fn engine_threads_run_below_the_builders_priority() {
         let before = thread_nice().expect("Linux reports nice values");
-        let pool = engine_pool("test", "nice", 2, 3).unwrap();
+        let pool = engine_pool("test", "nice", 2, 3, &[]).unwrap();
         let nices: Vec<Option<i32>> = pool.broadcast(|_| thread_nice());
         assert_eq!(nices, vec![Some((before + 3).min(19)); 2]);
         assert_eq!(thread_nice(), Some(before), "the builder keeps its own");
@@ -185,7 +216,7 @@ mod tests {
     /// (generous) deadline instead of hanging.
     #[test]
     fn a_stage_uses_the_core_another_stage_leaves_idle() {
-        let pool = engine_pool("test", "steal", 2, 0).unwrap();
+        let pool = engine_pool("test", "steal", 2, 0, &[]).unwrap();
         let deadline = Instant::now() + Duration::from_secs(30);
         let seen_elsewhere = AtomicBool::new(false);
         let first_worker = std::sync::OnceLock::new();

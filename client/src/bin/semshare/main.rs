@@ -7,6 +7,7 @@ mod progress;
 mod publish;
 mod sim;
 mod source;
+mod status;
 mod watch;
 
 use std::path::PathBuf;
@@ -163,6 +164,15 @@ enum Command {
         #[arg(long, value_parser = parse_wait, default_value = "block")]
         wait: WaitStrategy,
     },
+    /// The daemon's latest heartbeat: mode, uptime, the sensor's state and every counter.
+    /// Fails when no daemon serves the rig on the prefix.
+    Status {
+        #[command(flatten)]
+        common: Common,
+        /// Seconds to wait for a heartbeat (the daemon sends one a second).
+        #[arg(long, default_value_t = 2.0, value_parser = parse_seconds)]
+        timeout: f64,
+    },
     /// The synthetic dual-camera rig (semshare-sim).
     Sim {
         #[command(subcommand)]
@@ -264,6 +274,13 @@ fn parse_rate(text: &str) -> Result<f64, String> {
     }
 }
 
+fn parse_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(seconds) if seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0 => Ok(seconds),
+        _ => Err(format!("{text:?} is not a number of seconds in (0, 86400]")),
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -325,6 +342,9 @@ fn main() -> ExitCode {
                 },
             )
         }),
+        Command::Status { common, timeout } => {
+            status::run(&common, std::time::Duration::from_secs_f64(timeout))
+        }
         Command::Sim {
             command:
                 SimCommand::Export {

@@ -1,0 +1,106 @@
+//! `semshare status`: the daemon's latest heartbeat, its counters and its health, in one look.
+
+use std::time::Duration;
+
+use anyhow::Context;
+use semshare_client::StatusClient;
+use semshare_client::proto::{InferenceMode, RejectReason, StatusHeartbeat};
+
+use crate::{Common, Ended};
+
+/// Waits up to `timeout` for a heartbeat of the daemon serving `common.rig` on
+/// `common.prefix` and prints it; an error when none came.
+pub fn run(common: &Common, timeout: Duration) -> anyhow::Result<Ended> {
+    let status = StatusClient::new(&common.prefix, &common.rig)
+        .context("cannot open the status services")?;
+    let heartbeat = match status.wait_heartbeat(timeout) {
+        Ok(Some(heartbeat)) => heartbeat,
+        Ok(None) => anyhow::bail!(
+            "no daemon serves rig {:?} on prefix {:?}: no heartbeat within {:.1} s",
+            common.rig.as_str(),
+            common.prefix,
+            timeout.as_secs_f64()
+        ),
+        Err(semshare_client::StatusReceiveError::Interrupted(signal)) => {
+            return Ok(Ended::Interrupted(signal));
+        }
+        Err(error) => return Err(error).context("cannot read the heartbeat"),
+    };
+    print!(
+        "{}",
+        describe(&heartbeat, common.rig.as_str(), &common.prefix)
+    );
+    Ok(Ended::Complete)
+}
+
+/// The heartbeat as lines of text.
+fn describe(h: &StatusHeartbeat, rig: &str, prefix: &str) -> String {
+    let mode = InferenceMode::from_code(h.mode).map_or("unknown", InferenceMode::name);
+    let mut text = format!(
+        "daemon serving rig {rig:?} on prefix {prefix:?}: mode {mode}, up {:.1} s, started at \
+         CLOCK_MONOTONIC {} ns\n",
+        h.uptime_ns as f64 / 1e9,
+        h.daemon_start_timestamp_ns
+    );
+    text += &format!(
+        "sensor: {}, last sequence {}\n",
+        if h.sensor_silent != 0 {
+            "silent (no pair within the daemon's sensor timeout)"
+        } else {
+            "sending"
+        },
+        h.last_sequence
+    );
+    text += &format!(
+        "pairs received {} = processed {} + rejected {} + failed {} + in flight {}{}\n",
+        h.frames_received,
+        h.frames_processed,
+        h.frames_rejected,
+        h.frames_failed,
+        h.frames_in_flight,
+        if h.accounted() == h.frames_received {
+            ""
+        } else {
+            "  (do not add up: a daemon older than heartbeat v2?)"
+        }
+    );
+    text += &format!(
+        "pairs never taken (superseded by a newer pair): {}\n",
+        h.frames_dropped_stale
+    );
+    for (code, &count) in h.frames_rejected_by_reason.iter().enumerate() {
+        if count == 0 {
+            continue;
+        }
+        let reason = RejectReason::from_code(code as u32).map_or("unknown", RejectReason::name);
+        text += &format!("  rejected {reason}: {count}\n");
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn describes_counters_and_rejection_reasons() {
+        let mut h = StatusHeartbeat::new(1, InferenceMode::LooselyCoupled.code());
+        h.uptime_ns = 2_500_000_000;
+        h.frames_received = 10;
+        h.frames_processed = 7;
+        h.frames_failed = 1;
+        h.frames_in_flight = 1;
+        h.count_rejection(RejectReason::BadMagic);
+        h.frames_dropped_stale = 4;
+        let text = describe(&h, "small", "semshare_");
+        assert!(text.contains("mode loosely, up 2.5 s"), "{text}");
+        assert!(
+            text.contains("received 10 = processed 7 + rejected 1 + failed 1 + in flight 1\n"),
+            "{text}"
+        );
+        assert!(text.contains("rejected bad_magic: 1"), "{text}");
+        assert!(text.contains("superseded by a newer pair): 4"), "{text}");
+        h.frames_processed = 3;
+        assert!(describe(&h, "small", "p").contains("do not add up"));
+    }
+}
