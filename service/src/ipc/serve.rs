@@ -291,6 +291,15 @@ impl Daemon<'_> {
         loop {
             let now_ns = monotonic_now_ns();
             let timeout = match idle.step(now_ns, self.arrivals.due_ns(now_ns, &tuning)) {
+                // `predictive` spins right after a publish: the planner it just woke may have
+                // been queued on this thread's own CPU (the kernel places a wakee beside its
+                // waker), where a busy poll would hold it off for the whole spin budget (ipc out
+                // ~1.1 ms on 2 vCPUs). Yielding between polls lets it run at once; `spin`, for
+                // a dedicated core, polls without pause.
+                WaitStep::Spin if strategy == WaitStrategy::Predictive => {
+                    std::thread::yield_now();
+                    Duration::ZERO
+                }
                 WaitStep::Spin => Duration::ZERO,
                 WaitStep::Yield => {
                     std::thread::yield_now();
