@@ -5,7 +5,7 @@
 # the publisher and the watcher. At the end it reconciles every counter: the pairs the
 # publisher sent, the daemon's heartbeat (`semshare status`: received = processed + rejected +
 # failed + in flight; sent = received + dropped as stale) and the maps the watcher got.
-# Writes samples.csv, rss.svg, summary.md and the processes' logs under OUT.
+# Writes samples.csv, rss.svg (RSS over time), summary.md and the processes' logs under OUT.
 #
 #   benches/soak.sh [OUT] [MINUTES]
 #
@@ -126,8 +126,9 @@ ts = [int(r["t_s"]) for r in rows]
 span = max(ts[-1], 1)
 colours = {"daemon": "#c0392b", "publish": "#2980b9", "watch": "#27ae60"}
 lines = []
+base = next((r for r in rows if int(r["t_s"]) >= 60), rows[0])
 for proc, colour in colours.items():
-    values = [float(r[f"{proc}_rss_kib"]) / float(rows[0][f"{proc}_rss_kib"]) for r in rows]
+    values = [min(max(float(r[f"{proc}_rss_kib"]) / float(base[f"{proc}_rss_kib"]), 0.9), 1.1) for r in rows]
     pts = " ".join(f"{pad + (w - 2 * pad) * t / span:.1f},{h - pad - (h - 2 * pad) * (v - 0.9) / 0.2:.1f}" for t, v in zip(ts, values))
     lines.append(f'<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{pts}"/>')
 labels = "".join(f'<text x="{w - pad - 60}" y="{pad + 14 * i}" fill="{c}" font-size="11">{p}</text>' for i, (p, c) in enumerate(colours.items()))
@@ -135,7 +136,7 @@ axes = (f'<line x1="{pad}" y1="{h - pad}" x2="{w - pad}" y2="{h - pad}" stroke="
         f'<line x1="{pad}" y1="{pad}" x2="{pad}" y2="{h - pad}" stroke="#888"/>'
         f'<text x="{pad}" y="{h - 10}" font-size="11">0 s</text><text x="{w - pad - 30}" y="{h - 10}" font-size="11">{span} s</text>'
         f'<text x="2" y="{pad + 4}" font-size="11">1.1×</text><text x="2" y="{h - pad}" font-size="11">0.9×</text>'
-        f'<text x="{pad + 4}" y="16" font-size="12">RSS ÷ first sample, {minutes} min at {rate} Hz</text>')
+        f'<text x="{pad + 4}" y="16" font-size="12">RSS ÷ the sample at 1 min (clipped to 0.9–1.1), {minutes} min at {rate} Hz</text>')
 (out / "rss.svg").write_text(f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif">{axes}{"".join(lines)}{labels}</svg>\n')
 PY
 cat "$out/summary.md"
