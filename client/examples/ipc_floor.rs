@@ -22,7 +22,9 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
-use semshare_proto::{ArrivalPeriod, Idle, WaitStep, WaitStrategy, WaitTuning, monotonic_now_ns};
+use semshare_proto::{
+    ArrivalPeriod, Idle, WaitStep, WaitStrategy, WaitTuning, monotonic_now_ns, thread_cpu_time_ns,
+};
 
 const SERVICE: &str = "semshare/ipc-floor/stamps";
 const EVENT: &str = "semshare/ipc-floor/wake";
@@ -51,12 +53,12 @@ fn main() -> ExitCode {
     };
     let period = Duration::from_millis(period_ms);
     println!("{count} messages, one every {period_ms} ms; one-way latency in µs");
-    let cpu_before_ns = thread_cpu_ns();
+    let cpu_before_ns = thread_cpu_time_ns();
     let latencies = unix_floor(count, period);
     report(
         "unix datagram",
         latencies,
-        thread_cpu_ns() - cpu_before_ns,
+        thread_cpu_time_ns() - cpu_before_ns,
         count,
     );
     for strategy in strategies {
@@ -79,12 +81,6 @@ fn main() -> ExitCode {
 fn usage(why: &str) -> ExitCode {
     eprintln!("{why}\nusage: ipc_floor [COUNT] [PERIOD_MS] [block|backoff|spin|predictive|all]");
     ExitCode::from(2)
-}
-
-/// CPU time this thread has used (`CLOCK_THREAD_CPUTIME_ID`), ns.
-fn thread_cpu_ns() -> u64 {
-    let time = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
-    time.tv_sec as u64 * 1_000_000_000 + time.tv_nsec as u64
 }
 
 /// One line: the latency percentiles, the receiving thread's CPU µs per message, and how many
@@ -205,7 +201,7 @@ fn iceoryx2_floor(
         .map_err(|e| e.to_string())?;
     let mut latencies = Vec::with_capacity(count);
     let mut arrivals = ArrivalPeriod::new();
-    let cpu_before_ns = thread_cpu_ns();
+    let cpu_before_ns = thread_cpu_time_ns();
     'messages: while latencies.len() < count {
         let idle = Idle::new(strategy, WaitTuning::DEFAULT, monotonic_now_ns());
         let started = std::time::Instant::now();
@@ -262,7 +258,7 @@ fn iceoryx2_floor(
             }
         }
     }
-    let cpu_ns = thread_cpu_ns() - cpu_before_ns;
+    let cpu_ns = thread_cpu_time_ns() - cpu_before_ns;
     let status = child.wait().map_err(|e| e.to_string())?;
     if !status.success() {
         return Err(format!("the sending process failed: {status}"));

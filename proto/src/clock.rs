@@ -1,4 +1,4 @@
-//! The one clock of the contract.
+//! The one clock of the contract, and the thread CPU clock that wait strategies are measured by.
 
 use iceoryx2_bb_posix::clock::{ClockType, Time};
 
@@ -18,6 +18,15 @@ pub fn monotonic_now_ns() -> u64 {
     now.seconds() * 1_000_000_000 + u64::from(now.nanoseconds())
 }
 
+/// CPU time the calling thread has used, in ns (`CLOCK_THREAD_CPUTIME_ID`): what a wait
+/// strategy costs the thread that waits (the daemon's IPC thread, a planner's receiver).
+pub fn thread_cpu_time_ns() -> u64 {
+    let time = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
+    (time.tv_sec as u64)
+        .saturating_mul(1_000_000_000)
+        .saturating_add(time.tv_nsec as u64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -31,5 +40,22 @@ mod tests {
         let elapsed_std = before.elapsed().as_nanos() as u64;
         assert!(second >= first + 2_000_000);
         assert!(second - first <= elapsed_std);
+    }
+
+    #[test]
+    fn thread_cpu_time_grows_with_work_but_not_with_sleep() {
+        let start = thread_cpu_time_ns();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let slept = thread_cpu_time_ns() - start;
+        let busy_until = std::time::Instant::now() + std::time::Duration::from_millis(20);
+        while std::time::Instant::now() < busy_until {
+            std::hint::spin_loop();
+        }
+        let worked = thread_cpu_time_ns() - start - slept;
+        assert!(slept < 10_000_000, "sleeping cost {slept} ns of CPU");
+        assert!(
+            worked >= 10_000_000,
+            "20 ms of spinning counted {worked} ns"
+        );
     }
 }

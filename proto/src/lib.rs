@@ -21,7 +21,7 @@ mod status;
 mod wait;
 
 pub use camera::CameraId;
-pub use clock::monotonic_now_ns;
+pub use clock::{monotonic_now_ns, thread_cpu_time_ns};
 pub use frame::{
     CameraFrame, CameraLimits, FRAME_PAIR_MAGIC, FRAME_PAIR_VERSION, FramePairHeader,
     FrameValidationError, MAX_IMAGE_DIMENSION, PixelFormat, PixelFormatSet, RigLimits,

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use semshare_proto::{CameraId, InferenceMode, RigLimits, RigName, WaitStrategy};
 
+use crate::handoff::PAIRS_IN_FLIGHT;
 use crate::model::rig::{Intrinsics, RigGeometry};
 
 /// The shipped defaults, embedded so the binary works from any folder.
@@ -111,7 +112,18 @@ impl Schedule {
     pub const fn pairs_in_flight(self) -> usize {
         match self {
             Schedule::Shared => 1,
-            Schedule::PerBranch | Schedule::Serial => 2,
+            Schedule::PerBranch | Schedule::Serial => PAIRS_IN_FLIGHT,
+        }
+    }
+
+    /// Workspaces each branch of a dual-camera model plans, one per pair it may hold results of
+    /// until the join has read them: [`PAIRS_IN_FLIGHT`] for [`Schedule::PerBranch`] (frame
+    /// n+1's branches run while the join reads frame n's), one otherwise (shared: one pair at
+    /// a time; serial: a branch waits for the join, the same work without overlap).
+    pub const fn branch_workspaces(self) -> usize {
+        match self {
+            Schedule::PerBranch => PAIRS_IN_FLIGHT,
+            Schedule::Shared | Schedule::Serial => 1,
         }
     }
 }

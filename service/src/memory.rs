@@ -23,7 +23,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use semshare_proto::CameraId;
 
 use crate::config::{Schedule, ServeConfig};
-use crate::handoff::PAIRS_IN_FLIGHT;
 use crate::model::LrasppMobileNetV3;
 use crate::model::dual::DualModel;
 use crate::model::rig::{RigGeometry, RigGeometryError};
@@ -238,8 +237,8 @@ fn extrapolate(
 }
 
 /// The workspace bytes of every stage at `sizes`, as the daemon's startup plans them: each
-/// branch's workspaces (with a dual model, `PAIRS_IN_FLIGHT` boxes per branch when per-branch,
-/// else one) and its black warm-up images, the join's workspace with the branch workspaces and
+/// branch's workspaces (with a dual model, [`Schedule::branch_workspaces`] boxes per branch)
+/// and its black warm-up images, the join's workspace with the branch workspaces and
 /// label maps of its warm-up pass.
 fn stage_bytes(
     model: Planned<'_>,
@@ -258,10 +257,7 @@ fn stage_bytes(
             bytes.map(|ws| ws + images + labels)
         }
         Planned::Dual(dual) => {
-            let boxes = match schedule {
-                Schedule::PerBranch => PAIRS_IN_FLIGHT as u64,
-                Schedule::Shared | Schedule::Serial => 1,
-            };
+            let boxes = schedule.branch_workspaces() as u64;
             let (cam120, b120) = requested_by(|| dual.cam120_workspace(size120));
             drop(cam120);
             let (cam60, b60) = requested_by(|| dual.cam60_workspace(rig, size120, size60));

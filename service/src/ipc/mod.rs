@@ -130,12 +130,36 @@ pub struct Cleanup {
     pub files_removed: Vec<std::path::PathBuf>,
 }
 
+/// [`cleanup`] could not look at the prefix.
+#[derive(Debug, thiserror::Error)]
+pub enum CleanupError {
+    /// The prefix is not a valid iceoryx2 prefix.
+    #[error(transparent)]
+    Prefix(#[from] IpcSetupError),
+    /// iceoryx2 could not list the nodes under the prefix.
+    #[error("cannot list the iceoryx2 nodes under prefix {prefix:?}: {reason}")]
+    ListNodes {
+        /// The prefix.
+        prefix: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// The shared-memory directory could not be read.
+    #[error("cannot list {}: {source}", path.display())]
+    ListFiles {
+        /// The directory.
+        path: std::path::PathBuf,
+        /// The OS's answer.
+        source: std::io::Error,
+    },
+}
+
 /// `semshared cleanup`: removes the resources of every dead node under `prefix` (what a daemon
 /// does at startup), then, when no node is alive or unknown under it, every file of the prefix
 /// left in `shm_dir` (`/dev/shm`), such as the 16-byte global management segment iceoryx2 keeps
 /// after the last node exits. A process that opens the prefix during the cleanup is the one
 /// race: run it while nothing is starting on the prefix.
-pub fn cleanup(prefix: &str, shm_dir: &std::path::Path) -> Result<Cleanup, IpcSetupError> {
+pub fn cleanup(prefix: &str, shm_dir: &std::path::Path) -> Result<Cleanup, CleanupError> {
     let config = iceoryx2_config(prefix)?;
     let mut report = Cleanup {
         dead_nodes_removed: remove_dead_nodes(&config),
@@ -155,10 +179,14 @@ pub fn cleanup(prefix: &str, shm_dir: &std::path::Path) -> Result<Cleanup, IpcSe
         }
         CallbackProgression::Continue
     })
-    .map_err(|err| IpcSetupError::Node(format!("cannot list the nodes: {err:?}")))?;
+    .map_err(|err| CleanupError::ListNodes {
+        prefix: prefix.to_owned(),
+        reason: format!("{err:?}"),
+    })?;
     if report.alive.is_empty() && report.unknown == 0 {
-        let entries = std::fs::read_dir(shm_dir).map_err(|err| {
-            IpcSetupError::Node(format!("cannot list {}: {err}", shm_dir.display()))
+        let entries = std::fs::read_dir(shm_dir).map_err(|source| CleanupError::ListFiles {
+            path: shm_dir.to_owned(),
+            source,
         })?;
         for entry in entries.flatten() {
             let path = entry.path();

@@ -10,6 +10,7 @@ use semshare_proto::{
     ArrivalPeriod, CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, Idle, InferenceMode,
     LABEL_MAP_MAGIC, LABEL_MAP_VERSION, LabelMapHeader, RejectedFrameEvent, StatusHeartbeat,
     ValidatedFramePair, WaitStep, WaitStrategy, WaitTuning, WakeEvent, monotonic_now_ns,
+    thread_cpu_time_ns,
 };
 
 use super::{DaemonNode, FrameSample, Ipc, LabelLoan, PairWakeups};
@@ -163,12 +164,12 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServingError> {
         "ready"
     );
 
-    let cpu_start_ns = thread_cpu_ns();
+    let cpu_start_ns = thread_cpu_time_ns();
     let result = daemon.serve_loop(&waitset, &frames_guard, &waker_guard, &heartbeat_guard);
     if result.is_err() {
         daemon.abandon_in_flight();
     }
-    let cpu_ns = thread_cpu_ns().saturating_sub(cpu_start_ns);
+    let cpu_ns = thread_cpu_time_ns().saturating_sub(cpu_start_ns);
     let pairs = daemon.heartbeat.frames_received.max(1);
     tracing::info!(
         wait = daemon.ctx.config.ipc_wait.name(),
@@ -178,21 +179,6 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServingError> {
         "IPC thread CPU time"
     );
     result
-}
-
-/// CPU time the calling thread has used, ns (`CLOCK_THREAD_CPUTIME_ID`; 0 if unavailable).
-fn thread_cpu_ns() -> u64 {
-    let mut now = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `now` is a valid, writable timespec for the duration of the call.
-    if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) } != 0 {
-        return 0;
-    }
-    (now.tv_sec as u64)
-        .saturating_mul(1_000_000_000)
-        .saturating_add(now.tv_nsec as u64)
 }
 
 impl Daemon<'_> {
@@ -235,7 +221,7 @@ impl Daemon<'_> {
                 );
             }
             if pair_done {
-                self.drain_waker();
+                self.ctx.waker.drain();
             }
             // Finished pairs are collected on every wake-up: a byte on the waker may be read before
             // its pair was received from the channel, never after.
@@ -363,10 +349,6 @@ impl Daemon<'_> {
             tracing::warn!("the sensor's notifier died; removing dead nodes");
             self.ctx.node.remove_dead_nodes();
         }
-    }
-
-    fn drain_waker(&mut self) {
-        self.ctx.waker.drain();
     }
 
     /// Takes frame pairs while a slot is free (the schedule's `pairs_in_flight` of them): the

@@ -586,11 +586,8 @@ struct DualStages<'a> {
 /// Spawns the branch threads (one per camera, or one serial) and the join stage of a dual
 /// model, with the channels its branch workspaces circulate through.
 ///
-/// Each branch owns a channel of free workspace boxes: per-branch, it is filled with
-/// [`PAIRS_IN_FLIGHT`] boxes, so frame n+1's branches run while the join reads frame n's;
-/// serial, with one, so a branch waits until the join has read the previous pair's (the
-/// same work with no overlap, apart from the label writes); shared, with one, as one pair is
-/// computed at a time.
+/// Each branch owns a channel of free workspace boxes, filled with
+/// [`Schedule::branch_workspaces`] of them.
 fn spawn_dual<'scope>(
     scope: &'scope std::thread::Scope<'scope, '_>,
     alarm: &PipelineAlarm,
@@ -609,10 +606,7 @@ fn spawn_dual<'scope>(
         waker,
         ready,
     } = stages;
-    let workspaces = match config.schedule {
-        Schedule::PerBranch => PAIRS_IN_FLIGHT,
-        Schedule::Shared | Schedule::Serial => 1,
-    };
+    let workspaces = config.schedule.branch_workspaces();
     let (free_tx_120, free_rx_120) = bounded::<BranchWorkspace>(workspaces);
     let (free_tx_60, free_rx_60) = bounded::<BranchWorkspace>(workspaces);
     let setup = |camera: CameraId, free_tx: Sender<BranchWorkspace>, free_rx| {

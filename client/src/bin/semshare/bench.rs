@@ -5,7 +5,9 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use semshare_client::proto::{CameraId, InferenceMode, LabelMapHeader, WaitStrategy};
+use semshare_client::proto::{
+    CameraId, InferenceMode, LabelMapHeader, WaitStrategy, thread_cpu_time_ns,
+};
 use semshare_client::stats::{BenchReport, Histogram, Percentiles};
 use semshare_client::{PlannerClient, SensorClient, catch_termination_signals};
 
@@ -20,12 +22,6 @@ pub struct Options {
     pub json: Option<PathBuf>,
     pub plot: Option<PathBuf>,
     pub wait: WaitStrategy,
-}
-
-/// CPU time this thread has used (`CLOCK_THREAD_CPUTIME_ID`), ns.
-fn thread_cpu_ns() -> u64 {
-    let time = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
-    time.tv_sec as u64 * 1_000_000_000 + time.tv_nsec as u64
 }
 
 /// A pair sent whose maps are not all in yet.
@@ -113,9 +109,9 @@ pub fn run(common: &Common, frames: &FrameSource, options: Options) -> Result<En
             Some(due) => due.saturating_duration_since(now),
             None => Duration::from_millis(100),
         };
-        let cpu_before_ns = thread_cpu_ns();
+        let cpu_before_ns = thread_cpu_time_ns();
         let waited = planner.wait_any(wait);
-        report.receive_cpu_us += thread_cpu_ns().saturating_sub(cpu_before_ns) as f64 / 1000.0;
+        report.receive_cpu_us += thread_cpu_time_ns().saturating_sub(cpu_before_ns) as f64 / 1000.0;
         let map = match waited {
             Ok(Some(map)) => map,
             Ok(None) => continue,
