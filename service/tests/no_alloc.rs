@@ -46,15 +46,19 @@ fn forward_and_labels_allocate_nothing_after_planning() {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp/weights.safetensors");
     let file = WeightFile::open(weights).unwrap();
     let model = LrasppMobileNetV3::from_file(&file).unwrap();
+    // Every pixel format is converted while it is read: no pass allocates. At 416 × 320 the
+    // early blocks run in row bands (their chunks' buffers are planned too).
     let (width, height) = (131, 97);
     let image: Vec<u8> = (0..width * height * 3)
         .map(|i| (i * 31 % 251) as u8)
         .collect();
-    // Every pixel format is converted while it is read: no pass allocates.
+    let (wide, tall) = (320, 416);
+    let large: Vec<u8> = (0..wide * tall * 3).map(|i| (i * 31 % 251) as u8).collect();
     let views = [
         CameraImage::from(Rgb8Image::packed(&image, width, height).unwrap()),
         CameraImage::packed(PixelFormat::Bgr8, &image, width, height).unwrap(),
         CameraImage::packed(PixelFormat::Nv12, &image, width - 1, height - 1).unwrap(),
+        CameraImage::packed(PixelFormat::Rgb8, &large, wide, tall).unwrap(),
     ];
     for view in views {
         let (width, height) = (view.width(), view.height());

@@ -4,10 +4,14 @@
 use crate::engine::Isa;
 use crate::engine::kernels::Activation;
 use crate::engine::kernels::conv::{Conv2dParams, Conv2dWeights, InputNormalization};
-use crate::engine::kernels::depthwise::{DepthwiseParams, DepthwiseWeights};
-use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm};
+use crate::engine::kernels::depthwise::{ChannelSums, DepthwiseParams, DepthwiseWeights};
+use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm, gemm_column_blocks, gemm_on_caller};
 use crate::engine::weights::{WeightLoadError, Weights};
 use crate::engine::{CameraImage, Shape};
+use std::ops::Range;
+
+/// [`gemm`] or [`gemm_on_caller`].
+type GemmFn = fn(Isa, usize, &[f32], usize, &PackedB, &mut [f32], usize, &Epilogue<'_>);
 
 /// `nn.BatchNorm2d` in inference form: `y = x · scale + shift` per channel.
 #[derive(Clone, Debug)]
@@ -107,6 +111,60 @@ impl PointwiseConvBn {
         &self.weights
     }
 
+    /// Output channels `range` of this layer alone (same input and activation).
+    ///
+    /// # Panics
+    /// If `range` is empty or reaches past the output channels.
+    pub fn select_outputs(&self, range: Range<usize>) -> PointwiseConvBn {
+        assert!(
+            !range.is_empty() && range.end <= self.out_channels(),
+            "outputs {range:?} of a 1×1 conv with {} outputs",
+            self.out_channels()
+        );
+        let first = range.start;
+        PointwiseConvBn {
+            weights: PackedB::from_fn(self.in_channels(), range.len(), |p, j| {
+                self.weights.get(p, first + j)
+            }),
+            bias: self.bias[range].to_vec(),
+            activation: self.activation,
+        }
+    }
+
+    /// `out = act(conv(input)) [+ residual]` where the input's channels are stored as
+    /// `blocks` slices of `pixels × (in / blocks)` values, `block_stride` apart (the depthwise
+    /// output of a block computed channel slice by channel slice); the same bits as
+    /// [`forward`](Self::forward) on the reassembled input.
+    pub fn forward_column_blocks(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        blocks: usize,
+        block_stride: usize,
+        pixels: usize,
+        out: &mut [f32],
+        residual: Option<&[f32]>,
+        weights: Option<&PackedB>,
+    ) {
+        let n = self.out_channels();
+        let epilogue = Epilogue {
+            bias: Some(&self.bias),
+            activation: self.activation,
+            residual: residual.map(|r| (r, n)),
+        };
+        gemm_column_blocks(
+            isa,
+            pixels,
+            input,
+            blocks,
+            block_stride,
+            weights.unwrap_or(&self.weights),
+            out,
+            n,
+            &epilogue,
+        );
+    }
+
     /// `out = act(conv(input)) [+ residual]` over `pixels` pixels, using `weights` in place of
     /// the layer's own (same shape; a squeeze-excitation-scaled copy) when given.
     pub fn forward(
@@ -117,6 +175,33 @@ impl PointwiseConvBn {
         out: &mut [f32],
         residual: Option<&[f32]>,
         weights: Option<&PackedB>,
+    ) {
+        self.run(isa, input, pixels, out, residual, weights, gemm);
+    }
+
+    /// [`forward`](Self::forward) on the caller's thread only (for passes in row bands that
+    /// split the work among threads themselves); the same bits.
+    pub fn forward_on_caller(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        pixels: usize,
+        out: &mut [f32],
+        residual: Option<&[f32]>,
+        weights: Option<&PackedB>,
+    ) {
+        self.run(isa, input, pixels, out, residual, weights, gemm_on_caller);
+    }
+
+    fn run(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        pixels: usize,
+        out: &mut [f32],
+        residual: Option<&[f32]>,
+        weights: Option<&PackedB>,
+        gemm: GemmFn,
     ) {
         let n = self.out_channels();
         let epilogue = Epilogue {
@@ -169,6 +254,50 @@ impl DepthwiseConvBn {
     /// The output shape for `input`, if the input is large enough.
     pub fn output_shape(&self, input: Shape) -> Option<Shape> {
         self.params.output_shape(input)
+    }
+
+    /// The convolution's geometry.
+    pub fn params(&self) -> &DepthwiseParams {
+        &self.params
+    }
+
+    /// Channels `range` of this layer alone (same geometry and activation).
+    pub fn select_channels(&self, range: Range<usize>) -> DepthwiseConvBn {
+        DepthwiseConvBn {
+            weights: self.weights.select_channels(range),
+            params: self.params,
+            activation: self.activation,
+        }
+    }
+
+    /// Output rows `[oy0, …)` of [`forward`](Self::forward) from a window of input rows
+    /// starting at row `window_row0`, on the caller's thread
+    /// ([`depthwise_rows`](crate::engine::kernels::depthwise::depthwise_rows)); with `sums`, the
+    /// rows' channel sums are added to it (from its channel `sums.1` on, for a channel slice).
+    pub fn forward_rows(
+        &self,
+        isa: Isa,
+        window: &[f32],
+        window_row0: usize,
+        in_shape: Shape,
+        out_rows: &mut [f32],
+        out_shape: Shape,
+        oy0: usize,
+        sums: Option<(&ChannelSums, usize)>,
+    ) {
+        crate::engine::kernels::depthwise::depthwise_rows(
+            isa,
+            window,
+            window_row0,
+            in_shape,
+            &self.weights,
+            &self.params,
+            out_rows,
+            out_shape,
+            oy0,
+            self.activation,
+            sums,
+        );
     }
 
     /// `out = act(dwconv(input))`; with `channel_sums`, also the per-channel sums of `out`.

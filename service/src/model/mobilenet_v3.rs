@@ -12,10 +12,12 @@
 
 use crate::engine::kernels::Activation;
 use crate::engine::kernels::conv::Conv2dParams;
-use crate::engine::kernels::depthwise::DepthwiseParams;
+use crate::engine::kernels::depthwise::{ChannelSums, DepthwiseParams, input_rows};
 use crate::engine::kernels::gemm::PackedB;
 use crate::engine::weights::{WeightLoadError, Weights};
 use crate::engine::{CameraImage, Isa, Shape};
+use rayon::prelude::*;
+use std::ops::Range;
 
 use super::layers::{
     DepthwiseConvBn, PointwiseConvBn, RgbStemConvBn, SqueezeExcitation, make_divisible,
@@ -198,6 +200,165 @@ pub struct BackboneWorkspace {
     scales: Vec<f32>,
     /// Per block with squeeze-excitation: its projection weights scaled for this frame.
     scaled_project: Vec<Option<PackedB>>,
+    /// Per block: how it runs in row bands, or `None` (layer by layer).
+    banded: Vec<Option<BandPlan>>,
+    /// Per block: its channel slices, where it runs slice by slice, or `None`.
+    sliced: Vec<Option<ChannelSlices>>,
+    /// One per chunk of output rows of a banded block, or of the slices of a sliced one (up
+    /// to [`MAX_CHUNKS`]).
+    chunks: Vec<ChunkScratch>,
+    /// The squeeze-excitation sums of a banded block, shared by its chunks.
+    band_sums: ChannelSums,
+}
+
+/// How an inverted residual runs in row bands: the expanded tensor (or, without expansion, the
+/// depthwise output) is never written whole. Each chunk of output rows walks its rows
+/// `rows` at a time: the 1×1 expansion of just the input rows the band's depthwise rows read
+/// (the rows it shares with the previous band are kept), the depthwise rows, and, without
+/// squeeze-excitation, their projection, so the intermediate tensors stay in cache.
+/// The same arithmetic in the same order as layer by layer: the same bits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct BandPlan {
+    /// Output rows per band.
+    rows: usize,
+}
+
+/// How an inverted residual whose rows cannot be banded (small images, where the filter's
+/// overlap is a large share of the rows: MobileNetV3's 1/16 blocks) keeps its expanded tensor in
+/// cache instead: channel slice by channel slice. The expansion is a GEMM over a slice of its
+/// output columns and the depthwise convolution works on each channel alone, so a slice of
+/// `width` expanded channels is computed over the whole image, and its depthwise output at
+/// once, while it is in L2; the projection then reduces over the slices in order (the same
+/// bits as layer by layer). No row is computed twice.
+#[derive(Debug)]
+struct ChannelSlices {
+    /// Expanded channels per slice (a multiple of 16 dividing the expansion).
+    width: usize,
+    /// Per slice: the expansion's output columns and the depthwise filters of its channels.
+    slices: Vec<(PointwiseConvBn, DepthwiseConvBn)>,
+}
+
+/// Bytes of one slice of the expanded tensor (all pixels) that slicing aims for.
+const SLICE_BYTES: usize = 384 << 10;
+
+/// The most bytes a slice of the narrowest width (16 channels) may take.
+const MAX_SLICE_BYTES: usize = 640 << 10;
+
+impl ChannelSlices {
+    /// Slices for `block` on an input of `in_shape`, if it has an expansion whose tensor is at
+    /// least `min_bytes` and a slice of 16 channels over all pixels fits [`MAX_SLICE_BYTES`].
+    fn new(block: &InvertedResidual, in_shape: Shape, min_bytes: usize) -> Option<ChannelSlices> {
+        let expand = block.expand.as_ref()?;
+        let channels = block.depthwise_channels();
+        let bytes_per_channel = in_shape.pixels() * std::mem::size_of::<f32>();
+        let expanded_bytes = channels * bytes_per_channel;
+        if expanded_bytes < min_bytes
+            || !channels.is_multiple_of(16)
+            || 16 * bytes_per_channel > MAX_SLICE_BYTES
+        {
+            return None;
+        }
+        let width = (16..=channels / 2)
+            .step_by(16)
+            .filter(|w| channels.is_multiple_of(*w) && w * bytes_per_channel <= SLICE_BYTES)
+            .max()
+            .unwrap_or(16);
+        if channels / width < 2 {
+            return None;
+        }
+        let slices = (0..channels / width)
+            .map(|s| {
+                let range = s * width..(s + 1) * width;
+                (
+                    expand.select_outputs(range.clone()),
+                    block.depthwise.select_channels(range),
+                )
+            })
+            .collect();
+        Some(ChannelSlices { width, slices })
+    }
+}
+
+/// Which blocks a workspace runs in row bands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Banding {
+    /// Those whose kept tensor is at least [`BANDED_MIN_BYTES`] (the default).
+    Auto,
+    /// None: layer by layer (the reference the banded pass is tested against).
+    #[cfg_attr(not(test), allow(dead_code))]
+    Never,
+    /// Every block the overlap rule allows, at any size (tests at small sizes).
+    #[cfg_attr(not(test), allow(dead_code))]
+    AnySize,
+}
+
+/// Buffers of one chunk of a banded block.
+#[derive(Debug)]
+struct ChunkScratch {
+    /// Expanded input rows of the current band (depthwise input).
+    window: Vec<f32>,
+    /// Depthwise output rows of the current band (blocks without squeeze-excitation).
+    depthwise: Vec<f32>,
+}
+
+/// The most chunks a banded block's output rows are split into (two per thread, at most this).
+const MAX_CHUNKS: usize = 8;
+
+/// Banding pays where the tensor it keeps in cache would not fit there: at least this many bytes.
+const BANDED_MIN_BYTES: usize = 2 << 20;
+
+/// Bytes of expanded rows a band aims to keep (about half of a Zen 3 / Skylake-SP L2).
+const BAND_WINDOW_BYTES: usize = 256 << 10;
+
+impl BandPlan {
+    /// The plan for `block` on an input of `in_shape`, or `None` where layer by layer is
+    /// better: tensors below `min_bytes` (they stay in cache anyway), and where the rows each chunk
+    /// recomputes at its top (the filter's overlap) would be more than about 1/32 of the work
+    /// at [`MAX_CHUNKS`] chunks.
+    fn new(block: &InvertedResidual, in_shape: Shape, min_bytes: usize) -> Option<BandPlan> {
+        let params = block.depthwise.params();
+        let dw_in = in_shape.with_channels(block.depthwise_channels());
+        let dw_out = block.depthwise.output_shape(dw_in)?;
+        let kept_bytes = match block.expand {
+            Some(_) => dw_in.len(),
+            None => dw_out.len(),
+        } * std::mem::size_of::<f32>();
+        let span = (params.kernel - 1) * params.dilation + 1;
+        let overlap = span.saturating_sub(params.stride);
+        if kept_bytes < min_bytes || dw_out.h < 2 || dw_in.h < 32 * overlap.max(1) {
+            return None;
+        }
+        let row_bytes = dw_in.w * dw_in.c * std::mem::size_of::<f32>();
+        // Input rows of `r` output rows: (r − 1)·stride + span.
+        let mut rows = 1;
+        while rows < dw_out.h && (rows * params.stride + span) * row_bytes <= BAND_WINDOW_BYTES {
+            rows += 1;
+        }
+        Some(BandPlan { rows })
+    }
+
+    /// Values of the expanded-rows window and of the depthwise rows of one band.
+    fn scratch_lens(&self, block: &InvertedResidual, in_shape: Shape) -> (usize, usize) {
+        let params = block.depthwise.params();
+        let dw_in = in_shape.with_channels(block.depthwise_channels());
+        let dw_out = block
+            .depthwise
+            .output_shape(dw_in)
+            .expect("planned blocks have an output");
+        let span = (params.kernel - 1) * params.dilation + 1;
+        let in_rows = ((self.rows - 1) * params.stride + span).min(dw_in.h);
+        let window = if block.expand.is_some() {
+            in_rows * dw_in.w * dw_in.c
+        } else {
+            0
+        };
+        let depthwise = if block.squeeze_excite.is_none() {
+            self.rows * dw_out.w * dw_out.c
+        } else {
+            0
+        };
+        (window, depthwise)
+    }
 }
 
 impl BackboneWorkspace {
@@ -256,16 +417,55 @@ impl MobileNetV3Large {
     /// Plans the buffers for `height × width` inputs; `None` if the image is too small for
     /// any layer to have an output (it never is for 1×1 and up: every conv is padded).
     pub fn workspace(&self, height: usize, width: usize) -> Option<BackboneWorkspace> {
+        self.workspace_banded(height, width, Banding::Auto)
+    }
+
+    /// [`workspace`](Self::workspace) with the blocks run in row bands as `banding` says.
+    fn workspace_banded(
+        &self,
+        height: usize,
+        width: usize,
+        banding: Banding,
+    ) -> Option<BackboneWorkspace> {
         let mut features = Vec::with_capacity(LAST_FEATURE + 1);
         let mut shape = self.stem.output_shape(height, width)?;
         features.push((vec![0.0; shape.len()], shape));
         let (mut expanded_len, mut depthwise_len, mut widest) = (0, 0, 0);
         let mut scaled_project = Vec::with_capacity(self.blocks.len());
+        let mut banded = Vec::with_capacity(self.blocks.len());
+        let mut sliced = Vec::with_capacity(self.blocks.len());
+        let (mut window_len, mut band_dw_len) = (0, 0);
         for block in &self.blocks {
+            let min_bytes = match banding {
+                Banding::Never => None,
+                Banding::Auto => Some(BANDED_MIN_BYTES),
+                Banding::AnySize => Some(0),
+            };
+            let plan = min_bytes.and_then(|min| BandPlan::new(block, shape, min));
+            let slices = match (min_bytes, plan) {
+                (Some(min), None) => ChannelSlices::new(block, shape, min),
+                _ => None,
+            };
             let expanded = shape.with_channels(block.depthwise_channels());
-            expanded_len = expanded_len.max(expanded.len());
             let dw_shape = block.depthwise.output_shape(expanded)?;
-            depthwise_len = depthwise_len.max(dw_shape.len());
+            if let Some(plan) = plan {
+                let (window, dw) = plan.scratch_lens(block, shape);
+                window_len = window_len.max(window);
+                band_dw_len = band_dw_len.max(dw);
+            }
+            if let Some(slices) = &slices {
+                window_len = window_len.max(shape.pixels() * slices.width);
+            }
+            // The whole expanded tensor only where a block runs layer by layer; the whole
+            // depthwise output except where bands project their rows themselves.
+            if plan.is_none() && slices.is_none() {
+                expanded_len = expanded_len.max(expanded.len());
+            }
+            if plan.is_none() || block.squeeze_excite.is_some() {
+                depthwise_len = depthwise_len.max(dw_shape.len());
+            }
+            banded.push(plan);
+            sliced.push(slices);
             widest = widest.max(dw_shape.c);
             scaled_project.push(
                 block
@@ -288,6 +488,19 @@ impl MobileNetV3Large {
             hidden: vec![0.0; widest],
             scales: vec![0.0; widest],
             scaled_project,
+            chunks: if banded.iter().any(Option::is_some) || sliced.iter().any(Option::is_some) {
+                (0..MAX_CHUNKS)
+                    .map(|_| ChunkScratch {
+                        window: vec![0.0; window_len],
+                        depthwise: vec![0.0; band_dw_len],
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            },
+            banded,
+            sliced,
+            band_sums: ChannelSums::new(0),
         })
     }
 
@@ -339,6 +552,14 @@ impl MobileNetV3Large {
     fn block_forward(&self, isa: Isa, i: usize, ws: &mut BackboneWorkspace) {
         let block = &self.blocks[i];
         let _span = tracing::trace_span!("features", index = i + 1).entered();
+        if let Some(plan) = ws.banded[i] {
+            self.block_forward_banded(isa, i, plan, ws);
+            return;
+        }
+        if ws.sliced[i].is_some() {
+            self.block_forward_sliced(isa, i, ws);
+            return;
+        }
         let (done, rest) = ws.features.split_at_mut(i + 1);
         let (input, in_shape) = (&done[i].0, done[i].1);
         let (output, out_shape) = (&mut rest[0].0, rest[0].1);
@@ -392,10 +613,336 @@ impl MobileNetV3Large {
             project_weights,
         );
     }
+
+    /// [`block_forward`](Self::block_forward) in row bands ([`BandPlan`]): chunks of output rows
+    /// in parallel, each walking its rows band by band on one thread.
+    fn block_forward_banded(&self, isa: Isa, i: usize, plan: BandPlan, ws: &mut BackboneWorkspace) {
+        let block = &self.blocks[i];
+        let (done, rest) = ws.features.split_at_mut(i + 1);
+        let (input, in_shape) = (&done[i].0[..], done[i].1);
+        let (output, out_shape) = (&mut rest[0].0[..], rest[0].1);
+        let dw_shape = out_shape.with_channels(block.depthwise_channels());
+        let chunks = (2 * rayon::current_num_threads())
+            .clamp(1, MAX_CHUNKS)
+            .min(out_shape.h);
+        let rows_per_chunk = out_shape.h.div_ceil(chunks);
+        let scratch = &mut ws.chunks[..];
+        let Some(se) = &block.squeeze_excite else {
+            let _span = tracing::trace_span!("banded").entered();
+            let row_len = out_shape.w * out_shape.c;
+            output
+                .par_chunks_mut(rows_per_chunk * row_len)
+                .zip(scratch.par_iter_mut())
+                .enumerate()
+                .for_each(|(chunk, (out_rows, scratch))| {
+                    let oy0 = chunk * rows_per_chunk;
+                    let rows = oy0..oy0 + out_rows.len() / row_len;
+                    let out = ChunkOut::Projected(out_rows);
+                    block.run_chunk(isa, plan, input, in_shape, rows, scratch, out, None);
+                });
+            return;
+        };
+        let c = se.channels();
+        ws.band_sums.reset(c);
+        let dw_out = &mut ws.depthwise[..dw_shape.len()];
+        {
+            let _span = tracing::trace_span!("banded_depthwise").entered();
+            let row_len = dw_shape.w * dw_shape.c;
+            let sums = &ws.band_sums;
+            dw_out
+                .par_chunks_mut(rows_per_chunk * row_len)
+                .zip(scratch.par_iter_mut())
+                .enumerate()
+                .for_each(|(chunk, (dw_rows, scratch))| {
+                    let oy0 = chunk * rows_per_chunk;
+                    let rows = oy0..oy0 + dw_rows.len() / row_len;
+                    let out = ChunkOut::Depthwise(dw_rows);
+                    block.run_chunk(isa, plan, input, in_shape, rows, scratch, out, Some(sums));
+                });
+        }
+        let sums = &mut ws.sums[..c];
+        ws.band_sums.store(sums);
+        let inv = 1.0 / dw_shape.pixels() as f32;
+        sums.iter_mut().for_each(|s| *s *= inv);
+        se.scales(sums, &mut ws.hidden, &mut ws.scales[..c]);
+        let scaled = ws.scaled_project[i]
+            .as_mut()
+            .expect("blocks with squeeze-excitation have scaled projection weights");
+        scaled.assign_scaled_rows(block.project.weights(), &ws.scales[..c]);
+        let residual = block.residual.then_some(input);
+        let _span = tracing::trace_span!("project").entered();
+        block.project.forward(
+            isa,
+            dw_out,
+            dw_shape.pixels(),
+            output,
+            residual,
+            Some(&*scaled),
+        );
+    }
+}
+
+impl MobileNetV3Large {
+    /// [`block_forward`](Self::block_forward) channel slice by channel slice
+    /// ([`ChannelSlices`]): chunks of slices in parallel, each slice's expansion and depthwise
+    /// convolution on one thread, then the squeeze-excitation and the projection over all.
+    fn block_forward_sliced(&self, isa: Isa, i: usize, ws: &mut BackboneWorkspace) {
+        let block = &self.blocks[i];
+        let plan = ws.sliced[i]
+            .as_ref()
+            .expect("block_forward checked the plan");
+        let (done, rest) = ws.features.split_at_mut(i + 1);
+        let (input, in_shape) = (&done[i].0[..], done[i].1);
+        let (output, out_shape) = (&mut rest[0].0[..], rest[0].1);
+        let slice_in = in_shape.with_channels(plan.width);
+        let slice_out = out_shape.with_channels(plan.width);
+        let count = plan.slices.len();
+        let region = slice_out.len();
+        let chunks = (2 * rayon::current_num_threads())
+            .clamp(1, MAX_CHUNKS)
+            .min(count);
+        let per_chunk = count.div_ceil(chunks);
+        let channels = block.depthwise_channels();
+        ws.band_sums.reset(channels);
+        let dw_out = &mut ws.depthwise[..region * count];
+        {
+            let _span = tracing::trace_span!("sliced_depthwise").entered();
+            let sums = block.squeeze_excite.as_ref().map(|_| &ws.band_sums);
+            dw_out
+                .par_chunks_mut(per_chunk * region)
+                .zip(ws.chunks.par_iter_mut())
+                .enumerate()
+                .for_each(|(chunk, (dst, scratch))| {
+                    for (j, slice_dw) in dst.chunks_mut(region).enumerate() {
+                        let s = chunk * per_chunk + j;
+                        let (expand, depthwise) = &plan.slices[s];
+                        let window = &mut scratch.window[..slice_in.len()];
+                        expand.forward_on_caller(isa, input, in_shape.pixels(), window, None, None);
+                        let sums = sums.map(|sums| (sums, s * plan.width));
+                        depthwise
+                            .forward_rows(isa, window, 0, slice_in, slice_dw, slice_out, 0, sums);
+                    }
+                });
+        }
+        let project_weights = match (&block.squeeze_excite, &mut ws.scaled_project[i]) {
+            (Some(se), Some(scaled)) => {
+                let sums = &mut ws.sums[..channels];
+                ws.band_sums.store(sums);
+                let inv = 1.0 / slice_out.pixels() as f32;
+                sums.iter_mut().for_each(|s| *s *= inv);
+                se.scales(sums, &mut ws.hidden, &mut ws.scales[..channels]);
+                scaled.assign_scaled_rows(block.project.weights(), &ws.scales[..channels]);
+                Some(&*scaled)
+            }
+            _ => None,
+        };
+        let residual = block.residual.then_some(input);
+        let _span = tracing::trace_span!("project").entered();
+        block.project.forward_column_blocks(
+            isa,
+            dw_out,
+            count,
+            region,
+            slice_out.pixels(),
+            output,
+            residual,
+            project_weights,
+        );
+    }
+}
+
+/// Where a chunk of a banded block writes: the block's output (expand, depthwise and project
+/// fused) or the depthwise output (squeeze-excitation needs all of it before the projection).
+enum ChunkOut<'a> {
+    Projected(&'a mut [f32]),
+    Depthwise(&'a mut [f32]),
 }
 
 impl InvertedResidual {
     fn depthwise_channels(&self) -> usize {
         self.project.in_channels()
+    }
+
+    /// Output rows `rows` of this block (or of its depthwise conv, for [`ChunkOut::Depthwise`])
+    /// on the caller's thread, `plan.rows` at a time, `out` holding just those rows.
+    fn run_chunk(
+        &self,
+        isa: Isa,
+        plan: BandPlan,
+        input: &[f32],
+        in_shape: Shape,
+        rows: Range<usize>,
+        scratch: &mut ChunkScratch,
+        mut out: ChunkOut<'_>,
+        sums: Option<&ChannelSums>,
+    ) {
+        let dw_in = in_shape.with_channels(self.depthwise_channels());
+        let dw_out = self
+            .depthwise
+            .output_shape(dw_in)
+            .expect("planned blocks have an output");
+        let in_row = in_shape.w * in_shape.c;
+        let window_row = dw_in.w * dw_in.c;
+        let dw_row = dw_out.w * dw_out.c;
+        let out_row = dw_out.w * self.project.out_channels();
+        // Input rows whose expansion is in the window (window row 0 = `have.start`).
+        let mut have = 0..0;
+        let mut oy = rows.start;
+        while oy < rows.end {
+            let oy1 = (oy + plan.rows).min(rows.end);
+            let need = input_rows(self.depthwise.params(), dw_in, oy, oy1);
+            let (window, row0): (&[f32], usize) = match &self.expand {
+                Some(expand) => {
+                    // Rows the previous band expanded and this one reads move to the top.
+                    let fresh_from = if have.start <= need.start && need.start < have.end {
+                        let kept = need.start..have.end.min(need.end);
+                        scratch.window.copy_within(
+                            (kept.start - have.start) * window_row
+                                ..(kept.end - have.start) * window_row,
+                            0,
+                        );
+                        kept.end
+                    } else {
+                        need.start
+                    };
+                    let fresh = fresh_from..need.end;
+                    let dst = (fresh.start - need.start) * window_row
+                        ..(fresh.end - need.start) * window_row;
+                    expand.forward_on_caller(
+                        isa,
+                        &input[fresh.start * in_row..fresh.end * in_row],
+                        fresh.len() * in_shape.w,
+                        &mut scratch.window[dst],
+                        None,
+                        None,
+                    );
+                    have = need.clone();
+                    (&scratch.window[..need.len() * window_row], need.start)
+                }
+                None => (input, 0),
+            };
+            let local = oy - rows.start..oy1 - rows.start;
+            match &mut out {
+                ChunkOut::Depthwise(dst) => self.depthwise.forward_rows(
+                    isa,
+                    window,
+                    row0,
+                    dw_in,
+                    &mut dst[local.start * dw_row..local.end * dw_row],
+                    dw_out,
+                    oy,
+                    sums.map(|sums| (sums, 0)),
+                ),
+                ChunkOut::Projected(dst) => {
+                    let dw = &mut scratch.depthwise[..(oy1 - oy) * dw_row];
+                    self.depthwise
+                        .forward_rows(isa, window, row0, dw_in, dw, dw_out, oy, None);
+                    let residual = self.residual.then(|| &input[oy * out_row..oy1 * out_row]);
+                    self.project.forward_on_caller(
+                        isa,
+                        dw,
+                        (oy1 - oy) * dw_out.w,
+                        &mut dst[local.start * out_row..local.end * out_row],
+                        residual,
+                        None,
+                    );
+                }
+            }
+            oy = oy1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::weights::WeightFile;
+
+    /// Row bands give the same bits as layer by layer, for every feature, ISA and thread count.
+    #[test]
+    fn banded_blocks_equal_layer_by_layer_bit_for_bit() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/lraspp/weights.safetensors");
+        let file = WeightFile::open(path).unwrap();
+        let model = MobileNetV3Large::load(&file.root().pp("backbone")).unwrap();
+        // Large enough for a block of each kind to be banded: no expansion (features.1),
+        // expansion + stride 2 (2), residual (3), squeeze-excitation + 5×5 stride 2 (4).
+        let (height, width) = (416, 320);
+        let image: Vec<u8> = (0..width * height * 3)
+            .map(|i| (i * 37 % 253) as u8)
+            .collect();
+        let view =
+            CameraImage::packed(crate::engine::PixelFormat::Rgb8, &image, width, height).unwrap();
+        let mut reference = model
+            .workspace_banded(height, width, Banding::Never)
+            .unwrap();
+        let mut banded = model
+            .workspace_banded(height, width, Banding::AnySize)
+            .unwrap();
+        let planned: Vec<usize> = (0..model.blocks.len())
+            .filter(|&i| banded.banded[i].is_some())
+            .map(|i| i + 1)
+            .collect();
+        for feature in [1, 2, 3, 4, 7] {
+            assert!(
+                planned.contains(&feature),
+                "features.{feature} not banded: {planned:?}"
+            );
+        }
+        assert!(
+            banded.banded.iter().flatten().any(|plan| plan.rows > 1),
+            "some band holds several rows"
+        );
+        let sliced: Vec<usize> = (0..model.blocks.len())
+            .filter(|&i| banded.sliced[i].is_some())
+            .map(|i| i + 1)
+            .collect();
+        // The 1/16 blocks with an expansion to a multiple of 16 channels, squeeze-excitation
+        // and residual among them.
+        assert_eq!(sliced, [11, 12, 13, 14, 15]);
+        for isa in Isa::all_supported() {
+            for threads in [1, 2, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| {
+                    model.forward(isa, &view, &mut reference);
+                    model.forward(isa, &view, &mut banded);
+                });
+                for i in 0..=LAST_FEATURE {
+                    let (want, _) = reference.feature(i);
+                    let (got, _) = banded.feature(i);
+                    let same = want
+                        .iter()
+                        .zip(got)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "features.{i} differs ({isa:?}, {threads} threads)");
+                }
+            }
+        }
+    }
+
+    /// The default plan bands the full-resolution blocks of the daemon's camera size and slices
+    /// the 1/16 blocks by channels (their 5×5 dilated filters overlap by 8 rows).
+    #[test]
+    fn default_plan_bands_the_early_blocks_at_960x604() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/lraspp/weights.safetensors");
+        let file = WeightFile::open(path).unwrap();
+        let model = MobileNetV3Large::load(&file.root().pp("backbone")).unwrap();
+        let ws = model.workspace(604, 960).unwrap();
+        let planned: Vec<usize> = (0..model.blocks.len())
+            .filter(|&i| ws.banded[i].is_some())
+            .map(|i| i + 1)
+            .collect();
+        assert_eq!(planned, [1, 2, 3, 4, 7]);
+        let sliced: Vec<(usize, usize)> = (0..model.blocks.len())
+            .filter_map(|i| ws.sliced[i].as_ref().map(|s| (i + 1, s.width)))
+            .collect();
+        assert_eq!(sliced, [(11, 32), (12, 32), (13, 32), (14, 32), (15, 32)]);
+        let small = model.workspace(97, 131).unwrap();
+        assert!(small.banded.iter().all(Option::is_none));
+        assert!(small.sliced.iter().all(Option::is_none));
     }
 }

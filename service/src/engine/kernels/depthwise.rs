@@ -7,6 +7,7 @@
 //! vector loaded is used four times. Border pixels take the same code with the tap ranges
 //! clipped to the image (zero padding), so no tap is ever bounds-checked.
 
+use std::ops::Range;
 use std::sync::Mutex;
 
 use rayon::prelude::*;
@@ -44,6 +45,14 @@ impl FixedSums {
             *t = t.saturating_add(b);
         }
     }
+}
+
+/// Where a band adds its sums: channel `i` of the band's input is channel `first + i` of the
+/// sums (a pass over a channel slice of a wider tensor).
+#[derive(Clone, Copy)]
+struct SumsAt<'a> {
+    fixed: &'a FixedSums,
+    first: usize,
 }
 
 /// `value` in the fixed-point units of [`FixedSums`] (saturating; NaN counts as 0).
@@ -148,6 +157,25 @@ impl DepthwiseWeights {
         self.channels
     }
 
+    /// The filters and biases of channels `range` alone (a channel slice of the layer).
+    ///
+    /// # Panics
+    /// If `range` is empty or reaches past the channels.
+    pub fn select_channels(&self, range: Range<usize>) -> DepthwiseWeights {
+        assert!(
+            !range.is_empty() && range.end <= self.channels,
+            "channels {range:?} of a {}-channel depthwise layer",
+            self.channels
+        );
+        let taps = self.kernel * self.kernel;
+        let weight: Vec<f32> = range
+            .clone()
+            .flat_map(|c| (0..taps).map(move |t| (c, t)))
+            .map(|(c, t)| self.weights[t * self.padded + c])
+            .collect();
+        DepthwiseWeights::from_pytorch(range.len(), self.kernel, &weight, Some(&self.bias[range]))
+    }
+
     /// Filter size `k`.
     pub fn kernel(&self) -> usize {
         self.kernel
@@ -247,23 +275,13 @@ pub fn depthwise_conv(
     let fixed = channel_sums
         .is_some()
         .then(|| FixedSums(Mutex::new([0; MAX_FUSED_SUM_CHANNELS])));
-    let geo = Geometry {
-        in_h: in_shape.h,
-        in_w: in_shape.w,
-        c: in_shape.c,
-        out_h: out_shape.h,
-        out_w: out_shape.w,
-        k: params.kernel,
-        s: params.stride,
-        d: params.dilation,
-        p: params.padding,
-    };
-    let sums = fixed.as_ref();
+    let geo = Geometry::new(in_shape, out_shape, params);
+    let sums = fixed.as_ref().map(|fixed| SumsAt { fixed, first: 0 });
     let row_len = out_shape.w * out_shape.c;
     let work = out_shape.len() * params.kernel * params.kernel;
     let threads = rayon::current_num_threads();
     if threads == 1 || work < (1 << 17) || out_shape.h == 1 {
-        band(isa, &geo, input, weights, out, 0, activation, sums);
+        band(isa, &geo, rows_of(input), weights, out, 0, activation, sums);
     } else {
         let bands = (threads * 4).min(out_shape.h);
         let rows_per_band = out_shape.h.div_ceil(bands);
@@ -273,7 +291,7 @@ pub fn depthwise_conv(
                 band(
                     isa,
                     &geo,
-                    input,
+                    rows_of(input),
                     weights,
                     chunk,
                     i * rows_per_band,
@@ -288,6 +306,158 @@ pub fn depthwise_conv(
             *o = (t as f64 / SUM_UNITS_PER_ONE) as f32;
         }
     }
+}
+
+/// Per-channel sums of a depthwise output computed in row bands by [`depthwise_rows`]: the
+/// fixed-point accumulation of [`depthwise_conv`]'s fused sums, so the bands give the same bits
+/// as one call, however they were split among threads and in whatever order they finished.
+pub struct ChannelSums {
+    fixed: FixedSums,
+    channels: usize,
+}
+
+impl std::fmt::Debug for ChannelSums {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ChannelSums")
+            .field("channels", &self.channels)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ChannelSums {
+    /// Zero sums of `channels` channels.
+    ///
+    /// # Panics
+    /// If `channels` exceeds [`MAX_FUSED_SUM_CHANNELS`].
+    pub fn new(channels: usize) -> ChannelSums {
+        assert!(
+            channels <= MAX_FUSED_SUM_CHANNELS,
+            "fused channel sums support at most {MAX_FUSED_SUM_CHANNELS} channels, not {channels}"
+        );
+        ChannelSums {
+            fixed: FixedSums(Mutex::new([0; MAX_FUSED_SUM_CHANNELS])),
+            channels,
+        }
+    }
+
+    /// Channels summed.
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Sets every sum to zero, for `channels` channels.
+    ///
+    /// # Panics
+    /// If `channels` exceeds [`MAX_FUSED_SUM_CHANNELS`].
+    pub fn reset(&mut self, channels: usize) {
+        assert!(channels <= MAX_FUSED_SUM_CHANNELS);
+        self.channels = channels;
+        self.fixed
+            .0
+            .get_mut()
+            .unwrap_or_else(|e| e.into_inner())
+            .fill(0);
+    }
+
+    /// The sums as `f32`, one per channel (`out.len() == channels`).
+    ///
+    /// # Panics
+    /// On a length mismatch.
+    pub fn store(&mut self, out: &mut [f32]) {
+        assert_eq!(out.len(), self.channels, "one sum per channel");
+        let total = self.fixed.0.get_mut().unwrap_or_else(|e| e.into_inner());
+        for (o, &t) in out.iter_mut().zip(total.iter()) {
+            *o = (t as f64 / SUM_UNITS_PER_ONE) as f32;
+        }
+    }
+}
+
+/// Input rows `[lo, hi)` that output rows `[oy0, oy1)` of a depthwise convolution with `params`
+/// on `in_shape` read (the filters clipped to the image; empty for no output rows).
+pub fn input_rows(
+    params: &DepthwiseParams,
+    in_shape: Shape,
+    oy0: usize,
+    oy1: usize,
+) -> Range<usize> {
+    let out_shape = params
+        .output_shape(in_shape)
+        .unwrap_or(Shape::new(0, 0, in_shape.c));
+    Geometry::new(in_shape, out_shape, params).input_rows(oy0, oy1)
+}
+
+/// Output rows `[oy0, oy0 + out_rows.len() / (out_w · c))` of [`depthwise_conv`], on the caller's
+/// thread, from `window`: input rows `[window_row0, window_row0 + window.len() / (in_w · c))`,
+/// which must hold every row [`input_rows`] names for them (the rest of the input is never read).
+/// The building block of passes that compute a layer in row bands (or channel slices), so that
+/// the tensors between layers stay in cache; the rows are the same bits as [`depthwise_conv`]'s.
+/// With `sums = Some((sums, first))`, the rows' per-channel sums of the activated output are
+/// added to channels `first..first + c` of `sums` (`first > 0`: the input is a channel slice).
+///
+/// # Panics
+/// On any shape, length or channel mismatch, or a window that lacks a row the output reads.
+pub fn depthwise_rows(
+    isa: Isa,
+    window: &[f32],
+    window_row0: usize,
+    in_shape: Shape,
+    weights: &DepthwiseWeights,
+    params: &DepthwiseParams,
+    out_rows: &mut [f32],
+    out_shape: Shape,
+    oy0: usize,
+    activation: Activation,
+    sums: Option<(&ChannelSums, usize)>,
+) {
+    assert_eq!(
+        weights.kernel, params.kernel,
+        "depthwise weights are {0}×{0}, params say {1}",
+        weights.kernel, params.kernel
+    );
+    assert_eq!(
+        weights.channels, in_shape.c,
+        "depthwise weights have {} channels, input {}",
+        weights.channels, in_shape.c
+    );
+    assert_eq!(
+        params.output_shape(in_shape),
+        Some(out_shape),
+        "depthwise output shape does not match {params:?} on {in_shape:?}"
+    );
+    if let Some((sums, first)) = sums {
+        assert!(
+            first + in_shape.c <= sums.channels,
+            "channel sums are for {} channels, the input is channels {first}..{}",
+            sums.channels,
+            first + in_shape.c
+        );
+    }
+    let row_len = out_shape.w * out_shape.c;
+    if out_rows.is_empty() || row_len == 0 {
+        return;
+    }
+    assert!(
+        out_rows.len().is_multiple_of(row_len),
+        "depthwise output rows are not whole rows of {row_len} values"
+    );
+    let geo = Geometry::new(in_shape, out_shape, params);
+    let input = InputRows {
+        data: window,
+        row0: window_row0,
+    };
+    band(
+        isa,
+        &geo,
+        input,
+        weights,
+        out_rows,
+        oy0,
+        activation,
+        sums.map(|(s, first)| SumsAt {
+            fixed: &s.fixed,
+            first,
+        }),
+    );
 }
 
 /// Expands `$body` once per listed value of `$i` (a `const` item of type `usize` in each copy,
@@ -316,6 +486,20 @@ struct Geometry {
 }
 
 impl Geometry {
+    fn new(in_shape: Shape, out_shape: Shape, params: &DepthwiseParams) -> Geometry {
+        Geometry {
+            in_h: in_shape.h,
+            in_w: in_shape.w,
+            c: in_shape.c,
+            out_h: out_shape.h,
+            out_w: out_shape.w,
+            k: params.kernel,
+            s: params.stride,
+            d: params.dilation,
+            p: params.padding,
+        }
+    }
+
     /// Taps `[lo, hi)` of a filter starting at input coordinate `base` that fall inside
     /// `[0, n)`.
     #[inline(always)]
@@ -332,6 +516,18 @@ impl Geometry {
         (lo as usize, hi.max(lo) as usize)
     }
 
+    /// Input rows that output rows `[oy0, oy1)` read (their filters clipped to the image).
+    fn input_rows(&self, oy0: usize, oy1: usize) -> Range<usize> {
+        if oy1 <= oy0 {
+            return 0..0;
+        }
+        let first = (oy0 * self.s) as isize - self.p as isize;
+        let last = ((oy1 - 1) * self.s + (self.k - 1) * self.d) as isize - self.p as isize;
+        let lo = first.clamp(0, self.in_h as isize) as usize;
+        let hi = (last + 1).clamp(0, self.in_h as isize) as usize;
+        lo..hi.max(lo)
+    }
+
     /// Output columns `[lo, hi)` whose whole filter row lies inside the input.
     fn interior_columns(&self) -> (usize, usize) {
         let lo = self.p.div_ceil(self.s).min(self.out_w);
@@ -345,19 +541,58 @@ impl Geometry {
     }
 }
 
-/// Computes output rows `[oy0, oy0 + out_band.len() / row_len)` on the ISA of `isa`.
+/// Input rows `[row0, row0 + data.len() / (in_w · c))` of a depthwise convolution: the whole
+/// input (`row0 = 0`) or a window of it.
+#[derive(Clone, Copy, Debug)]
+struct InputRows<'a> {
+    data: &'a [f32],
+    row0: usize,
+}
+
+/// The whole input as [`InputRows`].
+fn rows_of(input: &[f32]) -> InputRows<'_> {
+    InputRows {
+        data: input,
+        row0: 0,
+    }
+}
+
+impl InputRows<'_> {
+    /// Where input row 0 would start: only offset (with `wrapping_offset`) to rows inside the
+    /// window, never read outside it.
+    fn origin(&self, geo: &Geometry) -> *const f32 {
+        self.data
+            .as_ptr()
+            .wrapping_sub(self.row0 * geo.in_w * geo.c)
+    }
+}
+
+/// Computes output rows `[oy0, oy0 + out_band.len() / row_len)` on the ISA of `isa`; `input`
+/// holds every input row those rows read ([`input_rows`]).
 fn band(
     isa: Isa,
     geo: &Geometry,
-    input: &[f32],
+    input: InputRows<'_>,
     weights: &DepthwiseWeights,
     out_band: &mut [f32],
     oy0: usize,
     act: Activation,
-    sums: Option<&FixedSums>,
+    sums: Option<SumsAt<'_>>,
 ) {
     let rows = out_band.len() / (geo.out_w * geo.c);
     assert!(oy0 + rows <= geo.out_h && rows * geo.out_w * geo.c == out_band.len());
+    let row_values = geo.in_w * geo.c;
+    assert!(
+        input.data.len().is_multiple_of(row_values),
+        "depthwise input window is not whole rows"
+    );
+    let need = geo.input_rows(oy0, oy0 + rows);
+    let have = input.row0..input.row0 + input.data.len() / row_values;
+    assert!(
+        need.is_empty() || (have.start <= need.start && need.end <= have.end),
+        "depthwise output rows {oy0}..{} read input rows {need:?}, the window holds {have:?}",
+        oy0 + rows
+    );
     match isa.level() {
         #[cfg(target_arch = "x86_64")]
         IsaLevel::Avx512 => {
@@ -383,13 +618,13 @@ fn band(
 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
 unsafe fn band_avx512(
     geo: &Geometry,
-    input: &[f32],
+    input: InputRows<'_>,
     weights: &DepthwiseWeights,
     out_band: &mut [f32],
     oy0: usize,
     rows: usize,
     act: Activation,
-    sums: Option<&FixedSums>,
+    sums: Option<SumsAt<'_>>,
 ) {
     // SAFETY: forwarded contract of `band_generic`; AVX-512 is enabled here.
     unsafe { band_generic::<simd::Avx512>(geo, input, weights, out_band, oy0, rows, act, sums) }
@@ -399,13 +634,13 @@ unsafe fn band_avx512(
 #[target_feature(enable = "avx2,fma")]
 unsafe fn band_avx2(
     geo: &Geometry,
-    input: &[f32],
+    input: InputRows<'_>,
     weights: &DepthwiseWeights,
     out_band: &mut [f32],
     oy0: usize,
     rows: usize,
     act: Activation,
-    sums: Option<&FixedSums>,
+    sums: Option<SumsAt<'_>>,
 ) {
     // SAFETY: forwarded contract of `band_generic`; AVX2 and FMA are enabled here.
     unsafe { band_generic::<simd::Avx2>(geo, input, weights, out_band, oy0, rows, act, sums) }
@@ -416,20 +651,22 @@ unsafe fn band_avx2(
 struct Aligned<const N: usize>([f32; N]);
 
 /// # Safety
-/// `S` must be supported by the CPU; `input` holds `in_h · in_w · c` values, `out_band` holds
-/// `rows` output rows starting at `oy0`, `weights` match `geo`.
+/// `S` must be supported by the CPU; `input` holds every input row that output rows
+/// `[oy0, oy0 + rows)` read (`Geometry::input_rows`), `out_band` holds `rows` output rows
+/// starting at `oy0`, `weights` match `geo`.
 #[inline(always)]
 unsafe fn band_generic<S: Simd>(
     geo: &Geometry,
-    input: &[f32],
+    input: InputRows<'_>,
     weights: &DepthwiseWeights,
     out_band: &mut [f32],
     oy0: usize,
     rows: usize,
     act: Activation,
-    sums: Option<&FixedSums>,
+    sums: Option<SumsAt<'_>>,
 ) {
     let row_len = geo.out_w * geo.c;
+    let origin = input.origin(geo);
     let mut row_sums = Aligned([0.0f32; CHANNEL_BLOCK + CHANNEL_PAD]);
     let mut band_sums = [0i128; CHANNEL_BLOCK];
     for c0 in (0..geo.c).step_by(CHANNEL_BLOCK) {
@@ -448,7 +685,7 @@ unsafe fn band_generic<S: Simd>(
             unsafe {
                 row::<S>(
                     geo,
-                    input.as_ptr(),
+                    origin,
                     weights,
                     out_row,
                     oy0 + r,
@@ -465,7 +702,7 @@ unsafe fn band_generic<S: Simd>(
             }
         }
         if let Some(sums) = sums {
-            sums.add(c0, &band_sums[..c1 - c0]);
+            sums.fixed.add(sums.first + c0, &band_sums[..c1 - c0]);
         }
     }
 }
@@ -1384,6 +1621,169 @@ mod tests {
             prop_assume!(h * w * c <= 40_000);
             let params = DepthwiseParams { kernel, stride, padding, dilation };
             check_all(Shape::new(h, w, c), params, act, bias, seed);
+        }
+    }
+
+    /// Output rows computed band by band from windows of the input (only the rows each band
+    /// reads, at their offset) are the same bits as one call, sums included.
+    fn check_rows_equal_whole(
+        in_shape: Shape,
+        params: DepthwiseParams,
+        act: Activation,
+        band_rows: usize,
+        seed: u64,
+    ) {
+        let Some(out_shape) = params.output_shape(in_shape) else {
+            return;
+        };
+        let c = in_shape.c;
+        let k = params.kernel;
+        let input = values(in_shape.len(), seed);
+        let weights = DepthwiseWeights::from_pytorch(
+            c,
+            k,
+            &values(c * k * k, seed ^ 0x5555),
+            Some(&values(c, seed ^ 0xaaaa)),
+        );
+        let in_row = in_shape.w * c;
+        let out_row = out_shape.w * c;
+        for isa in Isa::all_supported() {
+            let mut whole = vec![0.0; out_shape.len()];
+            let mut whole_sums = vec![0.0; c];
+            depthwise_conv(
+                isa,
+                &input,
+                in_shape,
+                &weights,
+                &params,
+                &mut whole,
+                out_shape,
+                act,
+                Some(&mut whole_sums),
+            );
+            let mut banded = vec![f32::NAN; out_shape.len()];
+            let mut sums = ChannelSums::new(c);
+            // Bands in reverse order: the fixed-point sums do not depend on it.
+            let starts: Vec<usize> = (0..out_shape.h).step_by(band_rows).collect();
+            for &oy0 in starts.iter().rev() {
+                let oy1 = (oy0 + band_rows).min(out_shape.h);
+                let need = input_rows(&params, in_shape, oy0, oy1);
+                depthwise_rows(
+                    isa,
+                    &input[need.start * in_row..need.end * in_row],
+                    need.start,
+                    in_shape,
+                    &weights,
+                    &params,
+                    &mut banded[oy0 * out_row..oy1 * out_row],
+                    out_shape,
+                    oy0,
+                    act,
+                    Some((&sums, 0)),
+                );
+            }
+            let mut banded_sums = vec![0.0; c];
+            sums.store(&mut banded_sums);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&banded),
+                bits(&whole),
+                "{isa:?} {in_shape:?} {params:?}"
+            );
+            assert_eq!(bits(&banded_sums), bits(&whole_sums), "{isa:?} sums");
+        }
+    }
+
+    #[test]
+    fn rows_of_a_window_equal_the_whole_for_the_mobilenet_shapes() {
+        for (k, s, d) in [(3, 1, 1), (3, 2, 1), (5, 1, 1), (5, 2, 1), (5, 1, 2)] {
+            let params = DepthwiseParams {
+                kernel: k,
+                stride: s,
+                padding: (k - 1) / 2 * d,
+                dilation: d,
+            };
+            for band_rows in [1, 2, 5] {
+                check_rows_equal_whole(
+                    Shape::new(23, 19, 24),
+                    params,
+                    Activation::Hardswish,
+                    band_rows,
+                    7,
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn input_rows_are_clipped_to_the_image() {
+        let params = DepthwiseParams {
+            kernel: 5,
+            stride: 1,
+            padding: 4,
+            dilation: 2,
+        };
+        let shape = Shape::new(10, 4, 8);
+        assert_eq!(input_rows(&params, shape, 0, 1), 0..5);
+        assert_eq!(input_rows(&params, shape, 3, 5), 0..9);
+        assert_eq!(input_rows(&params, shape, 9, 10), 5..10);
+        assert_eq!(input_rows(&params, shape, 4, 4), 0..0);
+        let s2 = DepthwiseParams {
+            kernel: 3,
+            stride: 2,
+            padding: 1,
+            dilation: 1,
+        };
+        assert_eq!(input_rows(&s2, shape, 2, 3), 3..6);
+    }
+
+    #[test]
+    #[should_panic(expected = "the window holds")]
+    fn a_window_without_a_row_the_output_reads_is_refused() {
+        let params = DepthwiseParams {
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+            dilation: 1,
+        };
+        let shape = Shape::new(6, 4, 16);
+        let weights = DepthwiseWeights::from_pytorch(16, 3, &values(16 * 9, 1), None);
+        let input = values(shape.len(), 2);
+        let row = 4 * 16;
+        let mut out = vec![0.0; 2 * row];
+        // Output rows 2..4 read input rows 1..5; the window starts at row 2.
+        depthwise_rows(
+            Isa::selected(),
+            &input[2 * row..5 * row],
+            2,
+            shape,
+            &weights,
+            &params,
+            &mut out,
+            shape,
+            2,
+            Activation::None,
+            None,
+        );
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        #[test]
+        fn rows_of_a_window_equal_the_whole(
+            h in 1usize..24,
+            w in 1usize..12,
+            c in prop_oneof![Just(1usize), Just(8), Just(17), 1usize..40],
+            kernel in prop_oneof![Just(1usize), Just(3), Just(5), Just(2)],
+            stride in 1usize..=3,
+            padding in 0usize..=4,
+            dilation in 1usize..=3,
+            band_rows in 1usize..6,
+            act in activation(),
+            seed in any::<u64>(),
+        ) {
+            let params = DepthwiseParams { kernel, stride, padding, dilation };
+            check_rows_equal_whole(Shape::new(h, w, c), params, act, band_rows, seed);
         }
     }
 }

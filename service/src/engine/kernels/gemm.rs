@@ -183,8 +183,98 @@ pub fn gemm(
     ldc: usize,
     epilogue: &Epilogue<'_>,
 ) {
+    gemm_rows(isa, m, a, ALayout::rows(lda), b, c, ldc, epilogue, true);
+}
+
+/// [`gemm`] on the caller's thread only: for callers that already split their work among the
+/// pool's threads (a layer computed in row bands). The same bits as [`gemm`].
+///
+/// # Panics
+/// As [`gemm`].
+pub fn gemm_on_caller(
+    isa: Isa,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epilogue: &Epilogue<'_>,
+) {
+    gemm_rows(isa, m, a, ALayout::rows(lda), b, c, ldc, epilogue, false);
+}
+
+/// [`gemm`] whose `A` (`m × k`) is stored as `blocks` slices of its columns, `kb = k / blocks`
+/// columns each: slice `s` (columns `s·kb..(s + 1)·kb`, e.g. a channel slice of the input
+/// computed on its own) is an `m × kb` row-major matrix at `a[s · block_stride..]`. The products
+/// are summed in the same order as [`gemm`] on the reassembled `A`: the same bits.
+///
+/// # Panics
+/// As [`gemm`]; also if `blocks` does not divide `k` or the slices overlap or are too short.
+pub fn gemm_column_blocks(
+    isa: Isa,
+    m: usize,
+    a: &[f32],
+    blocks: usize,
+    block_stride: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epilogue: &Epilogue<'_>,
+) {
+    assert!(
+        blocks > 0 && b.k.is_multiple_of(blocks),
+        "gemm: {blocks} column blocks do not divide k = {}",
+        b.k
+    );
+    let kb = b.k / blocks;
+    assert!(
+        blocks == 1 || block_stride >= m * kb,
+        "gemm: column blocks of {m} × {kb} values overlap at stride {block_stride}"
+    );
+    let layout = ALayout {
+        lda: kb,
+        blocks,
+        block_stride,
+    };
+    gemm_rows(isa, m, a, layout, b, c, ldc, epilogue, true);
+}
+
+/// How `A`'s rows lie in memory: rows `lda` apart, its columns in `blocks` slices
+/// `block_stride` apart (one slice of all `k` columns for a plain matrix).
+#[derive(Clone, Copy, Debug)]
+struct ALayout {
+    lda: usize,
+    blocks: usize,
+    block_stride: usize,
+}
+
+impl ALayout {
+    fn rows(lda: usize) -> ALayout {
+        ALayout {
+            lda,
+            blocks: 1,
+            block_stride: 0,
+        }
+    }
+}
+
+fn gemm_rows(
+    isa: Isa,
+    m: usize,
+    a: &[f32],
+    layout: ALayout,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epilogue: &Epilogue<'_>,
+    parallel: bool,
+) {
     let (k, n) = (b.k, b.n);
-    assert!(lda >= k, "gemm: lda {lda} < k {k}");
+    let lda = layout.lda;
+    // Columns per slice of A (all of them for a plain matrix).
+    let kb = k / layout.blocks;
+    assert!(lda >= kb, "gemm: lda {lda} < k {kb}");
     assert!(ldc >= n, "gemm: ldc {ldc} < n {n}");
     if let Some(bias) = epilogue.bias {
         assert_eq!(bias.len(), n, "gemm: bias must have n = {n} values");
@@ -192,12 +282,24 @@ pub fn gemm(
     if m == 0 || n == 0 {
         return;
     }
+    let a_len = (layout.blocks - 1) * layout.block_stride + (m - 1) * lda + kb;
     assert!(
-        a.len() >= (m - 1) * lda + k,
-        "gemm: a has {} values, {m} rows of stride {lda} need {}",
+        a.len() >= a_len,
+        "gemm: a has {} values, {m} rows of stride {lda} need {a_len}",
         a.len(),
-        (m - 1) * lda + k
     );
+    let window = if layout.blocks == 1 {
+        TapWindow::SINGLE
+    } else {
+        TapWindow {
+            taps_y: 1,
+            taps_x: layout.blocks,
+            a_step_y: 0,
+            a_step_x: layout.block_stride as isize,
+            b_step_y: 0,
+            b_step_x: kb,
+        }
+    };
     let c_len = (m - 1) * ldc + n;
     assert!(
         c.len() >= c_len,
@@ -225,8 +327,8 @@ pub fn gemm(
                 rows: block_rows,
                 a: a[r * lda..].as_ptr(),
                 lda,
-                k,
-                window: TapWindow::SINGLE,
+                k: kb,
+                window,
                 b_first_row: 0,
                 c: c_rows[done * ldc..].as_mut_ptr(),
                 ldc,
@@ -237,15 +339,19 @@ pub fn gemm(
                 ld_residual: epilogue.residual.map_or(0, |(_, ld)| ld),
                 activation: epilogue.activation,
             };
-            // SAFETY: the asserts above prove that rows r..r+block_rows of a (k values each,
-            // stride lda), of c and of the residual (n values each) lie inside their slices;
-            // c_rows is this task's exclusive part of c; bias holds n values; the single tap
-            // reads B rows 0..k.
+            // SAFETY: the asserts above prove that rows r..r+block_rows of every slice of a
+            // (kb values each, stride lda, slices block_stride apart), of c and of the residual
+            // (n values each) lie inside their slices; c_rows is this task's exclusive part of
+            // c; bias holds n values; the taps read B rows 0..k (slice s: s·kb..(s + 1)·kb).
             unsafe { compute_row_block(isa, b, &job) };
             done += block_rows;
         }
     };
-    let rows_per_task = rows_per_task(m, 2 * k * n, 48);
+    let rows_per_task = if parallel {
+        rows_per_task(m, 2 * k * n, 48)
+    } else {
+        m
+    };
     if rows_per_task >= m {
         run_rows(0, m, c);
     } else {
@@ -976,6 +1082,86 @@ mod tests {
     use super::test_util::*;
     use super::*;
     use proptest::prelude::*;
+
+    /// `A` stored as column slices gives the bits of `A` stored whole.
+    #[test]
+    fn column_blocks_equal_the_whole_matrix() {
+        let (m, k, n, blocks) = (301, 96, 40, 3);
+        let kb = k / blocks;
+        let a = random_values(5, m * k);
+        // Slice s: an m × kb matrix of columns s·kb.., with a gap of 7 values between slices.
+        let stride = m * kb + 7;
+        let mut sliced = vec![f32::NAN; blocks * stride];
+        for s in 0..blocks {
+            for r in 0..m {
+                for p in 0..kb {
+                    sliced[s * stride + r * kb + p] = a[r * k + s * kb + p];
+                }
+            }
+        }
+        let b = PackedB::pack(k, n, &random_values(6, k * n));
+        let bias = random_values(7, n);
+        let residual = random_values(8, m * n);
+        let epilogue = Epilogue {
+            bias: Some(&bias),
+            activation: Activation::Relu,
+            residual: Some((&residual, n)),
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for isa in Isa::all_supported() {
+            let mut whole = vec![0.0; m * n];
+            let mut from_slices = vec![0.0; m * n];
+            pool.install(|| {
+                gemm(isa, m, &a, k, &b, &mut whole, n, &epilogue);
+                gemm_column_blocks(
+                    isa,
+                    m,
+                    &sliced,
+                    blocks,
+                    stride,
+                    &b,
+                    &mut from_slices,
+                    n,
+                    &epilogue,
+                );
+            });
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&whole), bits(&from_slices), "{isa:?}");
+        }
+    }
+
+    /// On the caller or split among a pool's threads: the same bits.
+    #[test]
+    fn on_caller_equals_the_parallel_split() {
+        let (m, k, n) = (1000, 40, 72);
+        let a = random_values(1, m * k);
+        let b = PackedB::pack(k, n, &random_values(2, k * n));
+        let bias = random_values(3, n);
+        let residual = random_values(4, m * n);
+        let epilogue = Epilogue {
+            bias: Some(&bias),
+            activation: Activation::Hardswish,
+            residual: Some((&residual, n)),
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        for isa in Isa::all_supported() {
+            let mut split = vec![0.0; m * n];
+            let mut caller = vec![0.0; m * n];
+            pool.install(|| {
+                assert!(rows_per_task(m, 2 * k * n, 48) < m, "the case is split");
+                gemm(isa, m, &a, k, &b, &mut split, n, &epilogue);
+                gemm_on_caller(isa, m, &a, k, &b, &mut caller, n, &epilogue);
+            });
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&split), bits(&caller), "{isa:?}");
+        }
+    }
 
     #[derive(Clone, Debug)]
     struct Case {
