@@ -69,6 +69,10 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--other-max", type=float, default=0.25,
                     help="cores other processes may use during a block before it is re-run (default: 0.25)")
     ap.add_argument("--retries", type=int, default=4, help="tries per block on a busy machine (default: 4)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="time every row this many times, the engines taking turns each round, and report "
+                         "the median of the rounds and the range of the ratio over them: for a host whose "
+                         "speed drifts within minutes (default: 1)")
     ap.add_argument("--wait-timeout-s", type=float, default=600.0,
                     help="how long to wait for a quiet machine before a block (default: 600)")
     ap.add_argument("--no-wait-quiet", action="store_true",
@@ -227,6 +231,7 @@ def main() -> None:
                    .isoformat(timespec="seconds")},
         "versions": vers,
         "settings": {"target_s": args.target_s, "other_max": args.other_max, "retries": args.retries,
+                     "rounds": args.rounds,
                      "wait_quiet": policy.wait, "threads": args.threads, "bf16": bf16,
                      "sizes": [f"{w}x{h}" for w, h in args.sizes],
                      "pwcnet_sizes": [f"{w}x{h}" for w, h in pwc_sizes]},
@@ -274,19 +279,23 @@ def main() -> None:
 
         peer_out = None
         for threads in args.threads:
-            row = {"network": network, "input": f"{w}x{h}", "threads": threads, "blocks": {}}
-            for name, forced in variants:
-                row["blocks"][name] = engine.block(policy, f"{name} t={threads}", engine_args, threads,
-                                                   forced).as_dict()
-            block, peer_out = ort_block(policy, f"onnxruntime t={threads}", onnx, feeds, threads)
-            row["blocks"]["onnxruntime"] = block.as_dict()
-            precisions = ["f32"] + (["bf16"] if bf16 else [])
-            for precision in precisions:
-                block, ov_out = ov_block(policy, f"openvino {precision} t={threads}", onnx, feeds,
-                                         threads, precision)
-                row["blocks"][f"openvino_{precision}"] = block.as_dict()
-                if precision == "f32" and threads == args.threads[0]:
-                    ov_diff = float(np.max(np.abs(ov_out[0] - peer_out[0])))
+            row = {"network": network, "input": f"{w}x{h}", "threads": threads, "rounds": []}
+            for r in range(max(1, args.rounds)):
+                tag = f" t={threads}" + (f" round {r + 1}/{args.rounds}" if args.rounds > 1 else "")
+                blocks = {}
+                for name, forced in variants:
+                    blocks[name] = engine.block(policy, f"{name}{tag}", engine_args, threads, forced).as_dict()
+                block, peer_out = ort_block(policy, f"onnxruntime{tag}", onnx, feeds, threads)
+                blocks["onnxruntime"] = block.as_dict()
+                precisions = ["f32"] + (["bf16"] if bf16 else [])
+                for precision in precisions:
+                    block, ov_out = ov_block(policy, f"openvino {precision}{tag}", onnx, feeds,
+                                             threads, precision)
+                    blocks[f"openvino_{precision}"] = block.as_dict()
+                    if precision == "f32" and threads == args.threads[0] and r == 0:
+                        ov_diff = float(np.max(np.abs(ov_out[0] - peer_out[0])))
+                row["rounds"].append(blocks)
+            report.combine_rounds(row)
             report.add_ratios(row)
             result["rows"].append(row)
             save()

@@ -6,6 +6,30 @@ NETWORKS = {"lraspp": "LR-ASPP", "pwcnet": "PWC-Net"}
 PEERS = ("onnxruntime", "openvino_f32")  # the ratio's denominator: the faster of these
 
 
+def _median(values: list[float]) -> float:
+    v = sorted(values)
+    n = len(v)
+    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
+
+
+def combine_rounds(row: dict) -> None:
+    """`row["blocks"]`: per engine, the first round's block with `ms` the median over the rounds
+    (`ms_rounds` beside it) and `other_cores` the most any round saw; `row["ratio_rounds"]`:
+    semshare over the faster f32 peer in each round (the engines took turns within a round)."""
+    rounds = row["rounds"]
+    row["blocks"] = {}
+    for name in rounds[0]:
+        per_round = [r[name]["ms"] for r in rounds]
+        block = dict(rounds[0][name])
+        block["ms"] = _median(per_round)
+        block["ms_rounds"] = per_round
+        block["other_cores"] = max(r[name]["other_cores"] for r in rounds)
+        row["blocks"][name] = block
+    row["ratio_rounds"] = [
+        round(r["semshare"]["ms"] / min(r[p]["ms"] for p in PEERS if p in r), 3) for r in rounds
+    ]
+
+
 def add_ratios(row: dict) -> None:
     """semshare (and its AVX2 path) over the faster f32 peer; the peer's name beside it."""
     blocks = row["blocks"]
@@ -40,6 +64,10 @@ def markdown(result: dict) -> str:
         f"- peers: ONNX Runtime {vers['onnxruntime']}, OpenVINO {vers['openvino']}"
         + ("" if bf16 else " (bf16 not timed: the CPU has neither avx512_bf16 nor amx_bf16)")
         + f"; ONNX from torch {vers['torch']}, torchvision {vers['torchvision']}; Python {mach['python']}",
+        (f"- {st['rounds']} rounds: the engines took turns, one block each per round; each cell is the median "
+         "of the rounds' medians, and the ratio's range and median over the rounds are beside it (the ratio "
+         "within a round is the one to trust on a host whose speed drifts)" if st.get("rounds", 1) > 1 else
+         "- one round"),
         f"- each cell: median of the passes of a ~{st['target_s']:g} s block after warm-up, batch 1, random "
         "weights shared by all; ratio = semshare / the faster of ONNX Runtime and OpenVINO f32 "
         "(below 1: semshare is faster)",
@@ -75,7 +103,10 @@ def markdown(result: dict) -> str:
         cells += [_ms(b, "onnxruntime"), _ms(b, "openvino_f32")]
         if bf16:
             cells.append(_ms(b, "openvino_bf16"))
-        cells.append(f"{row['ratio_semshare']:.2f} (vs {peer})")
+        spread = row.get("ratio_rounds", [])
+        cells.append(f"{row['ratio_semshare']:.2f} (vs {peer})"
+                     + (f"; rounds {min(spread):.2f}–{max(spread):.2f}, median {_median(spread):.2f}"
+                        if len(spread) > 1 else ""))
         if avx2_beside:
             cells.append(f"{row['ratio_semshare_avx2']:.2f}")
         cells.append(f"{row['others_max_cores']:.2f}")

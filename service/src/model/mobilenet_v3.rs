@@ -9,6 +9,10 @@
 //! - `<p>.16.{0,1}`: the last 1×1 conv 160→960, BN, hardswish.
 //!
 //! Batch norms use `eps = 0.001`, as torchvision's MobileNetV3.
+//!
+//! The workspace plans, per block and input size, whether a block runs layer by layer, in row
+//! bands ([`BandPlan`]) or in channel slices ([`ChannelSlices`]), so that its expanded tensor
+//! stays in cache; all three compute the same bits.
 
 use crate::engine::kernels::Activation;
 use crate::engine::kernels::conv::Conv2dParams;
