@@ -47,15 +47,20 @@ mod tests {
         let start = thread_cpu_time_ns();
         std::thread::sleep(std::time::Duration::from_millis(20));
         let slept = thread_cpu_time_ns() - start;
-        let busy_until = std::time::Instant::now() + std::time::Duration::from_millis(20);
-        while std::time::Instant::now() < busy_until {
+        assert!(slept < 10_000_000, "sleeping cost {slept} ns of CPU");
+        // Spin until the clock has counted 20 ms of this thread's CPU. On a loaded machine the
+        // thread is preempted and that takes longer in wall time (20 ms of wall-clock spinning
+        // counted 9.4 ms in a CI run beside other tests), so the wall-time bound is generous: a
+        // clock that does not grow with work fails here.
+        let from = thread_cpu_time_ns();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while thread_cpu_time_ns() - from < 20_000_000 {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "30 s of spinning counted {} ns of CPU",
+                thread_cpu_time_ns() - from
+            );
             std::hint::spin_loop();
         }
-        let worked = thread_cpu_time_ns() - start - slept;
-        assert!(slept < 10_000_000, "sleeping cost {slept} ns of CPU");
-        assert!(
-            worked >= 10_000_000,
-            "20 ms of spinning counted {worked} ns"
-        );
     }
 }
