@@ -634,16 +634,18 @@ impl MobileNetV3Large {
         let Some(se) = &block.squeeze_excite else {
             let _span = tracing::trace_span!("banded").entered();
             let row_len = out_shape.w * out_shape.c;
-            output
-                .par_chunks_mut(rows_per_chunk * row_len)
-                .zip(scratch.par_iter_mut())
-                .enumerate()
-                .for_each(|(chunk, (out_rows, scratch))| {
-                    let oy0 = chunk * rows_per_chunk;
-                    let rows = oy0..oy0 + out_rows.len() / row_len;
-                    let out = ChunkOut::Projected(out_rows);
-                    block.run_chunk(isa, plan, input, in_shape, rows, scratch, out, None);
-                });
+            let chunking = (rows_per_chunk, row_len);
+            block.run_chunks(
+                isa,
+                plan,
+                input,
+                in_shape,
+                output,
+                |rows| ChunkOut::Projected(rows),
+                chunking,
+                scratch,
+                None,
+            );
             return;
         };
         let c = se.channels();
@@ -652,17 +654,19 @@ impl MobileNetV3Large {
         {
             let _span = tracing::trace_span!("banded_depthwise").entered();
             let row_len = dw_shape.w * dw_shape.c;
-            let sums = &ws.band_sums;
-            dw_out
-                .par_chunks_mut(rows_per_chunk * row_len)
-                .zip(scratch.par_iter_mut())
-                .enumerate()
-                .for_each(|(chunk, (dw_rows, scratch))| {
-                    let oy0 = chunk * rows_per_chunk;
-                    let rows = oy0..oy0 + dw_rows.len() / row_len;
-                    let out = ChunkOut::Depthwise(dw_rows);
-                    block.run_chunk(isa, plan, input, in_shape, rows, scratch, out, Some(sums));
-                });
+            let chunking = (rows_per_chunk, row_len);
+            let sums = Some(&ws.band_sums);
+            block.run_chunks(
+                isa,
+                plan,
+                input,
+                in_shape,
+                dw_out,
+                |rows| ChunkOut::Depthwise(rows),
+                chunking,
+                scratch,
+                sums,
+            );
         }
         let sums = &mut ws.sums[..c];
         ws.band_sums.store(sums);
@@ -765,6 +769,41 @@ enum ChunkOut<'a> {
 impl InvertedResidual {
     fn depthwise_channels(&self) -> usize {
         self.project.in_channels()
+    }
+
+    /// [`run_chunk`](Self::run_chunk) on every chunk of `target` in parallel: chunk `i` is
+    /// output rows `i·rows_per_chunk..` (`chunking = (rows_per_chunk, values per row)`), written
+    /// as `wrap` says, with its own scratch.
+    fn run_chunks(
+        &self,
+        isa: Isa,
+        plan: BandPlan,
+        input: &[f32],
+        in_shape: Shape,
+        target: &mut [f32],
+        wrap: impl Fn(&mut [f32]) -> ChunkOut<'_> + Sync,
+        (rows_per_chunk, row_len): (usize, usize),
+        scratch: &mut [ChunkScratch],
+        sums: Option<&ChannelSums>,
+    ) {
+        target
+            .par_chunks_mut(rows_per_chunk * row_len)
+            .zip(scratch.par_iter_mut())
+            .enumerate()
+            .for_each(|(chunk, (rows_out, scratch))| {
+                let oy0 = chunk * rows_per_chunk;
+                let rows = oy0..oy0 + rows_out.len() / row_len;
+                self.run_chunk(
+                    isa,
+                    plan,
+                    input,
+                    in_shape,
+                    rows,
+                    scratch,
+                    wrap(rows_out),
+                    sums,
+                );
+            });
     }
 
     /// Output rows `rows` of this block (or of its depthwise conv, for [`ChunkOut::Depthwise`])

@@ -187,6 +187,30 @@ impl DepthwiseWeights {
     }
 }
 
+/// Checks that `weights` and `params` fit `in_shape` and produce `out_shape`.
+fn check_geometry(
+    in_shape: Shape,
+    weights: &DepthwiseWeights,
+    params: &DepthwiseParams,
+    out_shape: Shape,
+) {
+    assert_eq!(
+        weights.kernel, params.kernel,
+        "depthwise weights are {0}×{0}, params say {1}",
+        weights.kernel, params.kernel
+    );
+    assert_eq!(
+        weights.channels, in_shape.c,
+        "depthwise weights have {} channels, input {}",
+        weights.channels, in_shape.c
+    );
+    assert_eq!(
+        params.output_shape(in_shape),
+        Some(out_shape),
+        "depthwise output shape does not match {params:?} on {in_shape:?}"
+    );
+}
+
 /// Checks every length and shape the unsafe paths rely on.
 fn check(
     input: &[f32],
@@ -207,21 +231,7 @@ fn check(
         out_shape.len(),
         "depthwise output does not fit {out_shape:?}"
     );
-    assert_eq!(
-        weights.kernel, params.kernel,
-        "depthwise weights are {0}×{0}, params say {1}",
-        weights.kernel, params.kernel
-    );
-    assert_eq!(
-        weights.channels, in_shape.c,
-        "depthwise weights have {} channels, input {}",
-        weights.channels, in_shape.c
-    );
-    assert_eq!(
-        params.output_shape(in_shape),
-        Some(out_shape),
-        "depthwise output shape does not match {params:?} on {in_shape:?}"
-    );
+    check_geometry(in_shape, weights, params, out_shape);
     if let Some(sums) = channel_sums {
         assert_eq!(
             sums.len(),
@@ -409,21 +419,7 @@ pub fn depthwise_rows(
     activation: Activation,
     sums: Option<(&ChannelSums, usize)>,
 ) {
-    assert_eq!(
-        weights.kernel, params.kernel,
-        "depthwise weights are {0}×{0}, params say {1}",
-        weights.kernel, params.kernel
-    );
-    assert_eq!(
-        weights.channels, in_shape.c,
-        "depthwise weights have {} channels, input {}",
-        weights.channels, in_shape.c
-    );
-    assert_eq!(
-        params.output_shape(in_shape),
-        Some(out_shape),
-        "depthwise output shape does not match {params:?} on {in_shape:?}"
-    );
+    check_geometry(in_shape, weights, params, out_shape);
     if let Some((sums, first)) = sums {
         assert!(
             first + in_shape.c <= sums.channels,
