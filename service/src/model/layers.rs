@@ -146,12 +146,6 @@ impl PointwiseConvBn {
         residual: Option<&[f32]>,
         weights: Option<&PackedB>,
     ) {
-        let n = self.out_channels();
-        let epilogue = Epilogue {
-            bias: Some(&self.bias),
-            activation: self.activation,
-            residual: residual.map(|r| (r, n)),
-        };
         gemm_column_blocks(
             isa,
             pixels,
@@ -160,8 +154,8 @@ impl PointwiseConvBn {
             block_stride,
             weights.unwrap_or(&self.weights),
             out,
-            n,
-            &epilogue,
+            self.out_channels(),
+            &self.epilogue(residual),
         );
     }
 
@@ -203,23 +197,28 @@ impl PointwiseConvBn {
         weights: Option<&PackedB>,
         gemm: GemmFn,
     ) {
-        let n = self.out_channels();
-        let epilogue = Epilogue {
-            bias: Some(&self.bias),
-            activation: self.activation,
-            residual: residual.map(|r| (r, n)),
-        };
         let weights = weights.unwrap_or(&self.weights);
+        let (k, n) = (self.in_channels(), self.out_channels());
         gemm(
             isa,
             pixels,
             input,
-            self.in_channels(),
+            k,
             weights,
             out,
             n,
-            &epilogue,
+            &self.epilogue(residual),
         );
+    }
+
+    /// Bias and activation of this layer, plus `residual` (`n` values a pixel) when given.
+    fn epilogue<'a>(&'a self, residual: Option<&'a [f32]>) -> Epilogue<'a> {
+        let n = self.out_channels();
+        Epilogue {
+            bias: Some(&self.bias),
+            activation: self.activation,
+            residual: residual.map(|r| (r, n)),
+        }
     }
 }
 

@@ -592,11 +592,11 @@ impl MobileNetV3Large {
                     dw_shape,
                     Some(sums),
                 );
-                let inv = 1.0 / dw_shape.pixels() as f32;
-                sums.iter_mut().for_each(|s| *s *= inv);
-                se.scales(sums, &mut ws.hidden, &mut ws.scales[..c]);
-                scaled.assign_scaled_rows(block.project.weights(), &ws.scales[..c]);
-                Some(&*scaled)
+                let (hidden, scales) = (&mut ws.hidden, &mut ws.scales[..c]);
+                let pixels = dw_shape.pixels();
+                Some(fold_squeeze_excitation(
+                    block, se, sums, pixels, hidden, scales, scaled,
+                ))
             }
             _ => {
                 block
@@ -670,13 +670,12 @@ impl MobileNetV3Large {
         }
         let sums = &mut ws.sums[..c];
         ws.band_sums.store(sums);
-        let inv = 1.0 / dw_shape.pixels() as f32;
-        sums.iter_mut().for_each(|s| *s *= inv);
-        se.scales(sums, &mut ws.hidden, &mut ws.scales[..c]);
         let scaled = ws.scaled_project[i]
             .as_mut()
             .expect("blocks with squeeze-excitation have scaled projection weights");
-        scaled.assign_scaled_rows(block.project.weights(), &ws.scales[..c]);
+        let (hidden, scales) = (&mut ws.hidden, &mut ws.scales[..c]);
+        let pixels = dw_shape.pixels();
+        let scaled = fold_squeeze_excitation(block, se, sums, pixels, hidden, scales, scaled);
         let residual = block.residual.then_some(input);
         let _span = tracing::trace_span!("project").entered();
         block.project.forward(
@@ -685,7 +684,7 @@ impl MobileNetV3Large {
             dw_shape.pixels(),
             output,
             residual,
-            Some(&*scaled),
+            Some(scaled),
         );
     }
 }
@@ -736,11 +735,11 @@ impl MobileNetV3Large {
             (Some(se), Some(scaled)) => {
                 let sums = &mut ws.sums[..channels];
                 ws.band_sums.store(sums);
-                let inv = 1.0 / slice_out.pixels() as f32;
-                sums.iter_mut().for_each(|s| *s *= inv);
-                se.scales(sums, &mut ws.hidden, &mut ws.scales[..channels]);
-                scaled.assign_scaled_rows(block.project.weights(), &ws.scales[..channels]);
-                Some(&*scaled)
+                let (hidden, scales) = (&mut ws.hidden, &mut ws.scales[..channels]);
+                let pixels = slice_out.pixels();
+                Some(fold_squeeze_excitation(
+                    block, se, sums, pixels, hidden, scales, scaled,
+                ))
             }
             _ => None,
         };
@@ -757,6 +756,25 @@ impl MobileNetV3Large {
             project_weights,
         );
     }
+}
+
+/// Folds a block's squeeze-excitation into `scaled`, its projection weights scaled for this
+/// frame: `sums` are the depthwise output's per-channel sums over `pixels` pixels (made means
+/// here), `hidden` and `scales` the excitation's scratch and result.
+fn fold_squeeze_excitation<'a>(
+    block: &InvertedResidual,
+    se: &SqueezeExcitation,
+    sums: &mut [f32],
+    pixels: usize,
+    hidden: &mut [f32],
+    scales: &mut [f32],
+    scaled: &'a mut PackedB,
+) -> &'a PackedB {
+    let inv = 1.0 / pixels as f32;
+    sums.iter_mut().for_each(|s| *s *= inv);
+    se.scales(sums, hidden, scales);
+    scaled.assign_scaled_rows(block.project.weights(), scales);
+    scaled
 }
 
 /// Where a chunk of a banded block writes: the block's output (expand, depthwise and project
