@@ -1,4 +1,4 @@
-"""Golden fixtures for the Rust dual-model parity test (`service/tests/dual_parity.rs`).
+"""Golden fixtures for the Rust dual-model parity test (`service/tests/models/dual_parity.rs`).
 
 Regenerate (from the repository root; needs the lraspp and fusion fixtures first):
 

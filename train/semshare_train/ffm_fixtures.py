@@ -1,4 +1,4 @@
-"""Golden fixtures for the Rust feature-fusion parity test (`service/tests/fusion_parity.rs`).
+"""Golden fixtures for the Rust feature-fusion parity test (`service/tests/models/fusion_parity.rs`).
 
 Regenerate (from the repository root):
 

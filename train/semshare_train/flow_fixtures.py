@@ -1,4 +1,4 @@
-"""Golden fixtures for the Rust PWC-Net (`service/tests/pwcnet_parity.rs`, `infer_cli.rs`).
+"""Golden fixtures for the Rust PWC-Net (`service/tests/models/pwcnet_parity.rs`, `tests/models/infer_cli.rs`).
 
 Regenerate (from the repository root, with train/requirements-flow.txt installed):
 

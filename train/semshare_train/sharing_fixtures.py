@@ -1,4 +1,4 @@
-"""Golden fixtures for the Rust sharing-module parity test (`service/tests/sharing_parity.rs`).
+"""Golden fixtures for the Rust sharing-module parity test (`service/tests/models/sharing_parity.rs`).
 
 Regenerate (from the repository root):
 

@@ -1,5 +1,5 @@
 //! Test helpers for dual-camera model files: assembled from the committed fixtures exactly as
-//! `tests/dual_parity.rs` assembles them (`seg.` = `fixtures/lraspp/weights.safetensors`,
+//! `tests/models/dual_parity.rs` assembles them (`seg.` = `fixtures/lraspp/weights.safetensors`,
 //! `ffm60.` / `ffm120.` = `fixtures/fusion/weights_<type>.safetensors`), and the fixture pair
 //! `fixtures/dual/cam120.png` (240×152) / `cam60.png` (200×126), taken on the authors' rig.
 

@@ -589,69 +589,36 @@ fn band(
         "depthwise output rows {oy0}..{} read input rows {need:?}, the window holds {have:?}",
         oy0 + rows
     );
+    let row = row_kernel(isa, geo);
+    // SAFETY: `row_kernel` returns a kernel of the ISA the `Isa` token proves; every slice
+    // length was checked against the geometry by `check` and the assertion above.
+    unsafe { band_rows(row, geo, input, weights, out_band, oy0, rows, act, sums) }
+}
+
+/// The row kernel for `geo`'s filter shape on `isa`.
+fn row_kernel(isa: Isa, geo: &Geometry) -> RowFn {
     match isa.level() {
         #[cfg(target_arch = "x86_64")]
-        IsaLevel::Avx512 => {
-            // SAFETY: the `Isa` token proves AVX-512F/BW/DQ/VL and FMA; every slice length was
-            // checked against the geometry by `check` and the assertion above.
-            unsafe { band_avx512(geo, input, weights, out_band, oy0, rows, act, sums) }
-        }
+        IsaLevel::Avx512 => avx512_rows::select(geo),
         #[cfg(target_arch = "x86_64")]
-        IsaLevel::Avx2Fma => {
-            // SAFETY: the `Isa` token proves AVX2 and FMA; lengths checked as above.
-            unsafe { band_avx2(geo, input, weights, out_band, oy0, rows, act, sums) }
-        }
-        _ => {
-            // SAFETY: portable code; lengths checked as above.
-            unsafe {
-                band_generic::<simd::Portable>(geo, input, weights, out_band, oy0, rows, act, sums)
-            }
-        }
+        IsaLevel::Avx2Fma => avx2_rows::select(geo),
+        _ => portable_rows::select(geo),
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
-unsafe fn band_avx512(
-    geo: &Geometry,
-    input: InputRows<'_>,
-    weights: &DepthwiseWeights,
-    out_band: &mut [f32],
-    oy0: usize,
-    rows: usize,
-    act: Activation,
-    sums: Option<SumsAt<'_>>,
-) {
-    // SAFETY: forwarded contract of `band_generic`; AVX-512 is enabled here.
-    unsafe { band_generic::<simd::Avx512>(geo, input, weights, out_band, oy0, rows, act, sums) }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn band_avx2(
-    geo: &Geometry,
-    input: InputRows<'_>,
-    weights: &DepthwiseWeights,
-    out_band: &mut [f32],
-    oy0: usize,
-    rows: usize,
-    act: Activation,
-    sums: Option<SumsAt<'_>>,
-) {
-    // SAFETY: forwarded contract of `band_generic`; AVX2 and FMA are enabled here.
-    unsafe { band_generic::<simd::Avx2>(geo, input, weights, out_band, oy0, rows, act, sums) }
 }
 
 /// `f32` buffer aligned for any vector width.
 #[repr(C, align(64))]
 struct Aligned<const N: usize>([f32; N]);
 
+/// Runs `row` over output rows `[oy0, oy0 + rows)`, a block of channels at a time, and adds
+/// the rows' channel sums to `sums`.
+///
 /// # Safety
-/// `S` must be supported by the CPU; `input` holds every input row that output rows
-/// `[oy0, oy0 + rows)` read (`Geometry::input_rows`), `out_band` holds `rows` output rows
-/// starting at `oy0`, `weights` match `geo`.
-#[inline(always)]
-unsafe fn band_generic<S: Simd>(
+/// `row` runs on this CPU (its ISA is proven by an `Isa` token); `input` holds every input row
+/// that output rows `[oy0, oy0 + rows)` read (`Geometry::input_rows`), `out_band` holds `rows`
+/// output rows starting at `oy0`, `weights` match `geo`.
+unsafe fn band_rows(
+    row: RowFn,
     geo: &Geometry,
     input: InputRows<'_>,
     weights: &DepthwiseWeights,
@@ -679,7 +646,7 @@ unsafe fn band_generic<S: Simd>(
             // SAFETY: contract of this function; `sums_out` is null or has `c1 - c0` rounded up
             // to a vector of room.
             unsafe {
-                row::<S>(
+                row((
                     geo,
                     origin,
                     weights,
@@ -689,7 +656,7 @@ unsafe fn band_generic<S: Simd>(
                     c1,
                     act,
                     sums_out,
-                )
+                ))
             };
             if sums.is_some() {
                 for (b, &s) in band_sums.iter_mut().zip(&row_sums.0[..c1 - c0]) {
@@ -703,39 +670,94 @@ unsafe fn band_generic<S: Simd>(
     }
 }
 
-/// One output row, channels `[c0, c1)`: the register-blocked path for the filter shapes it is
-/// instantiated for, [`row_generic`] for any other.
+/// One output row `oy`, channels `[c0, c1)`, of one filter shape on one ISA.
 ///
 /// # Safety
-/// As [`band_generic`]; `out_row` points at the start of output row `oy`; `row_sums` is null
-/// (no sums) or valid for `c1 - c0` values rounded up to a multiple of `S::LANES`.
-#[inline(always)]
-unsafe fn row<S: Simd>(
-    geo: &Geometry,
-    input: *const f32,
-    weights: &DepthwiseWeights,
-    out_row: *mut f32,
-    oy: usize,
-    c0: usize,
-    c1: usize,
-    act: Activation,
-    row_sums: *mut f32,
-) {
-    let args = (geo, input, weights, out_row, oy, c0, c1, act, row_sums);
-    // SAFETY: forwarded contract.
-    unsafe {
-        match (geo.k, geo.s, geo.d) {
-            (3, 1, 1) => row_blocked::<S, 3, 1, 1>(args),
-            (3, 2, 1) => row_blocked::<S, 3, 2, 1>(args),
-            (5, 1, 1) => row_blocked::<S, 5, 1, 1>(args),
-            (5, 2, 1) => row_blocked::<S, 5, 2, 1>(args),
-            (5, 1, 2) => row_blocked::<S, 5, 1, 2>(args),
-            _ => row_generic::<S>(geo, input, weights, out_row, oy, c0, c1, act, row_sums),
+/// The CPU supports the kernel's ISA; `input` is where input row 0 starts (see
+/// [`InputRows::origin`]) and holds every row that output row `oy` reads; `out_row` points at
+/// the start of output row `oy`; `row_sums` is null (no sums) or valid for `c1 - c0` values
+/// rounded up to a multiple of the ISA's lanes.
+type RowFn = unsafe fn(RowArgs<'_>);
+
+/// Compiles the row kernels of one ISA: each filter shape with a register-blocked path is its
+/// own function in its own module, hence its own codegen unit, and so is [`row_generic`] for
+/// every other shape. (As one function per ISA, every shape inlined into it, LLVM took minutes
+/// to optimise it, on one core.)
+macro_rules! row_kernels {
+    ($module:ident, $simd:ty, [$($attr:meta),*]) => {
+        mod $module {
+            use super::{Geometry, RowFn};
+            row_kernels!(@blocked k3_s1_d1, $simd, 3, 1, 1, [$($attr),*]);
+            row_kernels!(@blocked k3_s2_d1, $simd, 3, 2, 1, [$($attr),*]);
+            row_kernels!(@blocked k5_s1_d1, $simd, 5, 1, 1, [$($attr),*]);
+            row_kernels!(@blocked k5_s2_d1, $simd, 5, 2, 1, [$($attr),*]);
+            row_kernels!(@blocked k5_s1_d2, $simd, 5, 1, 2, [$($attr),*]);
+
+            mod any_shape {
+                use super::super::{RowArgs, row_generic};
+                /// [`row_generic`] on this ISA.
+                ///
+                /// # Safety
+                /// See [`RowFn`](super::RowFn).
+                #[inline(never)]
+                $(#[$attr])*
+                pub(super) unsafe fn row(
+                    (geo, input, weights, out_row, oy, c0, c1, act, row_sums): RowArgs<'_>,
+                ) {
+                    // SAFETY: forwarded contract; the ISA's features are enabled here.
+                    unsafe {
+                        row_generic::<$simd>(geo, input, weights, out_row, oy, c0, c1, act, row_sums)
+                    }
+                }
+            }
+
+            /// The kernel for `geo`'s filter shape.
+            pub(super) fn select(geo: &Geometry) -> RowFn {
+                match (geo.k, geo.s, geo.d) {
+                    (3, 1, 1) => k3_s1_d1::row,
+                    (3, 2, 1) => k3_s2_d1::row,
+                    (5, 1, 1) => k5_s1_d1::row,
+                    (5, 2, 1) => k5_s2_d1::row,
+                    (5, 1, 2) => k5_s1_d2::row,
+                    _ => any_shape::row,
+                }
+            }
         }
-    }
+    };
+    (@blocked $name:ident, $simd:ty, $k:literal, $sx:literal, $d:literal, [$($attr:meta),*]) => {
+        mod $name {
+            use super::super::{RowArgs, row_blocked};
+            /// [`row_blocked`] for this filter shape on this ISA.
+            ///
+            /// # Safety
+            /// See [`RowFn`](super::RowFn).
+            #[inline(never)]
+            $(#[$attr])*
+            pub(super) unsafe fn row(args: RowArgs<'_>) {
+                // SAFETY: forwarded contract; the ISA's features are enabled here.
+                unsafe { row_blocked::<$simd, $k, $sx, $d>(args) }
+            }
+        }
+    };
 }
 
-/// The arguments of [`row`], as one value.
+#[cfg(target_arch = "x86_64")]
+row_kernels!(
+    avx512_rows,
+    crate::engine::kernels::simd::Avx512,
+    [target_feature(
+        enable = "avx512f,avx512bw,avx512dq,avx512vl,fma"
+    )]
+);
+#[cfg(target_arch = "x86_64")]
+row_kernels!(
+    avx2_rows,
+    crate::engine::kernels::simd::Avx2,
+    [target_feature(enable = "avx2,fma")]
+);
+row_kernels!(portable_rows, crate::engine::kernels::simd::Portable, []);
+
+/// The arguments of a [`RowFn`], as one value.
 type RowArgs<'a> = (
     &'a Geometry,
     *const f32,
@@ -774,7 +796,7 @@ struct RowCtx {
     act: Activation,
 }
 
-/// [`row`] for a `K × K` filter with stride `SX` and dilation `D`: output pixels in blocks of
+/// One output row ([`RowFn`]) for a `K × K` filter with stride `SX` and dilation `D`: output pixels in blocks of
 /// 8 (or 4, 1) along the row, each input column loaded once per block and fed to every output
 /// of the block that uses it, accumulators in registers; within a block the channel vectors
 /// are walked in order, so each input pixel is read as one contiguous run (measured faster
@@ -782,7 +804,7 @@ struct RowCtx {
 /// Border blocks take the same code with out-of-image columns skipped (zero padding).
 ///
 /// # Safety
-/// As [`row`].
+/// As [`RowFn`], on a CPU with `S`.
 #[inline(always)]
 unsafe fn row_blocked<S: Simd, const K: usize, const SX: usize, const D: usize>(
     (geo, input, weights, out_row, oy, c0, c1, act, row_sums): RowArgs<'_>,
@@ -987,10 +1009,10 @@ const fn feeds(j: usize, kx: usize, k: usize, sx: usize, d: usize, p: usize) -> 
     kx < k && j >= kx * d && (j - kx * d).is_multiple_of(sx) && (j - kx * d) / sx < p
 }
 
-/// [`row`] for any filter: one or four pixels at a time, the tap loop unrolled for 3 and 5.
+/// One output row ([`RowFn`]) for any filter: one or four pixels at a time, the tap loop unrolled for 3 and 5.
 ///
 /// # Safety
-/// As [`row`].
+/// As [`RowFn`], on a CPU with `S`.
 #[inline(always)]
 unsafe fn row_generic<S: Simd>(
     geo: &Geometry,
@@ -1107,7 +1129,7 @@ struct Pixel {
 /// `KX > 0` promises `cols == (0, KX)`, so the tap loop is unrolled at compile time.
 ///
 /// # Safety
-/// Every tap in the ranges is inside the input for every pixel; see [`row`].
+/// Every tap in the ranges is inside the input for every pixel; see [`RowFn`].
 #[inline(always)]
 unsafe fn pixels<S: Simd, const P: usize, const KX: usize>(
     geo: &Geometry,

@@ -1,10 +1,8 @@
 //! A silent sensor is reported in the heartbeat; a sensor that goes away and a new one that comes
 //! back are served without restarting the daemon; every `ipc.wait` strategy serves every pair.
 
-mod serve_support;
-
+use crate::serve_support::*;
 use semshare_proto::{CameraId, RigName};
-use serve_support::*;
 
 #[test]
 fn a_silent_sensor_is_reported_and_a_replaced_sensor_is_served() {
@@ -21,7 +19,7 @@ fn a_silent_sensor_is_reported_and_a_replaced_sensor_is_served() {
     let mut rng = Rng(11);
     for generation in 1..=2u64 {
         // Each sensor has its own node; dropping it mid-stream is a sensor going away.
-        let sensor_node = serve_support::node(&prefix);
+        let sensor_node = crate::serve_support::node(&prefix);
         let (header, payload) = valid_pair(generation, &mut rng);
         let sensor = Sensor::new(&sensor_node, &rig, payload.len());
         sensor.publish(header, &payload);

@@ -3,13 +3,11 @@
 //! same images, on every schedule; files and configs that do not fit are refused at startup
 //! with the key named.
 
-mod dual_support;
-mod serve_support;
-
 use std::path::Path;
 use std::time::Duration;
 
-use dual_support::*;
+use crate::dual_support::*;
+use crate::serve_support::*;
 use semshare_proto::{
     CameraFrame, CameraId, FramePairHeader, InferenceMode, LabelMapHeader, PixelFormat, RigName,
 };
@@ -20,7 +18,6 @@ use semshare_service::model::dual::DualModel;
 use semshare_service::model::fusion::FfmKind;
 use semshare_service::model::rig::RigGeometry;
 use semshare_service::pipeline::model_id;
-use serve_support::*;
 
 /// The config of a daemon on `prefix` serving `weights` on a rig with the fixture pair's
 /// camera sizes (and the shipped, i.e. the authors', calibration), one engine thread per stage.

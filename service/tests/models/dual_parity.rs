@@ -8,8 +8,6 @@
 //! Tolerances: logits max |Δ| ≤ 1e-3 (the segmentation network's own parity bound); labels
 //! identical except where PyTorch's top-two margin is within twice the largest logit error.
 
-mod dual_support;
-
 use std::path::PathBuf;
 
 use safetensors::{Dtype, SafeTensors};
@@ -22,11 +20,11 @@ use semshare_service::model::rig::RigGeometry;
 
 const MAX_ABS: f32 = 1e-3;
 
-use dual_support::fixtures;
+use crate::dual_support::fixtures;
 
 /// A dual-model file: every tensor of `parts` under its prefix, plus `metadata`.
 fn assemble(parts: &[(&str, PathBuf, &str)], metadata: &[(&str, &str)]) -> Vec<u8> {
-    dual_support::serialize(&dual_support::tensors(parts, |_| {}), metadata)
+    crate::dual_support::serialize(&crate::dual_support::tensors(parts, |_| {}), metadata)
 }
 
 fn dual_file(kind: FfmKind, metadata: &[(&str, &str)]) -> WeightFile {

@@ -1,11 +1,9 @@
 //! SIGTERM and SIGINT stop the daemon with exit code 0 after it drained.
 
-mod serve_support;
-
 use std::process::Command;
 
+use crate::serve_support::*;
 use semshare_proto::{CameraId, RigName};
-use serve_support::*;
 
 fn stop_with(signal: &str, test: &str) {
     let prefix = unique_prefix(test);

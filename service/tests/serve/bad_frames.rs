@@ -1,12 +1,10 @@
 //! Bad frame pairs are each rejected with the right reason on the status services, and the
 //! daemon goes on serving valid pairs.
 
-mod serve_support;
-
+use crate::serve_support::*;
 use semshare_proto::{
     CameraId, FrameValidationError, NO_CAMERA, PixelFormat, RejectReason, RigLimits, RigName,
 };
-use serve_support::*;
 
 /// Turns a valid pair into a bad one.
 type Corruption = dyn Fn(&mut semshare_proto::FramePairHeader, &mut Vec<u8>);

@@ -1,14 +1,12 @@
 //! `semshared infer --pair CAM120.png CAM60.png` on a dual-camera model file: both label maps
-//! and overlays, both logit maps (against the PyTorch reference of `tests/dual_parity.rs`), the
+//! and overlays, both logit maps (against the PyTorch reference of `tests/models/dual_parity.rs`), the
 //! median pair time, the rig from `--config`, and its errors.
-
-mod dual_support;
 
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use dual_support::*;
+use crate::dual_support::*;
 use safetensors::SafeTensors;
 use semshare_service::engine::Isa;
 use semshare_service::engine::weights::WeightFile;

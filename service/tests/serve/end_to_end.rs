@@ -2,8 +2,7 @@
 //! byte for byte, to what the segmentation network computes in-process on the same images, in
 //! every pixel format.
 
-mod serve_support;
-
+use crate::serve_support::*;
 use semshare_proto::color::rgb_to_ycbcr;
 use semshare_proto::{
     CLASS_TABLE_ID, CameraFrame, CameraId, FramePairHeader, InferenceMode, LABEL_MAP_MAGIC,
@@ -13,7 +12,6 @@ use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{CameraImage, Isa, Rgb8Image};
 use semshare_service::model::LrasppMobileNetV3;
 use semshare_service::pipeline::model_id;
-use serve_support::*;
 
 #[test]
 fn label_maps_equal_the_in_process_network_byte_for_byte() {
