@@ -5,6 +5,7 @@
 use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use semshare_benches::values;
 use semshare_service::engine::kernels::Activation;
 use semshare_service::engine::kernels::conv::{
     Conv2dParams, Conv2dWeights, InputNormalization, conv2d, conv2d_from_image, conv2d_from_rgb8,
@@ -14,18 +15,6 @@ use semshare_service::engine::kernels::gemm::{Epilogue, PackedB, gemm};
 use semshare_service::engine::{CameraImage, Isa, PixelFormat, Shape};
 
 const THREADS: [usize; 2] = [1, 2];
-
-fn values(len: usize, seed: u32) -> Vec<f32> {
-    let mut state = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
-    (0..len)
-        .map(|_| {
-            state ^= state << 13;
-            state ^= state >> 17;
-            state ^= state << 5;
-            (state >> 8) as f32 / (1 << 24) as f32 - 0.5
-        })
-        .collect()
-}
 
 fn pool(threads: usize) -> rayon::ThreadPool {
     rayon::ThreadPoolBuilder::new()

@@ -10,6 +10,7 @@
 
 use std::time::{Duration, Instant};
 
+use semshare_benches::values;
 use semshare_service::engine::Isa;
 use semshare_service::engine::kernels::Activation;
 use semshare_service::engine::kernels::gemm::{Epilogue, PackedB, gemm};
@@ -27,18 +28,6 @@ const SHAPES: [(usize, usize, usize); 7] = [
 const ROUNDS: usize = 7;
 /// Minimum time per side per round.
 const ROUND_TIME: Duration = Duration::from_millis(300);
-
-fn values(len: usize, seed: u32) -> Vec<f32> {
-    let mut state = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
-    (0..len)
-        .map(|_| {
-            state ^= state << 13;
-            state ^= state >> 17;
-            state ^= state << 5;
-            (state >> 8) as f32 / (1 << 24) as f32 - 0.5
-        })
-        .collect()
-}
 
 /// Median seconds per call of `f` over `ROUND_TIME`.
 fn time_per_call(mut f: impl FnMut()) -> f64 {
