@@ -530,6 +530,13 @@ impl SensorClient {
         self.next_sequence
     }
 
+    /// Makes `sequence` the number of the next published pair (then +1 per pair): a driver
+    /// that restarts continues its counter, so the daemon and planners see no pair number twice.
+    /// Counting backwards is allowed; a daemon treats a lower number as a new stream.
+    pub fn set_next_sequence(&mut self, sequence: u64) {
+        self.next_sequence = sequence;
+    }
+
     /// The iceoryx2 node. It is created with iceoryx2's signal handling disabled, so its
     /// `wait` does not report SIGINT/SIGTERM: pace with [`crate::sleep_until`], which does.
     pub fn node(&self) -> &Node<ipc::Service> {

@@ -4,6 +4,8 @@ use std::fs::File;
 use std::io::{BufReader, BufWriter};
 use std::path::{Path, PathBuf};
 
+use semshare_proto::MAX_IMAGE_DIMENSION;
+
 use crate::engine::{ImageViewError, Rgb8Image};
 
 /// Colour of each class index (background, road, person, car, barrier, cycle), as in the
@@ -46,6 +48,16 @@ pub enum PngError {
         /// The PNG's bit depth.
         depth: png::BitDepth,
     },
+    /// The PNG is wider or taller than any camera image the engine takes.
+    #[error("{path}: {width}×{height} exceeds the largest image side, {MAX_IMAGE_DIMENSION}")]
+    TooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Columns in the PNG header.
+        width: u32,
+        /// Rows in the PNG header.
+        height: u32,
+    },
     /// Encoding failed.
     #[error("{path}: cannot write PNG: {source}")]
     Encode {
@@ -81,17 +93,31 @@ pub fn read_rgb_png(path: impl AsRef<Path>) -> Result<RgbImage, PngError> {
         path: path.to_path_buf(),
         source,
     })?;
+    decode_rgb_png(BufReader::new(file), path)
+}
+
+/// [`read_rgb_png`] of PNG bytes from any reader; `path` is only used in messages. Images
+/// wider or taller than [`MAX_IMAGE_DIMENSION`] are refused before anything is allocated.
+pub fn decode_rgb_png(
+    input: impl std::io::BufRead + std::io::Seek,
+    path: &Path,
+) -> Result<RgbImage, PngError> {
     let decode_err = |source| PngError::Decode {
         path: path.to_path_buf(),
         source,
     };
-    let mut reader = png::Decoder::new(BufReader::new(file))
-        .read_info()
-        .map_err(decode_err)?;
-    let (color, depth) = {
+    let mut reader = png::Decoder::new(input).read_info().map_err(decode_err)?;
+    let (color, depth, width, height) = {
         let info = reader.info();
-        (info.color_type, info.bit_depth)
+        (info.color_type, info.bit_depth, info.width, info.height)
     };
+    if width > MAX_IMAGE_DIMENSION || height > MAX_IMAGE_DIMENSION {
+        return Err(PngError::TooLarge {
+            path: path.to_path_buf(),
+            width,
+            height,
+        });
+    }
     let channels = match (color, depth) {
         (png::ColorType::Rgb, png::BitDepth::Eight) => 3,
         (png::ColorType::Rgba, png::BitDepth::Eight) => 4,

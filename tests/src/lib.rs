@@ -101,14 +101,16 @@ impl Drop for ShmPrefix {
     }
 }
 
-/// `<target>/<profile>` of the running test executable (which lives in `<profile>/deps/`):
-/// where cargo put this package's helper binaries for its integration tests.
+/// `<target>/<profile>` of the running executable: a test lives in `<profile>/deps/`, a binary
+/// of this package (`chaos`) in `<profile>/`; where cargo put this package's helper binaries.
 fn profile_dir() -> PathBuf {
-    let exe = std::env::current_exe().expect("the test knows its executable");
-    exe.parent()
-        .and_then(Path::parent)
-        .expect("the test executable lies in <target>/<profile>/deps")
-        .to_owned()
+    let exe = std::env::current_exe().expect("the process knows its executable");
+    let dir = exe.parent().expect("an executable lies in a folder");
+    if dir.file_name().is_some_and(|name| name == "deps") {
+        dir.parent().expect("<target>/<profile>/deps").to_owned()
+    } else {
+        dir.to_owned()
+    }
 }
 
 /// A helper binary of this package (`system-sensor`, `system-planner`).
@@ -452,6 +454,8 @@ pub struct SensorOptions {
     pub period: Duration,
     /// Keep the loan of this pair forever (see the binary's docs).
     pub hold_loan_at: Option<u64>,
+    /// The first pair's sequence (default 1).
+    pub first_sequence: Option<u64>,
 }
 
 impl Default for SensorOptions {
@@ -459,6 +463,7 @@ impl Default for SensorOptions {
         SensorOptions {
             period: Duration::from_millis(20),
             hold_loan_at: None,
+            first_sequence: None,
         }
     }
 }
@@ -473,6 +478,9 @@ pub fn start_sensor(prefix: &ShmPrefix, rig: &str, options: &SensorOptions) -> P
         .args(["--period-ms", &options.period.as_millis().to_string()]);
     if let Some(sequence) = options.hold_loan_at {
         command.args(["--hold-loan-at", &sequence.to_string()]);
+    }
+    if let Some(sequence) = options.first_sequence {
+        command.args(["--first-sequence", &sequence.to_string()]);
     }
     let sensor = Process::spawn("sensor", command);
     sensor.wait_for_event("ready", |_| Some(()));

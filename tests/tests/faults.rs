@@ -35,11 +35,18 @@ fn a_sensor_killed_while_it_holds_a_loan_is_reported_silent_and_a_new_sensor_is_
     sensor.kill9();
     daemon.process.wait_for_log("sensor silent");
 
-    // The same daemon and planner serve a new sensor process (its sequences start at 1 again;
-    // every pair of the killed sensor was received above).
-    let sensor = start_sensor(&prefix, rig, &SensorOptions::default());
-    wait_for_published(&sensor, |sequence| sequence >= 3);
-    wait_for_pair(&planner, |pair| pair.sequence >= 3);
+    // The same daemon and planner serve a new sensor process, which numbers its pairs on from
+    // the killed one's (pair 5 was never published).
+    let options = SensorOptions {
+        first_sequence: Some(6),
+        ..SensorOptions::default()
+    };
+    let sensor = start_sensor(&prefix, rig, &options);
+    assert_eq!(wait_for_published(&sensor, |_| true), 6);
+    wait_for_published(&sensor, |sequence| sequence >= 8);
+    let first = wait_for_pair(&planner, |pair| pair.sequence != 4);
+    assert!(first.sequence >= 6, "pair {} after the restart", first.sequence);
+    wait_for_pair(&planner, |pair| pair.sequence >= 8);
     daemon.process.wait_for_log("sensor back");
     drop((sensor, planner));
     assert_stops_cleanly(daemon);

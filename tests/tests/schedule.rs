@@ -21,6 +21,7 @@ fn labels_served(schedule: &str) -> BTreeMap<u64, ReceivedPair> {
     let sensor_options = SensorOptions {
         period: Duration::from_millis(60),
         hold_loan_at: Some(13),
+        ..SensorOptions::default()
     };
     let sensor = start_sensor(&prefix, &rig, &sensor_options);
     sensor.wait_for_event("holding", |_| Some(()));

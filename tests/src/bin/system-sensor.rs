@@ -4,7 +4,9 @@
 //!
 //! ```text
 //! system-sensor --prefix P --rig R --cam120 WxH --cam60 WxH [--period-ms N] [--hold-loan-at SEQ]
+//!               [--first-sequence SEQ]
 //! ```
+//! `--first-sequence SEQ`: number the first pair SEQ (default 1), as a restarted driver would.
 //! `--hold-loan-at SEQ`: after writing pair SEQ into its loaned sample, print `holding` and keep
 //! the loan forever (so a test can kill the process while it holds a sample).
 //!
@@ -25,6 +27,7 @@ struct Args {
     sizes: [(u32, u32); 2],
     period: Duration,
     hold_loan_at: Option<u64>,
+    first_sequence: Option<u64>,
 }
 
 fn parse_args() -> Result<Args> {
@@ -32,6 +35,7 @@ fn parse_args() -> Result<Args> {
     let (mut prefix, mut rig, mut cam120, mut cam60) = (None, None, None, None);
     let mut period = Duration::from_millis(20);
     let mut hold_loan_at = None;
+    let mut first_sequence = None;
     while let Some(flag) = args.next() {
         let value = args
             .next()
@@ -43,6 +47,7 @@ fn parse_args() -> Result<Args> {
             "--cam60" => cam60 = Some(parse_size(&value)?),
             "--period-ms" => period = Duration::from_millis(value.parse()?),
             "--hold-loan-at" => hold_loan_at = Some(value.parse()?),
+            "--first-sequence" => first_sequence = Some(value.parse()?),
             other => bail!("unknown argument {other:?}"),
         }
     }
@@ -55,6 +60,7 @@ fn parse_args() -> Result<Args> {
         ],
         period,
         hold_loan_at,
+        first_sequence,
     })
 }
 
@@ -65,6 +71,9 @@ fn main() -> Result<()> {
         &args.rig,
         SensorGeometry::rgb(args.sizes[0], args.sizes[1]),
     )?;
+    if let Some(sequence) = args.first_sequence {
+        sensor.set_next_sequence(sequence);
+    }
     print_json(&serde_json::json!({"event": "ready"}));
     loop {
         let result = sensor.publish_with(|pair| {
