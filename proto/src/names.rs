@@ -2,6 +2,10 @@
 
 use crate::camera::CameraId;
 
+/// The rig name of the shipped config (`models/default.toml`, `[rig] name`): what a daemon
+/// started without a config serves, and what the clients use without `--rig`.
+pub const DEFAULT_RIG_NAME: &str = "default";
+
 /// The longest rig name: every derived service name stays far below iceoryx2's 255 bytes.
 const MAX_RIG_NAME_LEN: usize = 64;
 

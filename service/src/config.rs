@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use semshare_proto::{CameraId, InferenceMode, RigLimits, RigName, WaitStrategy};
 
+use crate::engine::weights::{WeightFile, WeightLoadError};
 use crate::handoff::PAIRS_IN_FLIGHT;
 use crate::model::rig::{Intrinsics, RigGeometry};
 
@@ -13,11 +14,43 @@ use crate::model::rig::{Intrinsics, RigGeometry};
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../models/default.toml");
 
 /// The weights used when neither the config nor the command line names a file: the shipped
-/// trained model of `models/` (its README says how it was made and what it scores).
-pub const DEFAULT_WEIGHTS: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../models/loosely_bottleneck.safetensors"
-);
+/// trained model `models/loosely_bottleneck.safetensors` (its README says how it was made and
+/// what it scores), compiled into the binary so that an installed `semshared` serves from any
+/// folder.
+pub const BUILT_IN_WEIGHTS: &[u8] = include_bytes!("../../models/loosely_bottleneck.safetensors");
+
+/// How the built-in weights are named in logs and messages.
+pub const BUILT_IN_WEIGHTS_NAME: &str = "built-in models/loosely_bottleneck.safetensors";
+
+/// Where the daemon's weights come from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum WeightsSource {
+    /// [`BUILT_IN_WEIGHTS`]: neither `model.weights` nor `--weights` was given.
+    BuiltIn,
+    /// A safetensors file.
+    File(PathBuf),
+}
+
+impl WeightsSource {
+    /// Reads and validates the weights.
+    pub fn open(&self) -> Result<WeightFile, WeightLoadError> {
+        match self {
+            WeightsSource::BuiltIn => {
+                WeightFile::from_bytes(BUILT_IN_WEIGHTS_NAME, BUILT_IN_WEIGHTS.to_vec())
+            }
+            WeightsSource::File(path) => WeightFile::open(path),
+        }
+    }
+}
+
+impl std::fmt::Display for WeightsSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WeightsSource::BuiltIn => f.write_str(BUILT_IN_WEIGHTS_NAME),
+            WeightsSource::File(path) => write!(f, "{}", path.display()),
+        }
+    }
+}
 
 /// The most engine threads one pool may ask for.
 const MAX_THREADS: i64 = 256;
@@ -33,7 +66,7 @@ pub struct ServeConfig {
     pub geometry: RigGeometry,
     /// The weights (safetensors): a plain segmentation network (served as the per-branch
     /// baseline) or a dual-camera model, whose metadata names its mode.
-    pub weights: PathBuf,
+    pub weights: WeightsSource,
     /// `inference.mode`: the mode the weights file must have, when the config states one (the
     /// mode itself always comes from the file).
     pub mode: Option<InferenceMode>,
@@ -219,7 +252,7 @@ impl ServeConfig {
         }
         let mut config = from_table(&table, base_dir.as_deref())?;
         if let Some(weights) = &overrides.weights {
-            config.weights = weights.clone();
+            config.weights = WeightsSource::File(weights.clone());
         }
         if let Some(prefix) = &overrides.prefix {
             config.prefix = check_prefix("--prefix", prefix)?;
@@ -547,12 +580,12 @@ fn from_table(
     let weights = match model.string("weights")? {
         Some(path) => {
             let path = PathBuf::from(path);
-            match base_dir {
+            WeightsSource::File(match base_dir {
                 Some(dir) if path.is_relative() => dir.join(path),
                 _ => path,
-            }
+            })
         }
-        None => PathBuf::from(DEFAULT_WEIGHTS),
+        None => WeightsSource::BuiltIn,
     };
 
     let inference = root.required_table("inference")?;
@@ -733,12 +766,36 @@ mod tests {
     }
 
     #[test]
+    fn the_built_in_weights_are_the_shipped_loosely_coupled_model() {
+        let file = WeightsSource::BuiltIn.open().unwrap();
+        assert_eq!(file.path(), Path::new(BUILT_IN_WEIGHTS_NAME));
+        let meta = file.metadata();
+        assert_eq!(
+            meta.get("semshare.mode").map(String::as_str),
+            Some("loosely")
+        );
+        assert_eq!(
+            meta.get("semshare.ffm60").map(String::as_str),
+            Some("bottleneck")
+        );
+        assert_eq!(WeightsSource::BuiltIn.to_string(), BUILT_IN_WEIGHTS_NAME);
+        let missing = WeightsSource::File(PathBuf::from("/nonexistent/w.safetensors"));
+        assert!(
+            missing
+                .open()
+                .unwrap_err()
+                .to_string()
+                .contains("/nonexistent/w.safetensors")
+        );
+    }
+
+    #[test]
     fn the_shipped_defaults_load() {
         let config = ServeConfig::from_toml_str("", None).unwrap();
-        assert_eq!(config.rig.as_str(), "default");
+        assert_eq!(config.rig.as_str(), semshare_proto::DEFAULT_RIG_NAME);
         assert_eq!(config.cameras, [(960, 604), (960, 604)]);
         assert_eq!(config.threads, [1, 1]);
-        assert_eq!(config.weights, PathBuf::from(DEFAULT_WEIGHTS));
+        assert_eq!(config.weights, WeightsSource::BuiltIn);
         assert_eq!(config.mode, None, "the mode comes from the weights file");
         assert_eq!(config.join_threads, 1);
         assert_eq!(config.schedule, Schedule::Shared);
@@ -878,7 +935,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(config.cameras, [(960, 604), (64, 48)]);
-        assert_eq!(config.weights, PathBuf::from("/etc/semshare/w.safetensors"));
+        assert_eq!(
+            config.weights,
+            WeightsSource::File(PathBuf::from("/etc/semshare/w.safetensors"))
+        );
     }
 
     #[test]

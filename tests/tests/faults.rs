@@ -45,7 +45,11 @@ fn a_sensor_killed_while_it_holds_a_loan_is_reported_silent_and_a_new_sensor_is_
     assert_eq!(wait_for_published(&sensor, |_| true), 6);
     wait_for_published(&sensor, |sequence| sequence >= 8);
     let first = wait_for_pair(&planner, |pair| pair.sequence != 4);
-    assert!(first.sequence >= 6, "pair {} after the restart", first.sequence);
+    assert!(
+        first.sequence >= 6,
+        "pair {} after the restart",
+        first.sequence
+    );
     wait_for_pair(&planner, |pair| pair.sequence >= 8);
     daemon.process.wait_for_log("sensor back");
     drop((sensor, planner));

@@ -65,10 +65,10 @@ struct CleanupArgs {
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// Weights (safetensors): a segmentation network or a dual-camera model file; overrides
-    /// the config's `model.weights`.
+    /// the config's `model.weights` (default: the shipped loosely coupled model, built in).
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// A TOML config laid over the shipped defaults (`models/default.toml`).
+    /// A TOML config laid over the shipped defaults (`models/default.toml`, built in).
     #[arg(long)]
     config: Option<PathBuf>,
     /// iceoryx2 prefix of every shared-memory file; overrides `ipc.prefix`.

@@ -317,14 +317,14 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
     let isa = Isa::from_env()?;
     tracing::info!(kernels = %isa.level(), "kernel path selected");
     log_rig_geometry(config);
-    let file = WeightFile::open(&config.weights)?;
+    let file = config.weights.open()?;
     let model = ServedModel::load(&file)?;
     let mode = model.mode();
     if let Some(expected) = config.mode
         && expected != mode
     {
         return Err(ServeError::ModeMismatch {
-            path: config.weights.display().to_string(),
+            path: config.weights.to_string(),
             expected: expected.name(),
             found: mode.name(),
             source_key: model.mode_source(),
@@ -333,12 +333,12 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
     let model_id = model_id(file.bytes());
     match &model {
         ServedModel::Segmentation(_) => tracing::info!(
-            weights = %config.weights.display(),
+            weights = %config.weights,
             model_id = format_args!("{model_id:#018x}"),
             "segmentation network loaded: serving the per-branch baseline"
         ),
         ServedModel::Dual(dual) => tracing::info!(
-            weights = %config.weights.display(),
+            weights = %config.weights,
             model_id = format_args!("{model_id:#018x}"),
             mode = mode.name(),
             ffm = ?dual.ffm_kinds(),

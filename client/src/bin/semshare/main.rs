@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use semshare_client::proto::{PixelFormat, RigName, WaitStrategy};
+use semshare_client::proto::{DEFAULT_RIG_NAME, PixelFormat, RigName, WaitStrategy};
 use semshare_client::{DEFAULT_PREFIX, TerminationSignal};
 
 #[derive(Debug, Parser)]
@@ -34,8 +34,9 @@ struct Common {
     /// iceoryx2 shared-memory prefix; must equal the daemon's.
     #[arg(long, default_value = DEFAULT_PREFIX)]
     prefix: String,
-    /// Rig name: the root of the service names (`semshare/<rig>/...`).
-    #[arg(long, value_parser = parse_rig)]
+    /// Rig name: the root of the service names (`semshare/<rig>/...`); must equal the daemon's
+    /// `rig.name` (the shipped config's is the default).
+    #[arg(long, value_parser = parse_rig, default_value = DEFAULT_RIG_NAME)]
     rig: RigName,
 }
 
