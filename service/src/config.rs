@@ -101,6 +101,9 @@ pub struct ServeConfig {
     /// The most bytes the daemon may plan at startup (`limits.memory_mib`; `None` for 0: what
     /// the host has, its `MemAvailable`).
     pub memory_limit: Option<u64>,
+    /// Where `/metrics`, `/live` and `/ready` are served over HTTP (`metrics.listen`,
+    /// `--metrics`); `None` (`""`, the default): not served.
+    pub metrics_listen: Option<std::net::SocketAddr>,
     /// The CPUs the IPC thread may run on (`threads.affinity.ipc`); empty: any the process may.
     pub ipc_cpus: Vec<usize>,
     /// The CPUs every engine thread may run on (`threads.affinity.engine`; of the shared pool
@@ -172,6 +175,8 @@ pub struct ConfigOverrides {
     pub rig: Option<String>,
     /// `--wait`.
     pub ipc_wait: Option<String>,
+    /// `--metrics`.
+    pub metrics_listen: Option<String>,
 }
 
 /// Loading or checking the configuration failed.
@@ -262,6 +267,9 @@ impl ServeConfig {
                 key: "--wait".into(),
                 reason: format!("{err}"),
             })?;
+        }
+        if let Some(listen) = &overrides.metrics_listen {
+            config.metrics_listen = parse_listen("--metrics", listen)?;
         }
         if let Some(rig) = &overrides.rig {
             config.rig = RigName::new(rig).map_err(|err| ConfigLoadError::Invalid {
@@ -547,7 +555,15 @@ fn from_table(
         path: String::new(),
         table,
     };
-    root.allow_only(&["rig", "model", "inference", "ipc", "threads", "limits"])?;
+    root.allow_only(&[
+        "rig",
+        "model",
+        "inference",
+        "ipc",
+        "threads",
+        "limits",
+        "metrics",
+    ])?;
 
     let rig = root.required_table("rig")?;
     rig.allow_only(&["name", "cam120", "cam60", "extrinsics"])?;
@@ -637,6 +653,10 @@ fn from_table(
         mib => Some((mib as u64) << 20),
     };
 
+    let metrics = root.required_table("metrics")?;
+    metrics.allow_only(&["listen"])?;
+    let metrics_listen = parse_listen(&metrics.key("listen"), metrics.required_string("listen")?)?;
+
     let threads = root.required_table("threads")?;
     threads.allow_only(&[
         "schedule",
@@ -724,9 +744,25 @@ fn from_table(
         engine_nice,
         ipc_realtime_priority,
         memory_limit,
+        metrics_listen,
         ipc_cpus,
         engine_cpus,
     })
+}
+
+/// `host:port` for the metrics server; `""` for none.
+fn parse_listen(key: &str, text: &str) -> Result<Option<std::net::SocketAddr>, ConfigLoadError> {
+    if text.is_empty() {
+        return Ok(None);
+    }
+    text.parse()
+        .map(Some)
+        .map_err(|err| ConfigLoadError::Invalid {
+            key: key.to_owned(),
+            reason: format!(
+                "{text:?} is not an IP address and port such as 127.0.0.1:9464 ({err})"
+            ),
+        })
 }
 
 /// `0-3, 6` for CPUs 0, 1, 2, 3 and 6 (sorted).
@@ -854,6 +890,35 @@ mod tests {
         };
         let message = ServeConfig::load(None, &overrides).unwrap_err().to_string();
         assert!(message.contains("`--wait`"), "{message}");
+    }
+
+    #[test]
+    fn metrics_are_off_unless_an_address_is_given() {
+        assert_eq!(
+            ServeConfig::from_toml_str("", None).unwrap().metrics_listen,
+            None
+        );
+        let config =
+            ServeConfig::from_toml_str("[metrics]\nlisten = \"127.0.0.1:9464\"", None).unwrap();
+        assert_eq!(
+            config.metrics_listen,
+            Some("127.0.0.1:9464".parse().unwrap())
+        );
+        let message = error("[metrics]\nlisten = \"localhost\"");
+        assert!(message.contains("`metrics.listen`"), "{message}");
+        assert!(message.contains("\"localhost\""), "{message}");
+        let overrides = ConfigOverrides {
+            metrics_listen: Some("[::1]:0".into()),
+            ..ConfigOverrides::default()
+        };
+        let config = ServeConfig::load(None, &overrides).unwrap();
+        assert_eq!(config.metrics_listen, Some("[::1]:0".parse().unwrap()));
+        let overrides = ConfigOverrides {
+            metrics_listen: Some("9464".into()),
+            ..ConfigOverrides::default()
+        };
+        let message = ServeConfig::load(None, &overrides).unwrap_err().to_string();
+        assert!(message.contains("`--metrics`"), "{message}");
     }
 
     #[test]

@@ -17,5 +17,6 @@ pub mod handoff;
 pub mod image;
 pub mod ipc;
 pub mod memory;
+pub mod metrics;
 pub mod model;
 pub mod pipeline;

@@ -81,6 +81,10 @@ struct ServeArgs {
     /// `ipc.wait`.
     #[arg(long)]
     wait: Option<String>,
+    /// Serve Prometheus metrics at http://ADDR/metrics and health at /live and /ready, e.g.
+    /// 127.0.0.1:9464 (port 0: any free port, logged); overrides `metrics.listen`.
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<String>,
 }
 
 /// The networks `semshared infer` runs.
@@ -206,6 +210,7 @@ fn serve(args: &ServeArgs) -> ExitCode {
         prefix: args.prefix.clone(),
         rig: args.rig.clone(),
         ipc_wait: args.wait.clone(),
+        metrics_listen: args.metrics.clone(),
     };
     let config = match ServeConfig::load(args.config.as_deref(), &overrides) {
         Ok(config) => config,

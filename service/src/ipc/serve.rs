@@ -19,6 +19,7 @@ use crate::handoff::{
     BranchJob, BranchReport, FrameBytes, ImagePlacement, JoinInput, LabelBuffer, PAIRS_IN_FLIGHT,
     PairDone, PipelineAlarm, Shutdown,
 };
+use crate::metrics::{DropCause, Metrics};
 
 /// The IPC thread's loop stopped serving.
 #[derive(Debug, thiserror::Error)]
@@ -61,6 +62,8 @@ pub struct ServeContext<'a> {
     pub done: Receiver<PairDone>,
     /// Raised when a pipeline thread panicked.
     pub alarm: &'a PipelineAlarm,
+    /// Updated with the heartbeat's counters, read by the metrics server.
+    pub metrics: &'a Metrics,
 }
 
 /// A pair in the pipeline: the IPC thread keeps its frame sample (and, while the branches write
@@ -155,6 +158,7 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServingError> {
         arrivals: FrameArrivals::default(),
     };
     daemon.publish_heartbeat();
+    ctx.metrics.set_serving();
     tracing::info!(
         rig = %daemon.ctx.config.rig,
         prefix = %daemon.ctx.config.prefix,
@@ -215,6 +219,7 @@ impl Daemon<'_> {
             }
             if sensor_silent && self.heartbeat.sensor_silent == 0 {
                 self.heartbeat.sensor_silent = 1;
+                self.ctx.metrics.set_sensor_silent(true);
                 tracing::warn!(
                     timeout_ms = self.ctx.config.sensor_timeout.as_millis() as u64,
                     "sensor silent: no frame pair within the sensor timeout"
@@ -232,6 +237,7 @@ impl Daemon<'_> {
             }
             if !draining && self.ctx.shutdown.is_requested() {
                 draining = true;
+                self.ctx.metrics.set_stopping();
                 tracing::info!(
                     in_flight = self.in_flight(),
                     "shutdown requested: draining the pairs in flight"
@@ -380,8 +386,10 @@ impl Daemon<'_> {
         let heartbeat = &mut self.heartbeat;
         heartbeat.frames_received = heartbeat.frames_received.saturating_add(1);
         heartbeat.last_sequence = header.sequence;
+        self.ctx.metrics.received();
         if heartbeat.sensor_silent != 0 {
             heartbeat.sensor_silent = 0;
+            self.ctx.metrics.set_sensor_silent(false);
             tracing::info!("sensor back: frame pairs arrive again");
         }
         let payload = sample.payload();
@@ -390,6 +398,7 @@ impl Daemon<'_> {
             Err(error) => {
                 let reason = error.reason();
                 self.heartbeat.count_rejection(reason);
+                self.ctx.metrics.rejected(reason);
                 self.rejected_since_valid = self.rejected_since_valid.saturating_add(1);
                 let now_ns = monotonic_now_ns();
                 if self.rejection_log.admit(now_ns) {
@@ -412,6 +421,7 @@ impl Daemon<'_> {
             if skipped > 0 {
                 self.heartbeat.frames_dropped_stale =
                     self.heartbeat.frames_dropped_stale.saturating_add(skipped);
+                self.ctx.metrics.dropped(DropCause::Superseded, skipped);
                 tracing::debug!(skipped, "superseded frame pairs dropped");
             }
         }
@@ -547,12 +557,16 @@ impl Daemon<'_> {
             self.labels_holder = None;
         }
         let mut published = 0;
+        let mut headers = [LabelMapHeader::default(); 2];
         if let Some(loans) = labels {
             for (loan, report) in loans.into_iter().zip(done.reports) {
                 let camera = report.camera;
                 match report.result {
                     Ok(()) => {
-                        if self.publish_labels(loan, &pair, &report, receive_ns, done.join_end_ns) {
+                        if let Some(header) =
+                            self.publish_labels(loan, &pair, &report, receive_ns, done.join_end_ns)
+                        {
+                            headers[camera.index()] = header;
                             published += 1;
                         }
                     }
@@ -564,8 +578,10 @@ impl Daemon<'_> {
         }
         if published == CameraId::ALL.len() {
             self.heartbeat.frames_processed = self.heartbeat.frames_processed.saturating_add(1);
+            self.ctx.metrics.processed(&headers);
         } else {
             self.heartbeat.frames_failed = self.heartbeat.frames_failed.saturating_add(1);
+            self.ctx.metrics.dropped(DropCause::Failed, 1);
         }
         // The branches and the join are done with the frame: release it to the sensor.
         drop(sample);
@@ -585,7 +601,7 @@ impl Daemon<'_> {
         report: &BranchReport,
         receive_ns: u64,
         join_end_ns: Option<u64>,
-    ) -> bool {
+    ) -> Option<LabelMapHeader> {
         let camera = report.camera;
         let image = pair.image(camera);
         // Each stamp is clamped to the one before: the contract promises non-decreasing stamps.
@@ -593,7 +609,7 @@ impl Daemon<'_> {
         let branch_end_ns = report.branch_end_ns.max(inference_start_ns);
         // Plain segmentation files share nothing: their join ends with the branch.
         let join_end_ns = join_end_ns.unwrap_or(branch_end_ns).max(branch_end_ns);
-        *loan.user_header_mut() = LabelMapHeader {
+        let header = LabelMapHeader {
             magic: LABEL_MAP_MAGIC,
             version: LABEL_MAP_VERSION,
             sequence: pair.sequence(),
@@ -611,6 +627,7 @@ impl Daemon<'_> {
             branch_end_timestamp_ns: branch_end_ns,
             join_end_timestamp_ns: join_end_ns,
         };
+        *loan.user_header_mut() = header;
         // SAFETY: the branch or the join stage wrote every byte of the payload (the label
         // writes cover `width·height` bytes at row stride `width`, exactly the loaned length)
         // before the pair's `PairDone` reached this thread.
@@ -618,12 +635,12 @@ impl Daemon<'_> {
         let ports = &self.ctx.node.ports().labels[camera.index()];
         if let Err(err) = sample.send() {
             tracing::error!(%camera, ?err, "cannot send a label map");
-            return false;
+            return None;
         }
         if let Err(err) = ports.notifier.notify() {
             tracing::warn!(%camera, ?err, "cannot notify the labels event");
         }
-        true
+        Some(header)
     }
 
     fn publish_heartbeat(&mut self) {

@@ -50,6 +50,7 @@ use crate::handoff::{
 };
 use crate::ipc::{self, DaemonNode, IpcOpenError, PairWaker, ServingError, WakerError};
 use crate::memory::{self, MemoryBudget, MemoryBudgetError, Planned};
+use crate::metrics::{Metrics, MetricsServer, MetricsServerError};
 use crate::model::dual::{DualMode, DualModel, DualModelLoadError};
 use crate::model::lraspp::SegmentError;
 use crate::model::rig::RigGeometryError;
@@ -168,6 +169,9 @@ pub enum ServeError {
     /// The IPC thread's loop stopped serving.
     #[error(transparent)]
     Serving(#[from] ServingError),
+    /// The metrics server could not bind its address.
+    #[error(transparent)]
+    Metrics(#[from] MetricsServerError),
 }
 
 impl ServeError {
@@ -314,6 +318,12 @@ fn log_rig_geometry(config: &ServeConfig) {
 /// node and ports, branch threads (and, for a dual model, the join stage) with one warm-up pass
 /// each, label pages touched; then "ready" is logged.
 pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> {
+    let metrics = Arc::new(Metrics::new());
+    // Before the model loads: `/ready` says "starting" meanwhile; stops when dropped.
+    let _metrics_server = match config.metrics_listen {
+        Some(addr) => Some(MetricsServer::start(addr, Arc::clone(&metrics))?),
+        None => None,
+    };
     let isa = Isa::from_env()?;
     tracing::info!(kernels = %isa.level(), "kernel path selected");
     log_rig_geometry(config);
@@ -331,6 +341,7 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
         });
     }
     let model_id = model_id(file.bytes());
+    metrics.set_model(mode.name(), model_id);
     match &model {
         ServedModel::Segmentation(_) => tracing::info!(
             weights = %config.weights,
@@ -450,6 +461,7 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
             labels_to_join,
             done: done_rx,
             alarm: &alarm,
+            metrics: &metrics,
         })
         .map_err(ServeError::from);
         // Dropping the context's senders (in `serve`) ended the branches, then the join stage.

@@ -12,6 +12,7 @@ mod serve_support;
 mod bad_frames;
 mod dual;
 mod end_to_end;
+mod metrics;
 mod python_roundtrip;
 mod sensor;
 mod signals;

@@ -28,7 +28,7 @@ fn fixtures() -> PathBuf {
 
 /// The interpreter with the client's requirements installed; panics with the install command
 /// when they are missing.
-fn python() -> Command {
+pub(crate) fn python() -> Command {
     let interpreter = std::env::var("SEMSHARE_PYTHON").unwrap_or_else(|_| "python3".to_owned());
     let probe = Command::new(&interpreter)
         .args(["-c", "import iceoryx2, numpy, PIL"])
@@ -55,7 +55,7 @@ fn python() -> Command {
 }
 
 /// Runs `command` to completion, killing it after [`PATIENCE`].
-fn run_with_patience(mut command: Command, what: &str) -> Output {
+pub(crate) fn run_with_patience(mut command: Command, what: &str) -> Output {
     let mut child = command
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
