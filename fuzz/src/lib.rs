@@ -9,7 +9,7 @@
 //! | [`label_map`] | `LabelMapHeader::from_bytes` + `validate`, as `PlannerClient` reads a map | round-trip; a validated map's last pixel is inside the payload |
 //! | [`weights`] | `WeightFile::from_bytes` (safetensors, metadata) + `ServedModel::load`, as `semshared serve` loads `--weights` | a refusal has a message |
 //! | [`config`] | `ServeConfig::from_toml_str`, as `semshared serve --config` | an accepted config gives rig limits the validator accepts a frame of |
-//! | [`png`] | `image::decode_rgb_png`, as `semshared infer` / `eval` read images | a decoded image holds `width·height·3` bytes and gives an engine view |
+//! | [`png`] | `image::decode_rgb_png` and `decode_gray_png`, as `semshared infer` / `eval` read images, label maps and masks | a decoded image holds `width·height·3` bytes and gives an engine view; a gray one `width·height` |
 //!
 //! The same functions run under libFuzzer (`fuzz_targets/`, `cargo fuzz run --features
 //! libfuzzer TARGET`) and, briefly, under proptest in the workspace's tests (`tests/short.rs`).
@@ -42,7 +42,7 @@ use semshare_service::engine::kernels::conv::{
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{CameraImage, Isa, Shape};
 use semshare_service::handoff::ImagePlacement;
-use semshare_service::image::decode_rgb_png;
+use semshare_service::image::{decode_gray_png, decode_rgb_png};
 use semshare_service::pipeline::ServedModel;
 
 /// The calibration id the rig demands when [`RIG_CALIBRATION`] is set in the rig byte.
@@ -262,8 +262,18 @@ pub fn config(data: &[u8]) -> Outcome {
     }
 }
 
-/// A PNG as `semshared infer` and `semshared eval` read camera images.
+/// A PNG as `semshared infer` and `semshared eval` read camera images, and as `eval` reads
+/// label maps and occlusion masks (8-bit gray of a known size: the size the PNG header says,
+/// at most 64 × 64, so that both readers see the same bytes).
 pub fn png(data: &[u8]) -> Outcome {
+    if let Some((width, height)) = png_header_size(data) {
+        match decode_gray_png(Cursor::new(data), Path::new("fuzz.png"), width, height) {
+            Ok(labels) => assert_eq!(labels.len(), width * height),
+            Err(error) => {
+                rejected(&error);
+            }
+        }
+    }
     match decode_rgb_png(Cursor::new(data), Path::new("fuzz.png")) {
         Ok(image) => {
             assert_eq!(image.data.len(), image.width * image.height * 3);
@@ -274,6 +284,16 @@ pub fn png(data: &[u8]) -> Outcome {
         }
         Err(error) => rejected(&error),
     }
+}
+
+/// The width and height in a PNG's IHDR chunk when both are in 1..=64.
+fn png_header_size(data: &[u8]) -> Option<(usize, usize)> {
+    let field = |at: usize| -> Option<usize> {
+        let bytes: [u8; 4] = data.get(at..at + 4)?.try_into().ok()?;
+        let value = u32::from_be_bytes(bytes) as usize;
+        (1..=64).contains(&value).then_some(value)
+    };
+    Some((field(16)?, field(20)?))
 }
 
 /// A refusal must say what is wrong.

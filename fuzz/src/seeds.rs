@@ -235,7 +235,8 @@ pub fn configs() -> Vec<Seed> {
     .collect()
 }
 
-/// A small PNG of each colour type and depth (8-bit RGB and RGBA are read, the rest refused).
+/// A small PNG of each colour type and depth (8-bit RGB and RGBA are read as images, 8-bit
+/// gray as label maps, the rest refused).
 pub fn pngs() -> Vec<Seed> {
     let mut seeds = Vec::new();
     for (name, color, depth, channels) in [

@@ -38,8 +38,8 @@ pub enum PngError {
         /// What the decoder reported.
         source: png::DecodingError,
     },
-    /// The PNG is valid but not 8-bit RGB or RGBA.
-    #[error("{path}: {color:?} at {depth:?}-bit is not supported; expected 8-bit RGB or RGBA")]
+    /// The PNG is valid but not of the colour type and depth the reader takes.
+    #[error("{path}: {color:?} at {depth:?}-bit is not supported; expected {expected}")]
     Unsupported {
         /// The file.
         path: PathBuf,
@@ -47,6 +47,22 @@ pub enum PngError {
         color: png::ColorType,
         /// The PNG's bit depth.
         depth: png::BitDepth,
+        /// What the reader takes.
+        expected: &'static str,
+    },
+    /// The PNG does not have the size of the image it belongs to.
+    #[error("{path}: {width}×{height}, but its image is {expected_width}×{expected_height}")]
+    WrongSize {
+        /// The file.
+        path: PathBuf,
+        /// Columns in the PNG.
+        width: u32,
+        /// Rows in the PNG.
+        height: u32,
+        /// Columns expected.
+        expected_width: usize,
+        /// Rows expected.
+        expected_height: usize,
     },
     /// The PNG is wider or taller than any camera image the engine takes.
     #[error("{path}: {width}×{height} exceeds the largest image side, {MAX_IMAGE_DIMENSION}")]
@@ -126,6 +142,7 @@ pub fn decode_rgb_png(
                 path: path.to_path_buf(),
                 color,
                 depth,
+                expected: "8-bit RGB or RGBA",
             });
         }
     };
@@ -135,6 +152,7 @@ pub fn decode_rgb_png(
             path: path.to_path_buf(),
             color,
             depth,
+            expected: "8-bit RGB or RGBA",
         })?;
     let mut buf = vec![0u8; size];
     let frame = reader.next_frame(&mut buf).map_err(decode_err)?;
@@ -150,6 +168,70 @@ pub fn decode_rgb_png(
         height,
         data,
     })
+}
+
+/// Reads an 8-bit gray PNG of `width × height` pixels (a label map, an occlusion mask), row
+/// after row; another type or size is an error naming it, found before the pixels are read.
+pub fn read_gray_png(
+    path: impl AsRef<Path>,
+    width: usize,
+    height: usize,
+) -> Result<Vec<u8>, PngError> {
+    let path = path.as_ref();
+    let file = File::open(path).map_err(|source| PngError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    decode_gray_png(BufReader::new(file), path, width, height)
+}
+
+/// [`read_gray_png`] of PNG bytes from any reader; `path` is only used in messages.
+pub fn decode_gray_png(
+    input: impl std::io::BufRead + std::io::Seek,
+    path: &Path,
+    width: usize,
+    height: usize,
+) -> Result<Vec<u8>, PngError> {
+    let decode_err = |source| PngError::Decode {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut decoder = png::Decoder::new(input);
+    decoder.set_transformations(png::Transformations::IDENTITY);
+    let mut reader = decoder.read_info().map_err(decode_err)?;
+    let info = reader.info();
+    let (color, depth) = (info.color_type, info.bit_depth);
+    if color != png::ColorType::Grayscale || depth != png::BitDepth::Eight {
+        return Err(PngError::Unsupported {
+            path: path.to_path_buf(),
+            color,
+            depth,
+            expected: "8-bit gray",
+        });
+    }
+    if (info.width as usize, info.height as usize) != (width, height) {
+        return Err(PngError::WrongSize {
+            path: path.to_path_buf(),
+            width: info.width,
+            height: info.height,
+            expected_width: width,
+            expected_height: height,
+        });
+    }
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| PngError::TooLarge {
+            path: path.to_path_buf(),
+            width: info.width,
+            height: info.height,
+        })?;
+    let mut buf = vec![0u8; size];
+    let frame = reader.next_frame(&mut buf).map_err(decode_err)?;
+    let mut out = Vec::with_capacity(width * height);
+    for row in buf.chunks_exact(frame.line_size).take(height) {
+        out.extend_from_slice(&row[..width]);
+    }
+    Ok(out)
 }
 
 fn write_png(
@@ -263,6 +345,25 @@ mod tests {
             read_rgb_png(dir.join("junk.png")),
             Err(PngError::Decode { .. })
         ));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn gray_png_reads_back_its_labels_and_refuses_other_types_and_sizes() {
+        let dir = std::env::temp_dir().join(format!("semshare-gray-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let gray = dir.join("labels.png");
+        write_label_png(&gray, &[0, 1, 2, 3, 4, 5], 3, 2).unwrap();
+        assert_eq!(read_gray_png(&gray, 3, 2).unwrap(), vec![0, 1, 2, 3, 4, 5]);
+        let wrong = read_gray_png(&gray, 2, 3).unwrap_err().to_string();
+        assert!(wrong.contains("3×2, but its image is 2×3"), "{wrong}");
+        let rgb = dir.join("rgb.png");
+        write_png(&rgb, 3, 2, png::ColorType::Rgb, &[7; 18]).unwrap();
+        let err = read_gray_png(&rgb, 3, 2).unwrap_err().to_string();
+        assert!(
+            err.contains("Rgb") && err.contains("expected 8-bit gray"),
+            "{err}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -38,7 +38,7 @@ use semshare_service::engine::tensor::Shape;
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Rgb8Image};
 use semshare_service::flo::read_flo;
-use semshare_service::image::{RgbImage, read_rgb_png};
+use semshare_service::image::{RgbImage, read_gray_png, read_rgb_png};
 use semshare_service::model::LrasppMobileNetV3;
 use semshare_service::model::dual::{DualModel, DualWorkspace};
 use semshare_service::model::lraspp::SegmentationWorkspace;
@@ -429,43 +429,6 @@ struct ExactFlow {
     inside120: Vec<bool>,
 }
 
-fn read_gray_png(path: &Path, width: usize, height: usize) -> Result<Vec<u8>> {
-    let file =
-        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
-    decoder.set_transformations(png::Transformations::IDENTITY);
-    let mut reader = decoder
-        .read_info()
-        .with_context(|| format!("{}: not a PNG", path.display()))?;
-    let info = reader.info();
-    if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Eight {
-        bail!(
-            "{}: {:?} {:?}, expected an 8-bit gray PNG",
-            path.display(),
-            info.color_type,
-            info.bit_depth
-        );
-    }
-    if (info.width as usize, info.height as usize) != (width, height) {
-        bail!(
-            "{}: {}×{}, but its image is {width}×{height}",
-            path.display(),
-            info.width,
-            info.height
-        );
-    }
-    let mut buf = vec![0u8; reader.output_buffer_size().context("PNG too large")?];
-    let frame = reader
-        .next_frame(&mut buf)
-        .with_context(|| format!("{}: corrupt PNG", path.display()))?;
-    buf.truncate(frame.buffer_size());
-    let mut out = Vec::with_capacity(width * height);
-    for row in buf.chunks_exact(frame.line_size) {
-        out.extend_from_slice(&row[..width]);
-    }
-    Ok(out)
-}
-
 fn read_labels(path: &Path, width: usize, height: usize) -> Result<Vec<u8>> {
     let labels = read_gray_png(path, width, height)?;
     if let Some(bad) = labels.iter().find(|&&v| usize::from(v) >= CLASSES.len()) {
@@ -523,7 +486,7 @@ fn load_sample(dir: &Path, stem: &str, with_flow: bool) -> Result<Sample> {
                 cam60.height
             );
         }
-        let occ = read_gray_png(&path("60_occlusion.png"), cam60.width, cam60.height)?;
+        let occ = read_gray_png(path("60_occlusion.png"), cam60.width, cam60.height)?;
         Some(ExactFlow {
             uv: flo.uv,
             visible: occ.iter().map(|&v| v == 0).collect(),

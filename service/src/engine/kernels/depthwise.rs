@@ -1585,6 +1585,20 @@ mod tests {
         }
     }
 
+    /// The case proptest once shrank a failure to (its seed was in
+    /// `proptest-regressions/engine/kernels/depthwise.txt`): one row of seven pixels, one
+    /// channel, a 1×1 filter without bias — the narrowest generic row.
+    #[test]
+    fn one_channel_one_by_one_filter_on_a_single_row() {
+        let params = DepthwiseParams {
+            kernel: 1,
+            stride: 1,
+            padding: 0,
+            dilation: 1,
+        };
+        check_all(Shape::new(1, 7, 1), params, Activation::None, false, 0);
+    }
+
     #[test]
     fn filter_larger_than_input() {
         // Every tap of some pixels falls outside: the output is act(bias).

@@ -707,6 +707,18 @@ mod tests {
         ]
     }
 
+    /// The case proptest once shrank a failure to (its seed was in
+    /// `proptest-regressions/engine/kernels/resize.txt`): a 1×1 map of two channels whose
+    /// rounded logits may tie, upsampled to 1×1, and one with an exact tie: broken as the
+    /// reference breaks ties.
+    #[test]
+    fn argmax_of_a_single_pixel_with_tied_logits() {
+        let mut logits = values(2, 7852474049662331704);
+        logits.iter_mut().for_each(|v| *v = v.round());
+        check_argmax_all(&logits, Shape::new(1, 1, 2), 1, 1, false);
+        check_argmax_all(&[1.0, 1.0], Shape::new(1, 1, 2), 1, 1, false);
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(48))]
         #[test]
