@@ -71,7 +71,7 @@ fn metrics_count_the_pairs_and_ready_flips_with_a_silent_sensor() {
     let rig_name = "metrics";
     let port = free_port();
     // Long enough for the scrapes (a Python process each) between the last pair and `/ready`.
-    let timeout_ms = 2500;
+    let timeout_ms = 5000;
     let text = format!(
         "{}[metrics]\nlisten = \"127.0.0.1:{port}\"\n",
         config_text(&prefix, rig_name, timeout_ms)
@@ -111,11 +111,14 @@ fn metrics_count_the_pairs_and_ready_flips_with_a_silent_sensor() {
         planner.receive(CameraId::Cam120, sequence);
         planner.receive(CameraId::Cam60, sequence);
     }
+    let monitor = Monitor::new(&node, &rig);
     for _ in 0..bad {
         sequence += 1;
         let (mut header, payload) = valid_pair(sequence, &mut rng);
         header.magic ^= 1;
         sensor.publish(header, &payload);
+        // One at a time: a pair sent before the daemon took the last is superseded, not received.
+        assert_eq!(monitor.next_rejection().sequence, sequence);
     }
     // A pair sent while the sensor is active: ready.
     let deadline = Instant::now() + PATIENCE;
