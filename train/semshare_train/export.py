@@ -35,7 +35,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from . import data, dual, flow_train
-from .ffm import build_ffm
+from .ffm import build_ffm, ffm_mid
 from .fixtures import NUM_CLASSES, build_model, load_weights, read_rgb, to_input
 from .train import load_init
 
@@ -163,8 +163,9 @@ def load_dual(path: Path) -> nn.Module:
     from safetensors import safe_open
     meta = safe_open(str(path), "pt").metadata()
     sd = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
-    ffm60 = build_ffm(meta["semshare.ffm60"], 40, NUM_CLASSES, ffm_mid(sd, "ffm60."))
-    ffm120 = build_ffm(meta["semshare.ffm120"], NUM_CLASSES, NUM_CLASSES, ffm_mid(sd, "ffm120."))
+    kind60, kind120 = meta["semshare.ffm60"], meta["semshare.ffm120"]
+    ffm60 = build_ffm(kind60, 40, NUM_CLASSES, ffm_mid(kind60, sd, "ffm60."))
+    ffm120 = build_ffm(kind120, NUM_CLASSES, NUM_CLASSES, ffm_mid(kind120, sd, "ffm120."))
     if meta["semshare.mode"] == "tightly":
         model = dual.DualTightly(build_model(), dual.LightPyramid(), dual.TightFlow(), ffm60, ffm120)
     else:
@@ -173,15 +174,6 @@ def load_dual(path: Path) -> nn.Module:
                                  flow_scale=float(meta.get("semshare.flow_scale", dual.FLOW_SCALE)))
     model.load_state_dict(sd, strict=True)
     return model.eval()
-
-
-def ffm_mid(sd: dict[str, torch.Tensor], prefix: str) -> int:
-    """The hidden channels of a residual / bottleneck FFM (`--ffm-mid`) from its tensor shapes
-    (`conv1.0` / `expand.0`); a basic FFM has none (any value)."""
-    for name in ("conv1.0.weight", "expand.0.weight"):
-        if prefix + name in sd:
-            return int(sd[prefix + name].shape[0])
-    return 0
 
 
 def pwc_of(sd: dict[str, torch.Tensor]) -> nn.Module:

@@ -37,6 +37,9 @@ class FfmBasic(nn.Module):
 
 
 class FfmResidual(nn.Module):
+    #: The state-dict key (under the module's prefix) whose first dimension is `mid`.
+    MID_KEY = "conv1.0.weight"
+
     def __init__(self, c_own: int, classes: int, mid: int) -> None:
         super().__init__()
         self.conv1 = conv_bn(c_own + classes, mid, 3)
@@ -49,6 +52,9 @@ class FfmResidual(nn.Module):
 
 
 class FfmBottleneck(nn.Module):
+    #: The state-dict key (under the module's prefix) whose first dimension is `mid`.
+    MID_KEY = "expand.0.weight"
+
     def __init__(self, c_own: int, classes: int, mid: int) -> None:
         super().__init__()
         self.reshape = nn.Conv2d(c_own, classes, 1) if c_own != classes else None
@@ -60,6 +66,20 @@ class FfmBottleneck(nn.Module):
         s = (self.reshape(own) if self.reshape is not None else own) + shared
         d = torch.relu(self.conv(torch.relu(self.expand(s))))
         return torch.relu(s + self.project(d))
+
+
+def ffm_mid(kind: str, state_dict: dict[str, Tensor], prefix: str = "") -> int:
+    """The hidden channels (`mid`) of an FFM of `kind` from its tensors under `prefix` (the
+    first dimension of the module's `MID_KEY`); 0 for a basic FFM, which has none."""
+    if kind not in FFM_TYPES:
+        raise ValueError(f"unknown FFM type {kind!r}; expected one of {FFM_TYPES}")
+    if kind == "basic":
+        return 0
+    module = FfmResidual if kind == "residual" else FfmBottleneck
+    key = prefix + module.MID_KEY
+    if key not in state_dict:
+        raise ValueError(f"a {kind} FFM needs `{key}`, which the state dict lacks")
+    return int(state_dict[key].shape[0])
 
 
 def build_ffm(kind: str, c_own: int, classes: int, mid: int) -> nn.Module:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from semshare_train import data, dual, sharing, train
-from semshare_train.ffm import FFM_TYPES, build_ffm
+from semshare_train.ffm import FFM_TYPES, build_ffm, ffm_mid
 from semshare_train.fixtures import IMAGENET_MEAN, IMAGENET_STD, build_model
 
 REPO = Path(__file__).resolve().parents[2]
@@ -115,6 +115,24 @@ class TightForwardTest(unittest.TestCase):
         full = train.full_resolution_flow(flow, (12, 20))
         torch.testing.assert_close(full[:, 0], torch.full((1, 12, 20), 5.0))
         torch.testing.assert_close(full[:, 1], torch.full((1, 12, 20), -8.0))
+
+
+class FfmMidTest(unittest.TestCase):
+    """`ffm_mid` reads the hidden channels of every FFM kind back from its state dict (the
+    exporter relies on it to rebuild a model file's FFMs)."""
+
+    def test_each_kind_round_trips_its_mid(self):
+        for kind in FFM_TYPES:
+            for mid in (8, 24):
+                sd = {f"ffm60.{k}": v for k, v in build_ffm(kind, 40, 6, mid).state_dict().items()}
+                expected = 0 if kind == "basic" else mid
+                self.assertEqual(ffm_mid(kind, sd, "ffm60."), expected, kind)
+
+    def test_unknown_kinds_and_missing_tensors_are_errors(self):
+        with self.assertRaisesRegex(ValueError, "unknown FFM type"):
+            ffm_mid("fancy", {})
+        with self.assertRaisesRegex(ValueError, "ffm120.expand.0.weight"):
+            ffm_mid("bottleneck", {}, "ffm120.")
 
 
 class IouTest(unittest.TestCase):
