@@ -68,12 +68,14 @@ const STAGES: [(&str, Stamp, Stamp); 5] = [
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DropCause {
     /// A newer pair overtook it before the daemon took it (latest frame wins).
-    Superseded,
+    Superseded = 0,
     /// The daemon took it, but a branch or the join failed (no labels for at least one camera).
-    Failed,
+    Failed = 1,
 }
 
 impl DropCause {
+    const ALL: [DropCause; 2] = [DropCause::Superseded, DropCause::Failed];
+
     fn name(self) -> &'static str {
         match self {
             DropCause::Superseded => "superseded",
@@ -83,15 +85,22 @@ impl DropCause {
 }
 
 /// Every metric of the daemon, and what `/ready` answers.
+///
+/// The members of each labelled family are created at start and kept here as handles (they
+/// share their values with the registry's family), so that an update on the IPC thread is an
+/// atomic add or a histogram's short lock, without hashing a label set per pair.
 #[derive(Debug)]
 pub struct Metrics {
     registry: Registry,
     received: Counter,
     processed: Counter,
-    rejected: Family<Label, Counter>,
-    dropped: Family<Label, Counter>,
+    /// `semshare_frames_rejected_total{reason}`, in [`RejectReason::ALL`] order.
+    rejected: [Counter; RejectReason::ALL.len()],
+    /// `semshare_frames_dropped_total{cause}`, in [`DropCause::ALL`] order.
+    dropped: [Counter; DropCause::ALL.len()],
     pair_latency: Histogram,
-    stages: Family<StageLabels, Histogram, fn() -> Histogram>,
+    /// `semshare_stage_seconds{stage, camera}`, by [`CameraId::index`], then in [`STAGES`] order.
+    stages: [[Histogram; STAGES.len()]; 2],
     model: Family<ModelLabels, Gauge>,
     up: Gauge,
     /// The model is loaded and warmed up, the ports are open ("ready" was logged).
@@ -124,17 +133,17 @@ impl Metrics {
         let up = Gauge::default();
         up.set(1);
         // Every label value exists from the start, so a rate over it is defined at once.
-        for reason in RejectReason::ALL {
-            let _ = rejected.get_or_create(&[("reason", reason.name())]);
-        }
-        for cause in [DropCause::Superseded, DropCause::Failed] {
-            let _ = dropped.get_or_create(&[("cause", cause.name())]);
-        }
-        for (stage, _, _) in STAGES {
-            for camera in CameraId::ALL {
-                let _ = stages.get_or_create(&[("stage", stage), ("camera", camera_name(camera))]);
-            }
-        }
+        let rejected_by_reason = RejectReason::ALL
+            .map(|reason| rejected.get_or_create(&[("reason", reason.name())]).clone());
+        let dropped_by_cause =
+            DropCause::ALL.map(|cause| dropped.get_or_create(&[("cause", cause.name())]).clone());
+        let stage_histograms = CameraId::ALL.map(|camera| {
+            STAGES.map(|(stage, _, _)| {
+                stages
+                    .get_or_create(&[("stage", stage), ("camera", camera_name(camera))])
+                    .clone()
+            })
+        });
         registry.register(
             "semshare_frames_received",
             "Frame pairs the daemon took from the frames service",
@@ -177,10 +186,10 @@ impl Metrics {
             registry,
             received,
             processed,
-            rejected,
-            dropped,
+            rejected: rejected_by_reason,
+            dropped: dropped_by_cause,
             pair_latency,
-            stages,
+            stages: stage_histograms,
             model,
             up,
             serving: AtomicBool::new(false),
@@ -206,32 +215,27 @@ impl Metrics {
 
     /// A pair was refused by validation.
     pub fn rejected(&self, reason: RejectReason) {
-        self.rejected
-            .get_or_create(&[("reason", reason.name())])
-            .inc();
+        // Codes are 1-based positions in `RejectReason::ALL`.
+        self.rejected[reason.code() as usize - 1].inc();
     }
 
     /// `count` pairs got no labels for `cause`.
     pub fn dropped(&self, cause: DropCause, count: u64) {
-        self.dropped
-            .get_or_create(&[("cause", cause.name())])
-            .inc_by(count);
+        self.dropped[cause as usize].inc_by(count);
     }
 
     /// Both label maps of a pair were published, with these headers (CAM-120, CAM-60).
     pub fn processed(&self, headers: &[LabelMapHeader; 2]) {
         self.processed.inc();
         let capture = headers[CameraId::Cam120.index()].capture_timestamp_ns;
-        let published = headers.iter().map(|h| h.publish_timestamp_ns).max();
-        if let Some(published) = published {
-            self.pair_latency
-                .observe(seconds(published.saturating_sub(capture)));
-        }
-        for (camera, header) in CameraId::ALL.into_iter().zip(headers) {
-            for (stage, start, end) in STAGES {
-                self.stages
-                    .get_or_create(&[("stage", stage), ("camera", camera_name(camera))])
-                    .observe(seconds(end(header).saturating_sub(start(header))));
+        let published = headers[0]
+            .publish_timestamp_ns
+            .max(headers[1].publish_timestamp_ns);
+        self.pair_latency
+            .observe(seconds(published.saturating_sub(capture)));
+        for (histograms, header) in self.stages.iter().zip(headers) {
+            for (histogram, (_, start, end)) in histograms.iter().zip(STAGES) {
+                histogram.observe(seconds(end(header).saturating_sub(start(header))));
             }
         }
     }
@@ -297,7 +301,6 @@ pub struct MetricsServerError {
 /// The HTTP thread serving `/metrics`, `/live` and `/ready`; stops when dropped.
 #[derive(Debug)]
 pub struct MetricsServer {
-    addr: SocketAddr,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
@@ -333,15 +336,9 @@ impl MetricsServer {
         };
         tracing::info!(addr = %bound, "metrics at http://{bound}/metrics, health at /live and /ready");
         Ok(MetricsServer {
-            addr: bound,
             stop,
             thread: Some(thread),
         })
-    }
-
-    /// The address it listens on.
-    pub fn addr(&self) -> SocketAddr {
-        self.addr
     }
 }
 
