@@ -235,12 +235,9 @@ pub fn config(data: &[u8]) -> Outcome {
             // What the daemon validates every frame against: a packed RGB8 pair of the
             // configured sizes must pass it.
             let rig = config.rig_limits();
-            let frames = CameraId::ALL.map(|camera| {
-                let (width, height) = config.camera_size(camera);
-                (width, height)
-            });
             let mut offset = 0u64;
-            let cameras = frames.map(|(width, height)| {
+            let cameras = CameraId::ALL.map(|camera| {
+                let (width, height) = config.camera_size(camera);
                 let frame = CameraFrame {
                     capture_timestamp_ns: 1,
                     image_offset: offset,

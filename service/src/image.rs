@@ -105,11 +105,17 @@ impl RgbImage {
 /// Reads an 8-bit RGB or RGBA PNG (alpha is dropped); any other format is an error naming it.
 pub fn read_rgb_png(path: impl AsRef<Path>) -> Result<RgbImage, PngError> {
     let path = path.as_ref();
-    let file = File::open(path).map_err(|source| PngError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    decode_rgb_png(BufReader::new(file), path)
+    decode_rgb_png(open_png(path)?, path)
+}
+
+/// `path` opened for one of the decoders.
+fn open_png(path: &Path) -> Result<BufReader<File>, PngError> {
+    File::open(path)
+        .map(BufReader::new)
+        .map_err(|source| PngError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
 }
 
 /// [`read_rgb_png`] of PNG bytes from any reader; `path` is only used in messages. Images
@@ -178,11 +184,7 @@ pub fn read_gray_png(
     height: usize,
 ) -> Result<Vec<u8>, PngError> {
     let path = path.as_ref();
-    let file = File::open(path).map_err(|source| PngError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    decode_gray_png(BufReader::new(file), path, width, height)
+    decode_gray_png(open_png(path)?, path, width, height)
 }
 
 /// [`read_gray_png`] of PNG bytes from any reader; `path` is only used in messages.

@@ -6,7 +6,6 @@ use std::time::{Duration, Instant};
 
 use semshare_proto::{CameraId, RigName};
 
-use crate::python_roundtrip::{python, run_with_patience};
 use crate::serve_support::*;
 
 /// What one scrape saw.

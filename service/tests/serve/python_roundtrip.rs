@@ -6,75 +6,14 @@
 //! The interpreter is `$SEMSHARE_PYTHON`, else `python3`; it needs
 //! `pip install -r client/python/requirements.txt`. Without the packages the tests fail.
 
-use std::io::{BufRead, BufReader};
+use std::io::BufReader;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::sync::mpsc;
-use std::time::{Duration, Instant};
+use std::process::Command;
 
-/// How long a step may take before the test fails (a hang guard, not a timing claim).
-const PATIENCE: Duration = Duration::from_secs(120);
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("the service crate lies in the workspace")
-        .to_path_buf()
-}
+use crate::serve_support::{DaemonProcess, python, run_with_patience};
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp")
-}
-
-/// The interpreter with the client's requirements installed; panics with the install command
-/// when they are missing.
-pub(crate) fn python() -> Command {
-    let interpreter = std::env::var("SEMSHARE_PYTHON").unwrap_or_else(|_| "python3".to_owned());
-    let probe = Command::new(&interpreter)
-        .args(["-c", "import iceoryx2, numpy, PIL"])
-        .output();
-    match probe {
-        Ok(output) if output.status.success() => {}
-        Ok(output) => panic!(
-            "{interpreter} cannot import the Python client's packages; run \
-             `{interpreter} -m pip install -r client/python/requirements.txt` (or set \
-             SEMSHARE_PYTHON to an interpreter that has them):\n{}",
-            String::from_utf8_lossy(&output.stderr)
-        ),
-        Err(err) => panic!(
-            "cannot run {interpreter} ({err}); install Python 3 and `pip install -r \
-             client/python/requirements.txt`, or set SEMSHARE_PYTHON"
-        ),
-    }
-    let mut command = Command::new(interpreter);
-    command
-        .current_dir(repo_root())
-        .env("PYTHONPATH", repo_root().join("client/python"))
-        .env("PYTHONDONTWRITEBYTECODE", "1");
-    command
-}
-
-/// Runs `command` to completion, killing it after [`PATIENCE`].
-pub(crate) fn run_with_patience(mut command: Command, what: &str) -> Output {
-    let mut child = command
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap_or_else(|err| panic!("{what} does not start: {err}"));
-    let deadline = Instant::now() + PATIENCE;
-    while child.try_wait().unwrap().is_none() {
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let output = child.wait_with_output().unwrap();
-            panic!(
-                "{what} did not finish within {PATIENCE:?}:\n{}",
-                String::from_utf8_lossy(&output.stderr)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    child.wait_with_output().unwrap()
 }
 
 fn scratch_dir(test: &str) -> PathBuf {
@@ -84,92 +23,14 @@ fn scratch_dir(test: &str) -> PathBuf {
     dir
 }
 
-/// Removes every `/dev/shm` file of `prefix`.
-fn remove_shm(prefix: &str) {
-    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-        return;
-    };
-    for entry in entries.flatten() {
-        if entry.file_name().to_string_lossy().starts_with(prefix) {
-            let _ = std::fs::remove_file(entry.path());
-        }
-    }
-}
-
-/// `semshared serve` on the default rig (two 960×604 cameras), stopped and reaped on drop.
-struct Daemon {
-    child: Option<Child>,
-    prefix: String,
-}
-
-impl Daemon {
-    fn start(prefix: &str, rig: &str) -> Daemon {
-        remove_shm(prefix);
-        let mut child = Command::new(env!("CARGO_BIN_EXE_semshared"))
-            .arg("serve")
-            .args(["--prefix", prefix, "--rig", rig, "--weights"])
-            .arg(fixtures().join("weights.safetensors"))
-            .env("RUST_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("semshared starts");
-        let (tx, lines) = mpsc::channel();
-        let stderr = child.stderr.take().unwrap();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                eprintln!("[semshared] {line}");
-                let _ = tx.send(line);
-            }
-        });
-        let daemon = Daemon {
-            child: Some(child),
-            prefix: prefix.to_owned(),
-        };
-        let deadline = Instant::now() + PATIENCE;
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match lines.recv_timeout(left) {
-                Ok(line) if line.contains(" ready") => return daemon,
-                Ok(_) => {}
-                Err(err) => panic!("semshared serve did not log \"ready\": {err}"),
-            }
-        }
-    }
-
-    /// SIGTERM, then the exit status once it drained.
-    fn stop(mut self) -> std::process::ExitStatus {
-        let mut child = self.child.take().unwrap();
-        let sent = Command::new("kill")
-            .args(["-TERM", &child.id().to_string()])
-            .status()
-            .unwrap();
-        assert!(sent.success(), "kill -TERM failed");
-        let deadline = Instant::now() + PATIENCE;
-        loop {
-            if let Some(status) = child.try_wait().unwrap() {
-                return status;
-            }
-            if Instant::now() > deadline {
-                let _ = child.kill();
-                let _ = child.wait();
-                panic!("semshared did not exit after SIGTERM");
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        if let Some(mut child) = self.child.take() {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-        remove_shm(&self.prefix);
-    }
+/// `semshared serve` on the shipped rig's sizes (two 960×604 cameras) under `rig` and `prefix`,
+/// with the parity network.
+fn start_daemon(prefix: &str, rig: &str) -> DaemonProcess {
+    let text = format!(
+        "[rig]\nname = \"{rig}\"\n[ipc]\nprefix = \"{prefix}\"\n[model]\nweights = {:?}\n",
+        fixtures().join("weights.safetensors")
+    );
+    DaemonProcess::start_with_config(prefix, &text)
 }
 
 /// An 8-bit PNG's width, height, colour type and pixel bytes.
@@ -244,7 +105,7 @@ fn python_client_round_trip_equals_semshared_infer() {
     let prefix = format!("sspy_{}_", std::process::id());
     let rig = "py-roundtrip";
     let mut python = python();
-    let daemon = Daemon::start(&prefix, rig);
+    let mut daemon = start_daemon(&prefix, rig);
     let out = dir.join("out");
     python
         .args([
@@ -270,7 +131,8 @@ fn python_client_round_trip_equals_semshared_infer() {
         "the Python client failed:\n{stdout}\n{}",
         String::from_utf8_lossy(&output.stderr)
     );
-    assert!(daemon.stop().success(), "semshared did not exit cleanly");
+    daemon.signal("TERM");
+    assert!(daemon.wait().success(), "semshared did not exit cleanly");
 
     for (camera, expected) in ["cam120", "cam60"].into_iter().zip(expected) {
         assert!(

@@ -63,11 +63,7 @@ fn every_ipc_wait_strategy_serves_every_pair() {
             }
         }
         drop((sensor, planner, node));
-        let killed = std::process::Command::new("kill")
-            .args(["-TERM", &daemon.pid().to_string()])
-            .status()
-            .unwrap();
-        assert!(killed.success());
+        daemon.signal("TERM");
         let cpu = daemon.wait_for_line("IPC thread CPU time");
         assert!(cpu.contains(&format!("wait=\"{name}\"")), "{cpu}");
         assert!(cpu.contains("pairs_received=12"), "{name}: {cpu}");

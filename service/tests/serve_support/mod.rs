@@ -5,7 +5,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -128,6 +128,68 @@ pub fn serve_until_exit(prefix: &str, text: &str) -> (std::process::ExitStatus, 
     (status, stderr)
 }
 
+/// The repository's root folder.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the service crate lies in the workspace")
+        .to_path_buf()
+}
+
+/// How long a Python step may take (interpreter start, imports) before the test fails.
+pub const PYTHON_PATIENCE: Duration = Duration::from_secs(120);
+
+/// The interpreter with the client's requirements installed (`$SEMSHARE_PYTHON`, else
+/// `python3`); panics with the install command when they are missing.
+pub fn python() -> Command {
+    let interpreter = std::env::var("SEMSHARE_PYTHON").unwrap_or_else(|_| "python3".to_owned());
+    let probe = Command::new(&interpreter)
+        .args(["-c", "import iceoryx2, numpy, PIL"])
+        .output();
+    match probe {
+        Ok(output) if output.status.success() => {}
+        Ok(output) => panic!(
+            "{interpreter} cannot import the Python client's packages; run \
+             `{interpreter} -m pip install -r client/python/requirements.txt` (or set \
+             SEMSHARE_PYTHON to an interpreter that has them):\n{}",
+            String::from_utf8_lossy(&output.stderr)
+        ),
+        Err(err) => panic!(
+            "cannot run {interpreter} ({err}); install Python 3 and `pip install -r \
+             client/python/requirements.txt`, or set SEMSHARE_PYTHON"
+        ),
+    }
+    let mut command = Command::new(interpreter);
+    command
+        .current_dir(repo_root())
+        .env("PYTHONPATH", repo_root().join("client/python"))
+        .env("PYTHONDONTWRITEBYTECODE", "1");
+    command
+}
+
+/// Runs `command` to completion, killing it after [`PYTHON_PATIENCE`].
+pub fn run_with_patience(mut command: Command, what: &str) -> Output {
+    let mut child = command
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|err| panic!("{what} does not start: {err}"));
+    let deadline = Instant::now() + PYTHON_PATIENCE;
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let output = child.wait_with_output().unwrap();
+            panic!(
+                "{what} did not finish within {PYTHON_PATIENCE:?}:\n{}",
+                String::from_utf8_lossy(&output.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
 /// A `semshared serve` child process, killed and reaped on drop; its shared memory removed.
 pub struct DaemonProcess {
     child: Option<Child>,
@@ -183,6 +245,16 @@ impl DaemonProcess {
 
     pub fn pid(&self) -> i32 {
         self.child.as_ref().unwrap().id() as i32
+    }
+
+    /// Sends `signal` (`TERM`, `INT`, …) with `kill(1)`.
+    pub fn signal(&self, signal: &str) {
+        let sent = Command::new("kill")
+            .arg(format!("-{signal}"))
+            .arg(self.pid().to_string())
+            .status()
+            .unwrap();
+        assert!(sent.success(), "kill -{signal} semshared failed");
     }
 
     /// Waits for the child to exit and returns its status.

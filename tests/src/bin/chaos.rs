@@ -34,6 +34,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use semshare_client::StatusClient;
 use semshare_client::proto::{RigName, StatusHeartbeat, monotonic_now_ns};
+use semshare_client::stats::nearest_rank;
 use semshare_system_tests::{
     Daemon, DaemonConfig, Process, SensorOptions, ShmPrefix, start_planner, start_sensor,
 };
@@ -349,12 +350,6 @@ fn json_line(text: &str, stdout: bool) -> Option<serde_json::Value> {
     serde_json::from_str(text).ok()
 }
 
-/// Nearest-rank percentile of sorted values.
-fn percentile(sorted: &[f64], percent: f64) -> f64 {
-    let rank = ((percent / 100.0) * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
-}
-
 struct Args {
     rounds: usize,
     seed: u64,
@@ -495,8 +490,8 @@ fn summarize(
             text,
             "| {name} | {} | {:.1} | {:.1} | {:.1} | {bad} |",
             selected.len(),
-            percentile(&times, 50.0),
-            percentile(&times, 99.0),
+            nearest_rank(&times, 50.0),
+            nearest_rank(&times, 99.0),
             times[times.len() - 1],
         );
     };
