@@ -5,10 +5,12 @@
 //! - [`PlannerClient`]: a planner receives the per-camera label maps zero-copy, one camera at a
 //!   time or as pairs matched by sequence number; every header is validated first.
 //! - [`StatusClient`]: a monitor reads the daemon's heartbeats and rejected-frame reports.
+//! - [`FrameTap`]: a recorder or monitor takes the frames service's spare subscriber slot.
 //!
 //! Every service is opened (or created, whoever comes first) with the settings of
 //! `semshare-proto`, so a client and the daemon always agree on sizes and overflow behaviour.
-//! [`stats`] holds the latency statistics the `semshare` CLI reports.
+//! [`stats`] holds the latency statistics the `semshare` CLI reports, [`recording`] the MCAP
+//! files of `semshare record` and `semshare publish --mcap`.
 //!
 //! Waits idle as a [`proto::WaitStrategy`] says (block, backoff, spin, predictive) and end with
 //! an `Interrupted` error once SIGINT or SIGTERM has been received: [`termination_requested`]
@@ -16,10 +18,12 @@
 
 mod ipc;
 mod planner;
+pub mod recording;
 mod sensor;
 mod signal;
 pub mod stats;
 mod status;
+mod tap;
 
 pub use ipc::{DEFAULT_PREFIX, IpcSetupError};
 pub use planner::{
@@ -34,5 +38,6 @@ pub use signal::{
     TerminationSignal, catch_termination_signals, sleep_until, termination_requested,
 };
 pub use status::{StatusClient, StatusClientCreateError, StatusReceiveError};
+pub use tap::{FrameTap, TappedPair};
 
 pub use semshare_proto as proto;

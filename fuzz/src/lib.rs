@@ -9,6 +9,7 @@
 //! | [`label_map`] | `LabelMapHeader::from_bytes` + `validate`, as `PlannerClient` reads a map | round-trip; a validated map's last pixel is inside the payload |
 //! | [`weights`] | `WeightFile::from_bytes` (safetensors, metadata) + `ServedModel::load`, as `semshared serve` loads `--weights` | a refusal has a message |
 //! | [`config`] | `ServeConfig::from_toml_str`, as `semshared serve --config` | an accepted config gives rig limits the validator accepts a frame of |
+//! | [`recording`] | `RecordingReader` (MCAP records, `foxglove.RawImage` protobuf, the JSON header messages), as `semshare publish --mcap` reads a drive | a frame pair's images have the lengths its validated header gives; a label map `width·height` bytes; a refusal names the message |
 //! | [`png`] | `image::decode_rgb_png` and `decode_gray_png`, as `semshared infer` / `eval` read images, label maps and masks | a decoded image holds `width·height·3` bytes and gives an engine view; a gray one `width·height` |
 //!
 //! The same functions run under libFuzzer (`fuzz_targets/`, `cargo fuzz run --features
@@ -30,6 +31,7 @@ pub enum Outcome {
 use std::io::Cursor;
 use std::path::Path;
 
+use semshare_client::recording::{Recorded, RecordingReader};
 use semshare_proto::{
     CameraFrame, CameraId, FramePairHeader, LabelMapHeader, PixelFormat, PixelFormatSet,
     RejectedFrameEvent, RigLimits,
@@ -281,6 +283,56 @@ pub fn png(data: &[u8]) -> Outcome {
         }
         Err(error) => rejected(&error),
     }
+}
+
+/// An MCAP file as `semshare publish --mcap` reads a recording: every frame pair and label map
+/// in it, up to the first refusal.
+pub fn recording(data: &[u8]) -> Outcome {
+    let mut outcome = Outcome::Rejected;
+    for recorded in RecordingReader::new(data) {
+        match recorded {
+            Ok(Recorded::FramePair(pair)) => {
+                let dims = |camera: CameraId| {
+                    let frame = pair.header.camera(camera);
+                    (frame.width, frame.height)
+                };
+                let limits = RigLimits::new(dims(CameraId::Cam120), dims(CameraId::Cam60));
+                let end = CameraId::ALL
+                    .map(|c| {
+                        let frame = pair.header.camera(c);
+                        frame.image_offset as usize + pair.images[c.index()].len()
+                    })
+                    .into_iter()
+                    .max()
+                    .unwrap_or(0);
+                let validated = pair
+                    .header
+                    .validate(end, &limits)
+                    .expect("a recorded pair's header validates against its images");
+                for camera in CameraId::ALL {
+                    assert_eq!(
+                        validated.image(camera).byte_range().len(),
+                        pair.images[camera.index()].len(),
+                        "a recorded image holds what its header says"
+                    );
+                }
+                outcome = Outcome::Accepted;
+            }
+            Ok(Recorded::LabelMap(map)) => {
+                let geometry = map
+                    .header
+                    .validate(map.labels.len())
+                    .expect("a recorded label map's header validates against its labels");
+                assert_eq!(map.labels.len(), geometry.width * geometry.height);
+                outcome = Outcome::Accepted;
+            }
+            Err(error) => {
+                rejected(&error);
+                break;
+            }
+        }
+    }
+    outcome
 }
 
 /// The width and height in a PNG's IHDR chunk when both are in 1..=64.

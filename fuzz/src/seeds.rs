@@ -21,6 +21,7 @@ pub fn all() -> Vec<(&'static str, Vec<Seed>)> {
         ("weights", weight_files()),
         ("config", configs()),
         ("png", pngs()),
+        ("recording", recordings()),
     ]
 }
 
@@ -258,6 +259,67 @@ pub fn pngs() -> Vec<Seed> {
             writer.finish().expect("a finished PNG");
         }
         seeds.push((name.to_string(), bytes));
+    }
+    seeds
+}
+
+/// Recordings as `semshare record` writes them, but without chunks and CRCs (so that mutations
+/// reach the reader's checks instead of failing a checksum): frame pairs of each pixel format
+/// with and without row padding, and label maps of both cameras.
+pub fn recordings() -> Vec<Seed> {
+    use semshare_client::recording::RecordingWriter;
+    let options = || {
+        mcap::WriteOptions::new()
+            .use_chunks(false)
+            .calculate_data_section_crc(false)
+            .calculate_summary_section_crc(false)
+            .library("semshare fuzz seeds")
+    };
+    let rig = semshare_proto::RigName::new("fuzz").expect("a valid rig name");
+    let mut seeds = Vec::new();
+    for (name, format, padding) in [
+        ("rgb8_packed", PixelFormat::Rgb8, 0),
+        ("bgr8_padded", PixelFormat::Bgr8, 5),
+        ("nv12_padded", PixelFormat::Nv12, 2),
+    ] {
+        let mut writer =
+            RecordingWriter::with_options(std::io::Cursor::new(Vec::new()), &rig, options(), 0)
+                .expect("a recording starts in memory");
+        let (width, height) = (4u32, 2u32);
+        let stride = format.min_row_stride(width) as u32 + padding;
+        let len = format.stored_rows(height) * u64::from(stride);
+        let cameras = [0u64, 1].map(|index| CameraFrame {
+            capture_timestamp_ns: 1_000 + index,
+            image_offset: index * len.next_multiple_of(64),
+            width,
+            height,
+            row_stride: stride,
+            pixel_format: format.code(),
+        });
+        let header = FramePairHeader::new(1, CALIBRATION_ID, cameras);
+        let payload = pattern((len.next_multiple_of(64) + len) as usize, 3);
+        writer
+            .write_frame_pair(&header, &payload)
+            .expect("a valid pair is recorded");
+        for camera in CameraId::ALL {
+            let header = LabelMapHeader {
+                magic: LABEL_MAP_MAGIC,
+                version: LABEL_MAP_VERSION,
+                sequence: 1,
+                camera_id: camera.code(),
+                width,
+                height,
+                class_table_id: CLASS_TABLE_ID,
+                mode: InferenceMode::Baseline.code(),
+                ..LabelMapHeader::default()
+            };
+            let labels: Vec<u8> = (0..width * height).map(|i| (i % 6) as u8).collect();
+            writer
+                .write_label_map(&header, &labels)
+                .expect("a valid map is recorded");
+        }
+        let (out, _) = writer.finish().expect("a recording in memory finishes");
+        seeds.push((name.to_string(), out.into_inner()));
     }
     seeds
 }

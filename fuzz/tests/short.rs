@@ -7,6 +7,7 @@ use std::io::Cursor;
 use std::path::Path;
 
 use proptest::prelude::*;
+use semshare_client::recording::RecordingReader;
 use semshare_fuzz::{fuzz_rig, seeds};
 use semshare_proto::{FramePairHeader, LabelMapHeader};
 use semshare_service::config::ServeConfig;
@@ -126,6 +127,11 @@ proptest! {
     }
 
     #[test]
+    fn recording(input in inputs("recording")) {
+        semshare_fuzz::recording(&input);
+    }
+
+    #[test]
     fn png(input in inputs("png")) {
         semshare_fuzz::png(&input);
     }
@@ -181,6 +187,12 @@ fn seeds_are_accepted_inputs() {
                         "{what}"
                     );
                 }
+                "recording" => {
+                    let read: Vec<_> = RecordingReader::new(&bytes[..])
+                        .collect::<Result<_, _>>()
+                        .expect(&what);
+                    assert_eq!(read.len(), 3, "{what}: a pair and two label maps");
+                }
                 other => panic!("no acceptance rule for target {other}"),
             }
         }
@@ -213,12 +225,13 @@ fn mutations_reach_past_the_first_check() {
     use proptest::strategy::ValueTree;
     use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
     type Check = fn(&[u8]) -> semshare_fuzz::Outcome;
-    let targets: [(&'static str, Check); 5] = [
+    let targets: [(&'static str, Check); 6] = [
         ("frame_pair", semshare_fuzz::frame_pair),
         ("label_map", semshare_fuzz::label_map),
         ("weights", semshare_fuzz::weights),
         ("config", semshare_fuzz::config),
         ("png", semshare_fuzz::png),
+        ("recording", semshare_fuzz::recording),
     ];
     for (target, check) in targets {
         let rng = TestRng::deterministic_rng(RngAlgorithm::ChaCha);

@@ -1,10 +1,12 @@
-//! `semshare`: publish frame pairs, watch label maps, benchmark the daemon's latency, render the
-//! synthetic rig.
+//! `semshare`: publish frame pairs, watch label maps, record and replay drives, benchmark the
+//! daemon's latency, render the synthetic rig.
 
 mod bench;
 mod images;
 mod progress;
 mod publish;
+mod record;
+mod replay;
 mod sim;
 mod source;
 mod status;
@@ -54,6 +56,19 @@ struct SourceArgs {
     /// --seed, --sim-size, --sim-frames.
     #[arg(long)]
     sim: bool,
+    /// A recording of `semshare record`: its frame pairs as recorded (sizes, formats, strides,
+    /// calibration id, sequence numbers), stamped with the time they are sent.
+    #[arg(long)]
+    mcap: Option<PathBuf>,
+}
+
+/// How fast `publish` sends.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Rate {
+    /// At the pace of the recording's capture times (`--mcap` only).
+    Recorded,
+    /// Pairs per second.
+    Hz(f64),
 }
 
 /// How `--sim` renders its sequence.
@@ -62,9 +77,12 @@ struct SimSourceArgs {
     /// Scene seed of `--sim`.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Image size of both cameras for `--sim`.
+    /// Image size of CAM-120 (and of CAM-60 without --sim-size60) for `--sim`.
     #[arg(long, value_parser = images::parse_size, default_value = "960x604")]
     sim_size: (u32, u32),
+    /// CAM-60's image size for `--sim` when it differs.
+    #[arg(long, value_parser = images::parse_size)]
+    sim_size60: Option<(u32, u32)>,
     /// Consecutive 30 fps frames `--sim` renders before publishing (then loops over).
     #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u32).range(1..))]
     sim_frames: u32,
@@ -105,14 +123,19 @@ enum Command {
         /// CAM-60's size when it differs from --pattern's.
         #[arg(long, value_parser = images::parse_size, requires = "pattern")]
         pattern60: Option<(u32, u32)>,
-        /// Frame pairs per second.
-        #[arg(long, default_value_t = 10.0, value_parser = parse_rate)]
-        rate: f64,
-        /// Pairs to send; 0 = until interrupted.
+        /// Frame pairs per second, or `recorded` (the pace of --mcap's capture times). Default:
+        /// `recorded` with --mcap, 10 otherwise.
+        #[arg(long, value_parser = parse_publish_rate)]
+        rate: Option<Rate>,
+        /// Pairs to send; 0 = until interrupted (with --mcap: the whole recording, once unless
+        /// --loop).
         #[arg(long, default_value_t = 0)]
         count: u64,
-        /// Pixel format of both cameras' images.
-        #[arg(long, value_enum, default_value_t = Format::Rgb8)]
+        /// With --mcap: start again at the end of the recording (sequence numbers go on).
+        #[arg(long = "loop", requires = "mcap")]
+        looping: bool,
+        /// Pixel format of both cameras' images (with --mcap: as recorded).
+        #[arg(long, value_enum, default_value_t = Format::Rgb8, conflicts_with = "mcap")]
         format: Format,
     },
     /// Receive label maps: rate, capture→received latency, drops; optional overlays.
@@ -131,6 +154,32 @@ enum Command {
         /// How the planner waits for label maps: block, backoff, spin or predictive.
         #[arg(long, value_parser = parse_wait, default_value = "block")]
         wait: WaitStrategy,
+    },
+    /// Record the rig's frame pairs and label maps into an MCAP file that Foxglove and Rerun
+    /// open (foxglove.RawImage per image, the contract's headers as JSON beside them).
+    Record {
+        #[command(flatten)]
+        common: Common,
+        /// The MCAP file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Record the frame pairs (both images; the frames service's spare subscriber slot).
+        /// Neither --frames nor --labels: both.
+        #[arg(long)]
+        frames: bool,
+        /// Record the label maps (class indices and a colour view per camera).
+        #[arg(long)]
+        labels: bool,
+        /// Stop after this many seconds.
+        #[arg(long, value_parser = parse_seconds)]
+        duration: Option<f64>,
+        /// Stop when the file holds this many frame pairs and label maps per camera (whichever
+        /// are recorded).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        count: Option<u64>,
+        /// Overwrite --out if it exists.
+        #[arg(long)]
+        force: bool,
     },
     /// Latency harness: publish N pairs, collect their label maps, report percentiles.
     Bench {
@@ -275,6 +324,16 @@ fn parse_rate(text: &str) -> Result<f64, String> {
     }
 }
 
+fn parse_publish_rate(text: &str) -> Result<Rate, String> {
+    if text == "recorded" {
+        Ok(Rate::Recorded)
+    } else {
+        parse_rate(text)
+            .map(Rate::Hz)
+            .map_err(|error| format!("{error}, or `recorded`"))
+    }
+}
+
 fn parse_seconds(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
         Ok(seconds) if seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0 => Ok(seconds),
@@ -293,18 +352,61 @@ fn main() -> ExitCode {
             rate,
             count,
             format,
-        } => if source.sim {
-            sim::prerender(sim.seed, sim.sim_size, sim.sim_frames)
-                .and_then(|pairs| source::FrameSource::from_pairs(pairs, format.pixel_format()))
-        } else {
-            source::FrameSource::new(
-                source.images.as_deref(),
-                source.pattern,
-                pattern60,
-                format.pixel_format(),
-            )
+            looping,
+        } => {
+            if let Some(path) = &source.mcap {
+                replay::run(&common, path, rate, looping, count)
+            } else {
+                let rate = match rate {
+                    Some(Rate::Hz(hz)) => Ok(hz),
+                    None => Ok(10.0),
+                    Some(Rate::Recorded) => Err(anyhow::anyhow!(
+                        "--rate recorded needs --mcap (a recording has a pace; images and \
+                         patterns do not)"
+                    )),
+                };
+                rate.and_then(|rate| {
+                    if source.sim {
+                        sim::prerender(
+                            sim.seed,
+                            sim.sim_size,
+                            sim.sim_size60.unwrap_or(sim.sim_size),
+                            sim.sim_frames,
+                        )
+                        .and_then(|pairs| {
+                            source::FrameSource::from_pairs(pairs, format.pixel_format())
+                        })
+                    } else {
+                        source::FrameSource::new(
+                            source.images.as_deref(),
+                            source.pattern,
+                            pattern60,
+                            format.pixel_format(),
+                        )
+                    }
+                    .and_then(|frames| publish::run(&common, &frames, rate, count))
+                })
+            }
         }
-        .and_then(|frames| publish::run(&common, &frames, rate, count)),
+        Command::Record {
+            common,
+            out,
+            frames,
+            labels,
+            duration,
+            count,
+            force,
+        } => record::run(
+            &common,
+            record::Options {
+                out,
+                frames,
+                labels,
+                duration,
+                count,
+                force,
+            },
+        ),
         Command::Watch {
             common,
             overlay_every,

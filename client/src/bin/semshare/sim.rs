@@ -96,16 +96,21 @@ pub fn bench(seed: u64, size: (u32, u32), pairs: u32) -> Result<()> {
 
 /// Renders `frames` consecutive 30 fps frames of the scene of `seed` (CAM-120 and CAM-60 at
 /// `size`), for `publish --sim` to loop over.
-pub fn prerender(seed: u64, size: (u32, u32), frames: u32) -> Result<Vec<[RgbImage; 2]>> {
+pub fn prerender(
+    seed: u64,
+    size: (u32, u32),
+    size60: (u32, u32),
+    frames: u32,
+) -> Result<Vec<[RgbImage; 2]>> {
     anyhow::ensure!(frames > 0, "--sim-frames must be at least 1");
     let rig = Rig::authors();
     let scene = Scene::generate(seed, frames as f32 / FRAME_RATE as f32);
-    let mut pair = PairRender::new(size, size);
+    let mut pair = PairRender::new(size, size60);
     let mut line = StatusLine::new();
     let mut out = Vec::with_capacity(frames as usize);
     for frame in 0..frames {
         let world = scene.world_at(f64::from(frame) / FRAME_RATE);
-        let (_, views) = frame_views(&scene, &rig, frame, size, size);
+        let (_, views) = frame_views(&scene, &rig, frame, size, size60);
         render_pair_into(&world, &views, seed ^ u64::from(frame), &mut pair);
         let image = |camera: &semshare_sim::render::CameraImage| RgbImage {
             width: camera.width,

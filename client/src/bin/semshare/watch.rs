@@ -6,13 +6,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::*;
 use semshare_client::proto::color::ycbcr_to_rgb;
-use semshare_client::proto::{
-    CameraId, Class, FRAMES_SERVICE, FramePairHeader, PixelFormat, RigLimits, WaitStrategy,
-    frames_service_name,
-};
+use semshare_client::proto::{CameraId, Class, PixelFormat, RigLimits, WaitStrategy};
 use semshare_client::stats::Percentiles;
 use semshare_client::{PlannerClient, catch_termination_signals};
 
@@ -184,52 +179,21 @@ fn write_overlay(
     write_rgb_png(&path, map.width() as u32, map.height() as u32, &pixels)
 }
 
-/// A frames subscriber (the contract's spare slot) that copies the images of pairs whose
-/// sequence is a multiple of the overlay interval.
-struct FrameTap {
-    subscriber: Subscriber<ipc::Service, [u8], FramePairHeader>,
-    _node: Node<ipc::Service>,
-}
+/// The images of the pairs that overlays are drawn on, from the frames service's spare slot.
+struct FrameTap(semshare_client::FrameTap);
 
 impl FrameTap {
     fn new(common: &Common) -> Option<FrameTap> {
-        let mut config = Config::default();
-        config.global.prefix = FileName::new(common.prefix.as_bytes()).ok()?;
-        let node = NodeBuilder::new()
-            .config(&config)
-            // The planner's waits read SIGINT/SIGTERM; this node must not take it first.
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .ok()?;
-        let settings = FRAMES_SERVICE;
-        let subscriber = node
-            .service_builder(&ServiceName::new(&frames_service_name(&common.rig)).ok()?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FramePairHeader>()
-            .max_publishers(settings.max_publishers)
-            .max_subscribers(settings.max_subscribers)
-            .max_nodes(settings.max_nodes)
-            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-            .history_size(settings.history_size)
-            .enable_safe_overflow(settings.enable_safe_overflow)
-            .open_or_create()
-            .ok()?
-            .subscriber_builder()
-            .buffer_size(settings.subscriber_max_buffer_size)
-            .create()
-            .ok()?;
-        Some(FrameTap {
-            subscriber,
-            _node: node,
-        })
+        semshare_client::FrameTap::new(&common.prefix, &common.rig)
+            .ok()
+            .map(FrameTap)
     }
 
     /// Copies the RGB images of waiting pairs with `sequence % every == 0` into `sources`
     /// (keeping the newest 8); BGR is swapped, NV12 decoded with the contract's colour matrix.
     fn collect(&self, every: u64, sources: &mut BTreeMap<u64, [Option<Vec<u8>>; 2]>) {
-        while let Ok(Some(sample)) = self.subscriber.receive() {
-            let header = *sample.user_header();
+        while let Ok(Some(sample)) = self.0.try_receive() {
+            let header = *sample.header();
             if header.sequence % every != 0 {
                 continue;
             }
