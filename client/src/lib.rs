@@ -6,6 +6,7 @@
 //!   time or as pairs matched by sequence number; every header is validated first.
 //! - [`StatusClient`]: a monitor reads the daemon's heartbeats and rejected-frame reports.
 //! - [`FrameTap`]: a recorder or monitor takes the frames service's spare subscriber slot.
+//! - [`request_reload`]: a monitor asks the daemon to reload its weights.
 //!
 //! Every service is opened (or created, whoever comes first) with the settings of
 //! `semshare-proto`, so a client and the daemon always agree on sizes and overflow behaviour.
@@ -16,6 +17,7 @@
 //! an `Interrupted` error once SIGINT or SIGTERM has been received: [`termination_requested`]
 //! is the one reader of iceoryx2's signal flag for the whole process.
 
+mod control;
 mod ipc;
 mod planner;
 pub mod recording;
@@ -25,6 +27,7 @@ pub mod stats;
 mod status;
 mod tap;
 
+pub use control::{ReloadRequestError, request_reload};
 pub use ipc::{DEFAULT_PREFIX, IpcSetupError};
 pub use planner::{
     LabelMap, LabelMapWaitError, LabelPair, LabelPairWaitError, PlannerClient,

@@ -32,11 +32,11 @@ pub use labels::{
     LabelMapGeometry, LabelMapHeader, LabelMapValidationError,
 };
 pub use names::{
-    DEFAULT_RIG_NAME, EventSettings, FRAMES_EVENT, FRAMES_SERVICE, HEARTBEAT_SERVICE, LABELS_EVENT,
-    LABELS_SERVICE, PubSubSettings, REJECTED_FRAMES_SERVICE, RigName, RigNameError, STATUS_EVENT,
-    WakeEvent, frames_event_service_name, frames_service_name, labels_event_service_name,
-    labels_service_name, rejected_frames_service_name, status_event_service_name,
-    status_service_name,
+    CONTROL_EVENT, DEFAULT_RIG_NAME, EventSettings, FRAMES_EVENT, FRAMES_SERVICE,
+    HEARTBEAT_SERVICE, LABELS_EVENT, LABELS_SERVICE, PubSubSettings, REJECTED_FRAMES_SERVICE,
+    RigName, RigNameError, STATUS_EVENT, WakeEvent, control_service_name,
+    frames_event_service_name, frames_service_name, labels_event_service_name, labels_service_name,
+    rejected_frames_service_name, status_event_service_name, status_service_name,
 };
 pub use status::{
     HEARTBEAT_INTERVAL_NS, NO_CAMERA, REJECT_REASON_SLOTS, REJECTED_FRAME_MAGIC,

@@ -105,6 +105,12 @@ pub fn status_event_service_name(rig: &RigName) -> String {
     format!("semshare/{rig}/status/event")
 }
 
+/// `semshare/<rig>/control`: event service monitors notify with
+/// [`WakeEvent::ReloadRequested`] to make the daemon reload its weights (as `SIGHUP` does).
+pub fn control_service_name(rig: &RigName) -> String {
+    format!("semshare/{rig}/control")
+}
+
 /// The event ids sent on the event services. Listeners ignore ids they do not know.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(usize)]
@@ -120,6 +126,8 @@ pub enum WakeEvent {
     /// iceoryx2 found a notifier's process dead (configured as the service's notifier-dead event):
     /// the sensor, for the frames event; the daemon, for the others.
     NotifierDied = 5,
+    /// A monitor asks the daemon to reload the weights named in its config (control service).
+    ReloadRequested = 6,
 }
 
 impl WakeEvent {
@@ -136,6 +144,7 @@ impl WakeEvent {
             3 => Some(WakeEvent::HeartbeatPublished),
             4 => Some(WakeEvent::FrameRejected),
             5 => Some(WakeEvent::NotifierDied),
+            6 => Some(WakeEvent::ReloadRequested),
             _ => None,
         }
     }
@@ -258,6 +267,14 @@ pub const STATUS_EVENT: EventSettings = EventSettings {
     max_notifiers: 1,
     max_listeners: 8,
     max_nodes: 10,
+    event_id_max_value: 15,
+};
+
+/// The control event service: monitors (`semshare reload`) notify, the daemon listens.
+pub const CONTROL_EVENT: EventSettings = EventSettings {
+    max_notifiers: 4,
+    max_listeners: 1,
+    max_nodes: 6,
     event_id_max_value: 15,
 };
 

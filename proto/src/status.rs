@@ -10,7 +10,7 @@ use crate::frame::FrameValidationError;
 /// [`StatusHeartbeat::magic`]: the ASCII bytes `SSHB` read as a little-endian `u32`.
 pub const STATUS_HEARTBEAT_MAGIC: u32 = u32::from_le_bytes(*b"SSHB");
 /// [`StatusHeartbeat::version`] of this layout; it is also the `.v2` of the type name.
-pub const STATUS_HEARTBEAT_VERSION: u32 = 2;
+pub const STATUS_HEARTBEAT_VERSION: u32 = 3;
 /// [`RejectedFrameEvent::magic`]: the ASCII bytes `SSRJ` read as a little-endian `u32`.
 pub const REJECTED_FRAME_MAGIC: u32 = u32::from_le_bytes(*b"SSRJ");
 /// [`RejectedFrameEvent::version`] of this layout.
@@ -122,7 +122,7 @@ impl core::fmt::Display for RejectReason {
 /// up to `last_sequence` are `frames_received + frames_dropped_stale`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("semshare.StatusHeartbeat.v2")]
+#[type_name("semshare.StatusHeartbeat.v3")]
 pub struct StatusHeartbeat {
     /// [`STATUS_HEARTBEAT_MAGIC`].
     pub magic: u32,
@@ -158,6 +158,13 @@ pub struct StatusHeartbeat {
     pub frames_failed: u64,
     /// Received valid pairs in the pipeline now: taken, not yet processed or failed.
     pub frames_in_flight: u32,
+    /// Model reloads that swapped in a new model (or found the file unchanged).
+    pub reloads: u32,
+    /// The `model_id` of the model serving now (the label maps of new pairs carry it).
+    pub model_id: u64,
+    /// Model reloads refused (the file did not load, or its mode, class table or sizes did not
+    /// fit): the model before kept serving. The daemon's log says why.
+    pub reload_failures: u32,
     /// Zero; keeps the size a multiple of 8.
     pub reserved: u32,
 }
@@ -167,7 +174,7 @@ impl StatusHeartbeat {
     pub const SIZE: usize = size_of::<StatusHeartbeat>();
 
     /// A heartbeat of a daemon started at `daemon_start_timestamp_ns` with every counter zero.
-    pub const fn new(daemon_start_timestamp_ns: u64, mode: u32) -> StatusHeartbeat {
+    pub const fn new(daemon_start_timestamp_ns: u64, mode: u32, model_id: u64) -> StatusHeartbeat {
         StatusHeartbeat {
             magic: STATUS_HEARTBEAT_MAGIC,
             version: STATUS_HEARTBEAT_VERSION,
@@ -184,6 +191,9 @@ impl StatusHeartbeat {
             mode,
             frames_failed: 0,
             frames_in_flight: 0,
+            reloads: 0,
+            model_id,
+            reload_failures: 0,
             reserved: 0,
         }
     }
@@ -286,7 +296,7 @@ mod tests {
 
     #[test]
     fn heartbeat_counts_rejections_per_reason() {
-        let mut heartbeat = StatusHeartbeat::new(1_000, 1);
+        let mut heartbeat = StatusHeartbeat::new(1_000, 1, 0);
         heartbeat.count_rejection(RejectReason::BadMagic);
         heartbeat.count_rejection(RejectReason::BadMagic);
         heartbeat.count_rejection(RejectReason::ImagesOverlap);

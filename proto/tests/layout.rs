@@ -65,7 +65,7 @@ fn label_map_header_layout() {
 fn status_heartbeat_layout() {
     assert_eq!(
         (size_of::<StatusHeartbeat>(), align_of::<StatusHeartbeat>()),
-        (224, 8)
+        (240, 8)
     );
     assert_eq!(REJECT_REASON_SLOTS, 16);
     assert_eq!(offset_of!(StatusHeartbeat, magic), 0);
@@ -83,7 +83,10 @@ fn status_heartbeat_layout() {
     assert_eq!(offset_of!(StatusHeartbeat, mode), 204);
     assert_eq!(offset_of!(StatusHeartbeat, frames_failed), 208);
     assert_eq!(offset_of!(StatusHeartbeat, frames_in_flight), 216);
-    assert_eq!(offset_of!(StatusHeartbeat, reserved), 220);
+    assert_eq!(offset_of!(StatusHeartbeat, reloads), 220);
+    assert_eq!(offset_of!(StatusHeartbeat, model_id), 224);
+    assert_eq!(offset_of!(StatusHeartbeat, reload_failures), 232);
+    assert_eq!(offset_of!(StatusHeartbeat, reserved), 236);
 }
 
 #[test]
@@ -124,7 +127,7 @@ fn type_names_carry_the_version() {
     );
     assert_eq!(
         type_name_of::<StatusHeartbeat>(),
-        "semshare.StatusHeartbeat.v2"
+        "semshare.StatusHeartbeat.v3"
     );
     assert_eq!(
         type_name_of::<RejectedFrameEvent>(),

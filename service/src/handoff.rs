@@ -9,8 +9,8 @@
 //!   frame pair done.
 //! - The messages: [`BranchJob`] (IPC → branch), [`JoinInput`] (branch or IPC → join),
 //!   [`PairDone`] (join → IPC), drawn in [`crate::pipeline`]'s module documentation.
-//! - [`Shutdown`] (a stop request) and [`PipelineAlarm`] (a pipeline thread panicked), which
-//!   every thread of the daemon reads.
+//! - [`Shutdown`] (a stop request), [`ReloadRequest`] (reload the weights) and
+//!   [`PipelineAlarm`] (a pipeline thread panicked), which every thread of the daemon reads.
 //!
 //! The waker that tells the IPC thread's wait set a [`PairDone`] is queued is iceoryx2 code,
 //! and lives in [`crate::ipc`] ([`crate::ipc::PairWaker`]).
@@ -19,7 +19,7 @@ use std::mem::MaybeUninit;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use semshare_proto::{CameraId, PixelFormat, ValidatedImage};
+use semshare_proto::{CameraId, InferenceMode, PixelFormat, ValidatedImage};
 
 use crate::engine::ImageViewError;
 use crate::model::dual::{Cam60Workspace, Cam120Workspace};
@@ -125,6 +125,68 @@ impl Shutdown {
     pub fn flag(&self) -> Arc<AtomicBool> {
         Arc::clone(&self.0)
     }
+}
+
+/// A request to reload the weights (`SIGHUP`, or `semshare reload` over the control service):
+/// set by the signal handler, taken by the IPC thread.
+#[derive(Clone, Debug, Default)]
+pub struct ReloadRequest(Arc<AtomicBool>);
+
+impl ReloadRequest {
+    /// A handle nobody has requested yet.
+    pub fn new() -> ReloadRequest {
+        ReloadRequest::default()
+    }
+
+    /// Asks the daemon to reload its weights.
+    pub fn request(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether a reload was requested since the last call (clears the request).
+    pub fn take(&self) -> bool {
+        self.0.swap(false, Ordering::SeqCst)
+    }
+
+    /// The flag itself, for a signal handler to set.
+    pub fn flag(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.0)
+    }
+}
+
+/// The stage threads of one model, as the IPC thread feeds them: the branches' job queues,
+/// the join's labels queue (dual models) and what every label map of the model carries.
+/// Dropping it ends those threads once they finished the pairs they hold.
+#[derive(Debug)]
+pub struct ModelStages {
+    /// Jobs for the CAM-120 and CAM-60 branches.
+    pub jobs: [crossbeam_channel::Sender<BranchJob>; 2],
+    /// Dual models: the join stage, which gets the label buffers (it writes both maps);
+    /// `None` for a plain segmentation file, whose branches get them.
+    pub labels_to_join: Option<crossbeam_channel::Sender<JoinInput>>,
+    /// The `model_id` of every label map the stages make.
+    pub model_id: u64,
+    /// Their mode.
+    pub mode: InferenceMode,
+}
+
+/// How a reload ended.
+#[derive(Debug)]
+pub enum ReloadOutcome {
+    /// The new model's stages are warm: swap them in between two pairs.
+    Swap(ModelStages),
+    /// The file holds the model serving now (the same `model_id`): nothing to swap.
+    Unchanged,
+}
+
+/// Loads the weights named in the config beside the serving model, off the IPC thread.
+pub trait ModelReloader: Sync {
+    /// Starts a reload; its outcome, or why the file does not replace `serving` (it does not
+    /// load, or its mode, kind, class table or sizes do not fit), arrives on the receiver.
+    fn begin(
+        &self,
+        serving: &ModelStages,
+    ) -> crossbeam_channel::Receiver<Result<ReloadOutcome, String>>;
 }
 
 /// Where a camera's image lies in the frame payload and how its bytes encode pixels (checked

@@ -199,7 +199,9 @@ impl Metrics {
     }
 
     /// Sets `semshare_model_info{mode, model_id}` to 1 (once the model is known).
+    /// After a reload the series of the model before is removed: one series, the model serving.
     pub fn set_model(&self, mode: &'static str, model_id: u64) {
+        self.model.clear();
         self.model
             .get_or_create(&[
                 ("mode", mode.to_owned()),

@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use semshare_proto::{CameraId, InferenceMode, RigName};
 use semshare_service::config::ServeConfig;
 use semshare_service::model::fusion::FfmKind;
-use semshare_service::pipeline::{self, Shutdown};
+use semshare_service::pipeline::{self, ReloadRequest, Shutdown};
 use serve_support::*;
 
 struct CountingAllocator;
@@ -109,7 +109,7 @@ fn serves_without_large_allocations(rig_name: &str, weights: Option<&Path>, mode
     let shutdown = Shutdown::new();
     let daemon = {
         let shutdown = shutdown.clone();
-        std::thread::spawn(move || pipeline::run(&config, &shutdown))
+        std::thread::spawn(move || pipeline::run(&config, &shutdown, &ReloadRequest::new()))
     };
 
     let rig = RigName::new(rig_name).unwrap();

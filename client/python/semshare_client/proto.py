@@ -67,6 +67,7 @@ class WakeEvent(enum.IntEnum):
     HEARTBEAT_PUBLISHED = 3
     FRAME_REJECTED = 4
     NOTIFIER_DIED = 5
+    RELOAD_REQUESTED = 6
 
 
 class LabelFlags(enum.IntFlag):

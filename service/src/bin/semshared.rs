@@ -17,8 +17,8 @@ use semshare_service::image::{RgbImage, read_rgb_png, write_label_png, write_ove
 use semshare_service::model::LrasppMobileNetV3;
 use semshare_service::model::dual::{DualModel, FlowKind};
 use semshare_service::model::pwcnet::{self, PwcNet};
-use semshare_service::pipeline::{self, DaemonExitCode, Shutdown};
-use signal_hook::consts::{SIGINT, SIGTERM};
+use semshare_service::pipeline::{self, DaemonExitCode, ReloadRequest, Shutdown};
+use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
 
 /// Counts the bytes each thread requests, so that the daemon measures its workspaces before it
 /// plans them (`semshare_service::memory`).
@@ -234,7 +234,14 @@ fn serve(args: &ServeArgs) -> ExitCode {
             return ExitCode::from(DaemonExitCode::Startup.code());
         }
     }
-    match pipeline::run(&config, &shutdown) {
+    // SIGHUP: reload the weights named in the config, keeping the model serving if they do
+    // not fit.
+    let reload = ReloadRequest::new();
+    if let Err(err) = signal_hook::flag::register(SIGHUP, reload.flag()) {
+        eprintln!("error: cannot install the SIGHUP handler: {err}");
+        return ExitCode::from(DaemonExitCode::Startup.code());
+    }
+    match pipeline::run(&config, &shutdown, &reload) {
         Ok(()) => ExitCode::from(DaemonExitCode::Success.code()),
         Err(err) => {
             tracing::error!("{err}");

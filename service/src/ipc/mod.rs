@@ -23,11 +23,12 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use semshare_proto::{
-    CameraId, EventSettings, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, HEARTBEAT_SERVICE,
-    LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, PubSubSettings, REJECTED_FRAMES_SERVICE,
-    RejectedFrameEvent, STATUS_EVENT, StatusHeartbeat, WakeEvent, frames_event_service_name,
-    frames_service_name, labels_event_service_name, labels_service_name,
-    rejected_frames_service_name, status_event_service_name, status_service_name,
+    CONTROL_EVENT, CameraId, EventSettings, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader,
+    HEARTBEAT_SERVICE, LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, PubSubSettings,
+    REJECTED_FRAMES_SERVICE, RejectedFrameEvent, STATUS_EVENT, StatusHeartbeat, WakeEvent,
+    control_service_name, frames_event_service_name, frames_service_name,
+    labels_event_service_name, labels_service_name, rejected_frames_service_name,
+    status_event_service_name, status_service_name,
 };
 
 pub use serve::{ServeContext, ServingError, serve};
@@ -293,6 +294,8 @@ pub struct DaemonPorts {
     pub rejected: Publisher<Ipc, RejectedFrameEvent, ()>,
     /// Notifies [`WakeEvent::HeartbeatPublished`] and [`WakeEvent::FrameRejected`].
     pub status_notifier: Notifier<Ipc>,
+    /// Woken by a monitor's [`WakeEvent::ReloadRequested`] (`semshare reload`).
+    pub control_listener: Listener<Ipc>,
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
@@ -423,6 +426,12 @@ impl DaemonPorts {
             .create()
             .map_err(|err| port_error("notifier", &name, err))?;
 
+        let name = control_service_name(rig);
+        let control_listener = event_service(node, &name, CONTROL_EVENT)?
+            .listener_builder()
+            .create()
+            .map_err(|err| port_error("listener", &name, err))?;
+
         Ok(DaemonPorts {
             frames,
             frames_listener,
@@ -430,6 +439,7 @@ impl DaemonPorts {
             status,
             rejected,
             status_notifier,
+            control_listener,
         })
     }
 

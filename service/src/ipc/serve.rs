@@ -7,17 +7,16 @@ use std::time::Duration;
 use crossbeam_channel::{Receiver, Sender};
 use iceoryx2::prelude::*;
 use semshare_proto::{
-    ArrivalPeriod, CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, Idle, InferenceMode,
-    LABEL_MAP_MAGIC, LABEL_MAP_VERSION, LabelMapHeader, RejectedFrameEvent, StatusHeartbeat,
-    ValidatedFramePair, WaitStep, WaitStrategy, WaitTuning, WakeEvent, monotonic_now_ns,
-    thread_cpu_time_ns,
+    ArrivalPeriod, CLASS_TABLE_ID, CameraId, HEARTBEAT_INTERVAL_NS, Idle, LABEL_MAP_MAGIC,
+    LABEL_MAP_VERSION, LabelMapHeader, RejectedFrameEvent, StatusHeartbeat, ValidatedFramePair,
+    WaitStep, WaitStrategy, WaitTuning, WakeEvent, monotonic_now_ns, thread_cpu_time_ns,
 };
 
 use super::{DaemonNode, FrameSample, Ipc, LabelLoan, PairWakeups};
 use crate::config::ServeConfig;
 use crate::handoff::{
-    BranchJob, BranchReport, FrameBytes, ImagePlacement, JoinInput, LabelBuffer, PAIRS_IN_FLIGHT,
-    PairDone, PipelineAlarm, Shutdown,
+    BranchJob, BranchReport, FrameBytes, ImagePlacement, JoinInput, LabelBuffer, ModelReloader,
+    ModelStages, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm, ReloadOutcome, ReloadRequest, Shutdown,
 };
 use crate::metrics::{DropCause, Metrics};
 
@@ -39,26 +38,20 @@ pub enum ServingError {
 const SHUTDOWN_POLL: Duration = Duration::from_millis(100);
 
 /// Everything the IPC thread serves with.
-#[derive(Debug)]
 pub struct ServeContext<'a> {
     /// The configuration.
     pub config: &'a ServeConfig,
     /// The daemon's node and ports (this thread's).
     pub node: &'a DaemonNode,
-    /// `model_id` of every label map.
-    pub model_id: u64,
-    /// The mode of the weights, in every label map and heartbeat.
-    pub mode: InferenceMode,
     /// Stop request.
     pub shutdown: &'a Shutdown,
+    /// Reload request (`SIGHUP`); the control service's requests are read here.
+    pub reload: &'a ReloadRequest,
+    /// Starts a reload beside the serving model.
+    pub reloader: &'a dyn ModelReloader,
     /// Readable when the join stage finished a pair.
     pub waker: PairWakeups,
-    /// Jobs for the CAM-120 and CAM-60 branches.
-    pub jobs: [Sender<BranchJob>; 2],
-    /// Dual models: the join stage, which gets the label buffers (it writes both maps);
-    /// `None` for a plain segmentation file, whose branches get them.
-    pub labels_to_join: Option<Sender<JoinInput>>,
-    /// Pairs the join stage finished.
+    /// Pairs the join stage finished (every model's).
     pub done: Receiver<PairDone>,
     /// Raised when a pipeline thread panicked.
     pub alarm: &'a PipelineAlarm,
@@ -75,8 +68,27 @@ struct InFlight {
     labels: Option<[LabelLoan; 2]>,
 }
 
+impl std::fmt::Debug for ServeContext<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ServeContext")
+            .field("config", &self.config)
+            .finish_non_exhaustive()
+    }
+}
+
+/// A reload under way: loading and warming up the new model, then waiting for the pairs in
+/// flight to finish before the swap.
+#[derive(Debug)]
+enum Reload {
+    Loading(Receiver<Result<ReloadOutcome, String>>),
+    Draining(ModelStages),
+}
+
 struct Daemon<'a> {
     ctx: &'a ServeContext<'a>,
+    /// The stages of the model serving now.
+    stages: ModelStages,
+    reload: Option<Reload>,
     slots: [Option<InFlight>; PAIRS_IN_FLIGHT],
     /// Slots forwarded to the branches that wait for label loans (each publisher loans one
     /// sample at a time, so only one pair holds loans).
@@ -125,8 +137,8 @@ impl FrameArrivals {
     }
 }
 
-/// Serves until the shutdown is requested and the pipeline is drained.
-pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServingError> {
+/// Serves until the shutdown is requested and the pipeline is drained; `stages` are the first model's; a reload swaps others in.
+pub fn serve(ctx: ServeContext<'_>, stages: ModelStages) -> Result<(), ServingError> {
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
@@ -144,11 +156,16 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServingError> {
     let _shutdown_guard = waitset
         .attach_interval(SHUTDOWN_POLL)
         .map_err(attach_error)?;
+    let control_guard = waitset
+        .attach_notification(&ctx.node.ports().control_listener)
+        .map_err(attach_error)?;
 
     let start_ns = monotonic_now_ns();
     let mut daemon = Daemon {
-        heartbeat: StatusHeartbeat::new(start_ns, ctx.mode.code()),
+        heartbeat: StatusHeartbeat::new(start_ns, stages.mode.code(), stages.model_id),
         ctx: &ctx,
+        stages,
+        reload: None,
         slots: Default::default(),
         awaiting_labels: VecDeque::with_capacity(PAIRS_IN_FLIGHT),
         labels_holder: None,
@@ -162,14 +179,20 @@ pub fn serve(ctx: ServeContext<'_>) -> Result<(), ServingError> {
     tracing::info!(
         rig = %daemon.ctx.config.rig,
         prefix = %daemon.ctx.config.prefix,
-        mode = daemon.ctx.mode.name(),
+        mode = daemon.stages.mode.name(),
         schedule = daemon.ctx.config.schedule.name(),
         wait = daemon.ctx.config.ipc_wait.name(),
         "ready"
     );
 
     let cpu_start_ns = thread_cpu_time_ns();
-    let result = daemon.serve_loop(&waitset, &frames_guard, &waker_guard, &heartbeat_guard);
+    let result = daemon.serve_loop(
+        &waitset,
+        &frames_guard,
+        &waker_guard,
+        &heartbeat_guard,
+        &control_guard,
+    );
     if result.is_err() {
         daemon.abandon_in_flight();
     }
@@ -192,12 +215,17 @@ impl Daemon<'_> {
         frames_guard: &WaitSetGuard<'_, '_, Ipc>,
         waker_guard: &WaitSetGuard<'_, '_, Ipc>,
         heartbeat_guard: &WaitSetGuard<'_, '_, Ipc>,
+        control_guard: &WaitSetGuard<'_, '_, Ipc>,
     ) -> Result<(), ServingError> {
         let mut draining = false;
         loop {
             let (mut frames_event, mut sensor_silent, mut pair_done, mut heartbeat_due) =
                 (false, false, false, false);
+            let mut control_event = false;
             self.wait(waitset, |id| {
+                if id.has_event_from(control_guard) {
+                    control_event = true;
+                }
                 if id.has_event_from(frames_guard) {
                     frames_event = true;
                 }
@@ -231,6 +259,11 @@ impl Daemon<'_> {
             // Finished pairs are collected on every wake-up: a byte on the waker may be read before
             // its pair was received from the channel, never after.
             self.publish_finished()?;
+            let reload_requested =
+                (control_event && self.control_requests_reload()) | self.ctx.reload.take();
+            if !draining {
+                self.advance_reload(reload_requested);
+            }
             if heartbeat_due {
                 self.rejection_log.summarize(monotonic_now_ns());
                 self.publish_heartbeat();
@@ -249,9 +282,94 @@ impl Daemon<'_> {
                     tracing::info!("drained; stopping");
                     return Ok(());
                 }
-            } else {
+            } else if !matches!(self.reload, Some(Reload::Draining(_))) {
                 self.take_frames()?;
             }
+        }
+    }
+
+    /// Whether the control service's waiting events include a reload request.
+    fn control_requests_reload(&self) -> bool {
+        let mut requested = false;
+        let result = self
+            .ctx
+            .node
+            .ports()
+            .control_listener
+            .try_wait(|activation| {
+                if activation.id.as_value() == WakeEvent::ReloadRequested.id() {
+                    requested = true;
+                }
+            });
+        if let Err(err) = result {
+            tracing::warn!(?err, "cannot read the control event");
+        }
+        requested
+    }
+
+    /// Starts a requested reload, takes a finished load, and swaps the new model's stages in
+    /// once no pair is in flight (new pairs wait in the frames service meanwhile).
+    fn advance_reload(&mut self, requested: bool) {
+        if requested {
+            if self.reload.is_some() {
+                tracing::info!("reload requested while one is under way: ignored");
+            } else {
+                tracing::info!(weights = %self.ctx.config.weights, "reload requested: loading the weights beside the model serving");
+                self.reload = Some(Reload::Loading(self.ctx.reloader.begin(&self.stages)));
+            }
+        }
+        if let Some(Reload::Loading(outcome)) = &self.reload {
+            let outcome = match outcome.try_recv() {
+                Ok(outcome) => outcome,
+                Err(crossbeam_channel::TryRecvError::Empty) => return,
+                Err(crossbeam_channel::TryRecvError::Disconnected) => {
+                    Err("the reload thread ended without an outcome".to_owned())
+                }
+            };
+            self.reload = None;
+            match outcome {
+                Ok(ReloadOutcome::Swap(stages)) => {
+                    tracing::info!(
+                        in_flight = self.in_flight(),
+                        "new model warmed up: swapping it in after the pairs in flight"
+                    );
+                    self.reload = Some(Reload::Draining(stages));
+                }
+                Ok(ReloadOutcome::Unchanged) => {
+                    self.heartbeat.reloads = self.heartbeat.reloads.saturating_add(1);
+                    tracing::info!(
+                        model_id = format_args!("{:#018x}", self.stages.model_id),
+                        "reload: the weights are the model serving; nothing to swap"
+                    );
+                    self.publish_heartbeat();
+                }
+                Err(reason) => {
+                    self.heartbeat.reload_failures =
+                        self.heartbeat.reload_failures.saturating_add(1);
+                    tracing::error!("reload refused, the model before keeps serving: {reason}");
+                    self.publish_heartbeat();
+                }
+            }
+        }
+        if matches!(self.reload, Some(Reload::Draining(_))) && self.in_flight() == 0 {
+            let Some(Reload::Draining(stages)) = self.reload.take() else {
+                unreachable!("matched above")
+            };
+            // Dropping the old stages' queues ends their threads (they hold no pair).
+            let old = std::mem::replace(&mut self.stages, stages);
+            let old_id = old.model_id;
+            drop(old);
+            self.heartbeat.reloads = self.heartbeat.reloads.saturating_add(1);
+            self.heartbeat.model_id = self.stages.model_id;
+            self.ctx
+                .metrics
+                .set_model(self.stages.mode.name(), self.stages.model_id);
+            tracing::info!(
+                old_model_id = format_args!("{old_id:#018x}"),
+                model_id = format_args!("{:#018x}", self.stages.model_id),
+                "reloaded: the new model serves from the next pair"
+            );
+            self.publish_heartbeat();
         }
     }
 
@@ -464,7 +582,7 @@ impl Daemon<'_> {
         // Never blocks: per branch at most `Forward` + labels of one pair and `Forward` of the
         // next are queued (dual models: the `Forward`s of both pairs), within the channel's
         // capacity.
-        self.ctx.jobs[camera.index()].send(job).map_err(|_| {
+        self.stages.jobs[camera.index()].send(job).map_err(|_| {
             tracing::error!(%camera, "branch thread is gone");
             ServingError::PipelineStopped("branch")
         })
@@ -494,7 +612,7 @@ impl Daemon<'_> {
                 .ok()
         };
         let (Some(cam120), Some(cam60)) = (loan(CameraId::Cam120), loan(CameraId::Cam60)) else {
-            if let Some(join) = &self.ctx.labels_to_join {
+            if let Some(join) = &self.stages.labels_to_join {
                 return self.send_to_join(join, JoinInput::Discard { slot });
             }
             for camera in CameraId::ALL {
@@ -514,7 +632,7 @@ impl Daemon<'_> {
             in_flight.labels = Some(loans);
         }
         self.labels_holder = Some(slot);
-        if let Some(join) = &self.ctx.labels_to_join {
+        if let Some(join) = &self.stages.labels_to_join {
             return self.send_to_join(
                 join,
                 JoinInput::Labels {
@@ -617,12 +735,12 @@ impl Daemon<'_> {
             receive_timestamp_ns: receive_ns,
             inference_start_timestamp_ns: inference_start_ns,
             publish_timestamp_ns: monotonic_now_ns().max(join_end_ns),
-            model_id: self.ctx.model_id,
+            model_id: self.stages.model_id,
             camera_id: camera.code(),
             width: image.width() as u32,
             height: image.height() as u32,
             class_table_id: CLASS_TABLE_ID,
-            mode: self.ctx.mode.code(),
+            mode: self.stages.mode.code(),
             flags: 0,
             branch_end_timestamp_ns: branch_end_ns,
             join_end_timestamp_ns: join_end_ns,

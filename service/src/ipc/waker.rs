@@ -1,11 +1,14 @@
 //! The waker: a socket pair whose reading end is attached to the IPC thread's wait set, so that
 //! the join stage, which is no iceoryx2 node, can end that wait when it queued a finished pair.
 
+use std::sync::Arc;
+
 use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 
-/// The writing end, for the join stage: one byte per finished pair.
-#[derive(Debug)]
-pub struct PairWaker(StreamingSocket);
+/// The writing end, for the join stage: one byte per finished pair. Clones write to the same
+/// socket (the join stages of the model serving and of one being swapped in).
+#[derive(Clone, Debug)]
+pub struct PairWaker(Arc<StreamingSocket>);
 
 impl PairWaker {
     /// Wakes the IPC thread's wait set. A failure (the socket's buffer is full of bytes the IPC
@@ -46,5 +49,5 @@ pub struct WakerError(String);
 /// A connected waker: the join stage's end and the IPC thread's.
 pub fn waker_pair() -> Result<(PairWaker, PairWakeups), WakerError> {
     let (tx, rx) = StreamingSocket::create_pair().map_err(|err| WakerError(format!("{err:?}")))?;
-    Ok((PairWaker(tx), PairWakeups(rx)))
+    Ok((PairWaker(Arc::new(tx)), PairWakeups(rx)))
 }

@@ -32,6 +32,7 @@
 
 mod branch;
 mod dual_branch;
+mod generation;
 mod join;
 pub mod pools;
 
@@ -55,9 +56,10 @@ use crate::model::dual::{DualMode, DualModel, DualModelLoadError};
 use crate::model::lraspp::SegmentError;
 use crate::model::rig::RigGeometryError;
 use crate::model::{LrasppMobileNetV3, ModelLoadError};
+use generation::{Generations, ScopedReloader};
 use pools::{EnginePool, StagePools};
 
-pub use crate::handoff::Shutdown;
+pub use crate::handoff::{ReloadRequest, Shutdown};
 
 /// The process exit codes of `semshared`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -317,7 +319,15 @@ fn log_rig_geometry(config: &ServeConfig) {
 /// the label class table and `inference.mode`), dead-node cleanup, `/dev/shm` capacity check,
 /// node and ports, branch threads (and, for a dual model, the join stage) with one warm-up pass
 /// each, label pages touched; then "ready" is logged.
-pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> {
+///
+/// A `reload` request (or a monitor's on the control service) loads the weights named in the
+/// config again beside the serving model and swaps them in between two pairs
+/// ([`generation`]); a file that does not fit leaves the model serving.
+pub fn run(
+    config: &ServeConfig,
+    shutdown: &Shutdown,
+    reload: &ReloadRequest,
+) -> Result<(), ServeError> {
     let metrics = Arc::new(Metrics::new());
     // Before the model loads: `/ready` says "starting" meanwhile; stops when dropped.
     let _metrics_server = match config.metrics_listen {
@@ -342,33 +352,13 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
     }
     let model_id = model_id(file.bytes());
     metrics.set_model(mode.name(), model_id);
-    match &model {
-        ServedModel::Segmentation(_) => tracing::info!(
-            weights = %config.weights,
-            model_id = format_args!("{model_id:#018x}"),
-            "segmentation network loaded: serving the per-branch baseline"
-        ),
-        ServedModel::Dual(dual) => tracing::info!(
-            weights = %config.weights,
-            model_id = format_args!("{model_id:#018x}"),
-            mode = mode.name(),
-            ffm = ?dual.ffm_kinds(),
-            flow = ?dual.flow(),
-            "dual-camera model loaded"
-        ),
-    }
+    log_loaded(&model, config, model_id);
     drop(file);
     check_memory(&model, config)?;
 
     let node = DaemonNode::open(config)?;
     let (waker_tx, waker_rx) = ipc::waker_pair()?;
-
-    let (job_tx_120, job_rx_120) = bounded::<BranchJob>(PAIRS_IN_FLIGHT);
-    let (job_tx_60, job_rx_60) = bounded::<BranchJob>(PAIRS_IN_FLIGHT);
-    // Per pair in flight: two reports and (dual models) one labels message.
-    let (join_tx, join_rx) = bounded::<JoinInput>(3 * PAIRS_IN_FLIGHT);
     let (done_tx, done_rx) = bounded::<PairDone>(PAIRS_IN_FLIGHT);
-    let (ready_tx, ready_rx) = bounded::<Result<&'static str, StageWarmUpError>>(3);
 
     let pools = StagePools::build(config, matches!(model, ServedModel::Dual(_)))?;
     tracing::info!(
@@ -395,83 +385,58 @@ pub fn run(config: &ServeConfig, shutdown: &Shutdown) -> Result<(), ServeError> 
     }
 
     let alarm = PipelineAlarm::default();
+    let generations = Generations {
+        config,
+        pools: &pools,
+        isa,
+        alarm: &alarm,
+        done: done_tx,
+        waker: waker_tx,
+    };
     std::thread::scope(|scope| {
-        let mut threads = Vec::with_capacity(3);
-        let stages = match &model {
-            ServedModel::Segmentation(model) => {
-                spawn_segmentation(
-                    scope,
-                    &alarm,
-                    &mut threads,
-                    SegmentationStages {
-                        config,
-                        model,
-                        isa,
-                        pools: &pools,
-                        jobs: [job_rx_120, job_rx_60],
-                        reports: join_tx.clone(),
-                        ready: ready_tx.clone(),
-                    },
-                )?;
-                let join_inputs = join_rx;
-                threads.push(spawn(scope, &alarm, "join", move || {
-                    join::run_join(join_inputs, done_tx, waker_tx)
-                })?);
-                2
-            }
-            ServedModel::Dual(model) => {
-                spawn_dual(
-                    scope,
-                    &alarm,
-                    &mut threads,
-                    DualStages {
-                        config,
-                        model,
-                        isa,
-                        pools: &pools,
-                        jobs: [job_rx_120, job_rx_60],
-                        join_tx: join_tx.clone(),
-                        join_rx,
-                        done: done_tx,
-                        waker: waker_tx,
-                        ready: ready_tx.clone(),
-                    },
-                )?;
-                3
-            }
-        };
-        drop(ready_tx);
+        let stages = generations.start(scope, model, model_id)?;
         node.ports().warm_up_label_pages();
-        for _ in 0..stages {
-            match ready_rx.recv() {
-                Ok(Ok(stage)) => tracing::debug!(stage, "warmed up"),
-                Ok(Err(err)) => return Err(err.into()),
-                Err(_) => return Err(ServeError::PipelineStopped("warm-up")),
-            }
-        }
-        let labels_to_join = matches!(model, ServedModel::Dual(_)).then_some(join_tx);
-        let result = ipc::serve(ipc::ServeContext {
-            config,
-            node: &node,
-            model_id,
-            mode,
-            shutdown,
-            waker: waker_rx,
-            jobs: [job_tx_120, job_tx_60],
-            labels_to_join,
-            done: done_rx,
-            alarm: &alarm,
-            metrics: &metrics,
-        })
-        .map_err(ServeError::from);
-        // Dropping the context's senders (in `serve`) ended the branches, then the join stage.
-        // A thread that panicked was reported through the alarm; joining it here keeps the
-        // scope from re-raising the panic, so the exit code stays the typed one.
-        for thread in threads {
-            let _ = thread.join();
-        }
-        result
+        let reloader = ScopedReloader {
+            scope,
+            generations: &generations,
+        };
+        // The stages (every generation's) end when `serve` drops them; the scope then joins
+        // their supervisors, which joined their stage threads.
+        ipc::serve(
+            ipc::ServeContext {
+                config,
+                node: &node,
+                shutdown,
+                reload,
+                reloader: &reloader,
+                waker: waker_rx,
+                done: done_rx,
+                alarm: &alarm,
+                metrics: &metrics,
+            },
+            stages,
+        )
+        .map_err(ServeError::from)
     })
+}
+
+/// Logs what the weights file holds.
+fn log_loaded(model: &ServedModel, config: &ServeConfig, model_id: u64) {
+    match model {
+        ServedModel::Segmentation(_) => tracing::info!(
+            weights = %config.weights,
+            model_id = format_args!("{model_id:#018x}"),
+            "segmentation network loaded: serving the per-branch baseline"
+        ),
+        ServedModel::Dual(dual) => tracing::info!(
+            weights = %config.weights,
+            model_id = format_args!("{model_id:#018x}"),
+            mode = model.mode().name(),
+            ffm = ?dual.ffm_kinds(),
+            flow = ?dual.flow(),
+            "dual-camera model loaded"
+        ),
+    }
 }
 
 /// Refuses a config whose shared memory and engine workspaces exceed the host's `MemAvailable`

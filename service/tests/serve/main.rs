@@ -14,5 +14,6 @@ mod dual;
 mod end_to_end;
 mod metrics;
 mod python_roundtrip;
+mod reload;
 mod sensor;
 mod signals;

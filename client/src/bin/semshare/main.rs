@@ -6,6 +6,7 @@ mod images;
 mod progress;
 mod publish;
 mod record;
+mod reload;
 mod replay;
 mod sim;
 mod source;
@@ -221,6 +222,16 @@ enum Command {
         common: Common,
         /// Seconds to wait for a heartbeat (the daemon sends one a second).
         #[arg(long, default_value_t = 2.0, value_parser = parse_seconds)]
+        timeout: f64,
+    },
+    /// Ask the daemon to reload the weights named in its config (as SIGHUP does) and wait for
+    /// the outcome: the model it serves now, or an error when it refused the file (it then
+    /// keeps the model it had; its log says why).
+    Reload {
+        #[command(flatten)]
+        common: Common,
+        /// Seconds to wait for the outcome (loading and warming up the new model).
+        #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
         timeout: f64,
     },
     /// The synthetic dual-camera rig (semshare-sim).
@@ -445,6 +456,9 @@ fn main() -> ExitCode {
                 },
             )
         }),
+        Command::Reload { common, timeout } => {
+            reload::run(&common, std::time::Duration::from_secs_f64(timeout))
+        }
         Command::Status { common, timeout } => {
             status::run(&common, std::time::Duration::from_secs_f64(timeout))
         }

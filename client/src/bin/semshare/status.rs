@@ -43,6 +43,10 @@ fn describe(h: &StatusHeartbeat, rig: &str, prefix: &str) -> String {
         h.daemon_start_timestamp_ns
     );
     text += &format!(
+        "model: id {:#018x}, reloads {} (refused {})\n",
+        h.model_id, h.reloads, h.reload_failures
+    );
+    text += &format!(
         "sensor: {}, last sequence {}\n",
         if h.sensor_silent != 0 {
             "silent (no pair within the daemon's sensor timeout)"
@@ -84,7 +88,7 @@ mod tests {
 
     #[test]
     fn describes_counters_and_rejection_reasons() {
-        let mut h = StatusHeartbeat::new(1, InferenceMode::LooselyCoupled.code());
+        let mut h = StatusHeartbeat::new(1, InferenceMode::LooselyCoupled.code(), 0xfeed);
         h.uptime_ns = 2_500_000_000;
         h.frames_received = 10;
         h.frames_processed = 7;
@@ -100,6 +104,10 @@ mod tests {
         );
         assert!(text.contains("rejected bad_magic: 1"), "{text}");
         assert!(text.contains("superseded by a newer pair): 4"), "{text}");
+        assert!(
+            text.contains("model: id 0x000000000000feed, reloads 0 (refused 0)"),
+            "{text}"
+        );
         h.frames_processed = 3;
         assert!(describe(&h, "small", "p").contains("do not add up"));
     }
