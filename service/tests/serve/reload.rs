@@ -64,7 +64,7 @@ fn a_reload_swaps_the_model_between_pairs_and_a_file_that_does_not_fit_keeps_it(
     let id_b = loop {
         sequence += 1;
         let maps = serve(sequence);
-        for (camera, (header, labels)) in CameraId::ALL.into_iter().zip(&maps) {
+        for (camera, (_, labels)) in CameraId::ALL.into_iter().zip(&maps) {
             assert_eq!(
                 labels,
                 &reference[camera.index()].1,
