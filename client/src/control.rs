@@ -2,9 +2,9 @@
 
 use iceoryx2::port::notifier::NotifierNotifyError;
 use iceoryx2::prelude::*;
-use semshare_proto::{CONTROL_EVENT, RigName, WakeEvent, control_service_name};
+use semshare_proto::{CONTROL_EVENT, RigName, WakeEvent, control_service_name, open_event};
 
-use crate::ipc::{IpcSetupError, create_node, service_name};
+use crate::ipc::{IpcSetupError, create_node};
 
 /// A reload request could not be sent.
 #[derive(Debug, thiserror::Error)]
@@ -28,20 +28,8 @@ pub enum ReloadRequestError {
 pub fn request_reload(prefix: &str, rig: &RigName) -> Result<(), ReloadRequestError> {
     let node = create_node(prefix, "semshare-control")?;
     let name = control_service_name(rig);
-    let settings = CONTROL_EVENT;
-    let notifier = node
-        .service_builder(&service_name(&name)?)
-        .event()
-        .max_notifiers(settings.max_notifiers)
-        .max_listeners(settings.max_listeners)
-        .max_nodes(settings.max_nodes)
-        .event_id_max_value(settings.event_id_max_value)
-        .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-        .open_or_create()
-        .map_err(|source| IpcSetupError::Event {
-            service: name.clone(),
-            source,
-        })?
+    let notifier = open_event(&node, &name, &CONTROL_EVENT)
+        .map_err(IpcSetupError::from)?
         .notifier_builder()
         .default_event_id(EventId::new(WakeEvent::ReloadRequested.id()))
         .create()

@@ -7,11 +7,8 @@ use iceoryx2::port::notifier::NotifierCreateError;
 use iceoryx2::port::publisher::PublisherCreateError;
 use iceoryx2::port::subscriber::SubscriberCreateError;
 use iceoryx2::prelude::*;
-use iceoryx2::service::builder::event::EventOpenOrCreateError;
-use iceoryx2::service::builder::publish_subscribe;
-use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::waitset::WaitSetCreateError;
-use semshare_proto::PubSubSettings;
+use semshare_proto::ServiceOpenError;
 
 /// iceoryx2's default prefix of shared-memory files: the prefix of a daemon started without one.
 pub const DEFAULT_PREFIX: &str = "iox2_";
@@ -25,32 +22,13 @@ pub enum IpcSetupError {
         /// The prefix given.
         prefix: String,
     },
-    /// A derived service name is invalid (cannot happen for a valid rig name).
-    #[error("{name:?} is not a valid iceoryx2 service name")]
-    InvalidServiceName {
-        /// The service name.
-        name: String,
-    },
     /// The iceoryx2 node could not be created.
     #[error("creating the iceoryx2 node failed: {0:?}")]
     Node(NodeCreationFailure),
-    /// A publish-subscribe service could not be opened or created, for example because it exists
-    /// with other types or smaller limits than the contract's.
-    #[error("opening service {service:?} failed: {source:?}")]
-    PublishSubscribe {
-        /// The service name.
-        service: String,
-        /// iceoryx2's reason.
-        source: PublishSubscribeOpenOrCreateError,
-    },
-    /// An event service could not be opened or created.
-    #[error("opening event service {service:?} failed: {source:?}")]
-    Event {
-        /// The service name.
-        service: String,
-        /// iceoryx2's reason.
-        source: EventOpenOrCreateError,
-    },
+    /// A service could not be opened or created with the contract's settings, for example
+    /// because it exists with other types or smaller limits.
+    #[error(transparent)]
+    Open(#[from] ServiceOpenError),
     /// A publisher port could not be created (e.g. the service already has its one publisher).
     #[error("creating a publisher on {service:?} failed: {source:?}")]
     Publisher {
@@ -114,31 +92,4 @@ pub(crate) fn create_waitset() -> Result<WaitSet<ipc::Service>, IpcSetupError> {
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(IpcSetupError::WaitSet)
-}
-
-/// `name` as an iceoryx2 service name.
-pub(crate) fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
-    ServiceName::new(name).map_err(|_| IpcSetupError::InvalidServiceName {
-        name: name.to_owned(),
-    })
-}
-
-/// Applies the contract's publish-subscribe settings to a service builder, so that every port
-/// of this crate opens its service with exactly the limits `proto/README.md` specifies.
-pub(crate) fn with_pubsub_settings<Payload, UserHeader>(
-    builder: publish_subscribe::Builder<Payload, UserHeader, ipc::Service>,
-    settings: &PubSubSettings,
-) -> publish_subscribe::Builder<Payload, UserHeader, ipc::Service>
-where
-    Payload: std::fmt::Debug + IceoryxSend + ?Sized,
-    UserHeader: std::fmt::Debug + ZeroCopySend,
-{
-    builder
-        .max_publishers(settings.max_publishers)
-        .max_subscribers(settings.max_subscribers)
-        .max_nodes(settings.max_nodes)
-        .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-        .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-        .history_size(settings.history_size)
-        .enable_safe_overflow(settings.enable_safe_overflow)
 }

@@ -13,10 +13,11 @@ use iceoryx2::waitset::{WaitSetAttachmentError, WaitSetRunError, WaitSetRunResul
 use semshare_proto::{
     ArrivalPeriod, CameraId, Idle, InferenceMode, LABELS_EVENT, LABELS_SERVICE, LabelFlags,
     LabelMapHeader, LabelMapValidationError, RigName, WaitStep, WaitStrategy, WaitTuning,
-    WakeEvent, labels_event_service_name, labels_service_name, monotonic_now_ns,
+    labels_event_service_name, labels_service_name, monotonic_now_ns, open_event,
+    open_pub_sub_slice,
 };
 
-use crate::ipc::{IpcSetupError, create_node, create_waitset, service_name, with_pubsub_settings};
+use crate::ipc::{IpcSetupError, create_node, create_waitset};
 use crate::signal::{TerminationSignal, termination_requested};
 
 /// The longest a wait sleeps between polls of the subscriber: a daemon that sends without
@@ -293,40 +294,18 @@ impl PlannerClient {
         let subscriber = |camera: CameraId| -> Result<_, IpcSetupError> {
             let name = labels_service_name(rig, camera);
             let settings = LABELS_SERVICE;
-            with_pubsub_settings(
-                node.service_builder(&service_name(&name)?)
-                    .publish_subscribe::<[u8]>()
-                    .user_header::<LabelMapHeader>(),
-                &settings,
-            )
-            .open_or_create()
-            .map_err(|source| IpcSetupError::PublishSubscribe {
-                service: name.clone(),
-                source,
-            })?
-            .subscriber_builder()
-            .buffer_size(settings.subscriber_max_buffer_size)
-            .create()
-            .map_err(|source| IpcSetupError::Subscriber {
-                service: name.clone(),
-                source,
-            })
+            open_pub_sub_slice::<u8, LabelMapHeader>(&node, &name, &settings)?
+                .subscriber_builder()
+                .buffer_size(settings.subscriber_max_buffer_size)
+                .create()
+                .map_err(|source| IpcSetupError::Subscriber {
+                    service: name.clone(),
+                    source,
+                })
         };
         let listener = |camera: CameraId| -> Result<_, IpcSetupError> {
             let name = labels_event_service_name(rig, camera);
-            let settings = LABELS_EVENT;
-            node.service_builder(&service_name(&name)?)
-                .event()
-                .max_notifiers(settings.max_notifiers)
-                .max_listeners(settings.max_listeners)
-                .max_nodes(settings.max_nodes)
-                .event_id_max_value(settings.event_id_max_value)
-                .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-                .open_or_create()
-                .map_err(|source| IpcSetupError::Event {
-                    service: name.clone(),
-                    source,
-                })?
+            open_event(&node, &name, &LABELS_EVENT)?
                 .listener_builder()
                 .create()
                 .map_err(|source| IpcSetupError::Listener {

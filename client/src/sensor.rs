@@ -10,10 +10,10 @@ use iceoryx2::prelude::*;
 use semshare_proto::{
     CameraFrame, CameraId, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, FrameValidationError,
     PixelFormat, RigLimits, RigName, WakeEvent, frames_event_service_name, frames_service_name,
-    monotonic_now_ns,
+    monotonic_now_ns, open_event, open_pub_sub_slice,
 };
 
-use crate::ipc::{IpcSetupError, create_node, service_name, with_pubsub_settings};
+use crate::ipc::{IpcSetupError, create_node};
 
 /// Images start at multiples of this many bytes in the payload (the contract's recommendation).
 const IMAGE_ALIGNMENT: usize = 64;
@@ -460,17 +460,8 @@ impl SensorClient {
         let node = create_node(prefix, "semshare-sensor")?;
         let frames_name = frames_service_name(rig);
         let settings = FRAMES_SERVICE;
-        let frames = with_pubsub_settings(
-            node.service_builder(&service_name(&frames_name)?)
-                .publish_subscribe::<[u8]>()
-                .user_header::<FramePairHeader>(),
-            &settings,
-        )
-        .open_or_create()
-        .map_err(|source| IpcSetupError::PublishSubscribe {
-            service: frames_name.clone(),
-            source,
-        })?;
+        let frames = open_pub_sub_slice::<u8, FramePairHeader>(&node, &frames_name, &settings)
+            .map_err(IpcSetupError::from)?;
         let publisher = frames
             .publisher_builder()
             .initial_max_slice_len(layout.payload_len)
@@ -483,20 +474,7 @@ impl SensorClient {
             })?;
 
         let event_name = frames_event_service_name(rig);
-        let event_settings = FRAMES_EVENT;
-        let event = node
-            .service_builder(&service_name(&event_name)?)
-            .event()
-            .max_notifiers(event_settings.max_notifiers)
-            .max_listeners(event_settings.max_listeners)
-            .max_nodes(event_settings.max_nodes)
-            .event_id_max_value(event_settings.event_id_max_value)
-            .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-            .open_or_create()
-            .map_err(|source| IpcSetupError::Event {
-                service: event_name.clone(),
-                source,
-            })?;
+        let event = open_event(&node, &event_name, &FRAMES_EVENT).map_err(IpcSetupError::from)?;
         let notifier = event
             .notifier_builder()
             .default_event_id(EventId::new(WakeEvent::FramePairPublished.id()))

@@ -10,11 +10,11 @@ use iceoryx2::prelude::*;
 use semshare_proto::{
     HEARTBEAT_SERVICE, REJECTED_FRAME_MAGIC, REJECTED_FRAME_VERSION, REJECTED_FRAMES_SERVICE,
     RejectedFrameEvent, RigName, STATUS_EVENT, STATUS_HEARTBEAT_MAGIC, STATUS_HEARTBEAT_VERSION,
-    StatusHeartbeat, WakeEvent, rejected_frames_service_name, status_event_service_name,
-    status_service_name,
+    StatusHeartbeat, open_event, open_pub_sub, rejected_frames_service_name,
+    status_event_service_name, status_service_name,
 };
 
-use crate::ipc::{IpcSetupError, create_node, service_name, with_pubsub_settings};
+use crate::ipc::{IpcSetupError, create_node};
 use crate::signal::{TerminationSignal, termination_requested};
 
 /// The longest a wait sleeps between polls when no event arrives.
@@ -80,59 +80,31 @@ impl StatusClient {
 
         let name = status_service_name(rig);
         let settings = HEARTBEAT_SERVICE;
-        let heartbeats = with_pubsub_settings(
-            node.service_builder(&service_name(&name)?)
-                .publish_subscribe::<StatusHeartbeat>(),
-            &settings,
-        )
-        .open_or_create()
-        .map_err(|source| IpcSetupError::PublishSubscribe {
-            service: name.clone(),
-            source,
-        })?
-        .subscriber_builder()
-        .buffer_size(settings.subscriber_max_buffer_size)
-        .create()
-        .map_err(|source| IpcSetupError::Subscriber {
-            service: name.clone(),
-            source,
-        })?;
+        let heartbeats = open_pub_sub::<StatusHeartbeat, ()>(&node, &name, &settings)
+            .map_err(IpcSetupError::from)?
+            .subscriber_builder()
+            .buffer_size(settings.subscriber_max_buffer_size)
+            .create()
+            .map_err(|source| IpcSetupError::Subscriber {
+                service: name.clone(),
+                source,
+            })?;
 
         let name = rejected_frames_service_name(rig);
         let settings = REJECTED_FRAMES_SERVICE;
-        let rejections = with_pubsub_settings(
-            node.service_builder(&service_name(&name)?)
-                .publish_subscribe::<RejectedFrameEvent>(),
-            &settings,
-        )
-        .open_or_create()
-        .map_err(|source| IpcSetupError::PublishSubscribe {
-            service: name.clone(),
-            source,
-        })?
-        .subscriber_builder()
-        .buffer_size(settings.subscriber_max_buffer_size)
-        .create()
-        .map_err(|source| IpcSetupError::Subscriber {
-            service: name.clone(),
-            source,
-        })?;
-
-        let name = status_event_service_name(rig);
-        let settings = STATUS_EVENT;
-        let listener = node
-            .service_builder(&service_name(&name)?)
-            .event()
-            .max_notifiers(settings.max_notifiers)
-            .max_listeners(settings.max_listeners)
-            .max_nodes(settings.max_nodes)
-            .event_id_max_value(settings.event_id_max_value)
-            .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-            .open_or_create()
-            .map_err(|source| IpcSetupError::Event {
+        let rejections = open_pub_sub::<RejectedFrameEvent, ()>(&node, &name, &settings)
+            .map_err(IpcSetupError::from)?
+            .subscriber_builder()
+            .buffer_size(settings.subscriber_max_buffer_size)
+            .create()
+            .map_err(|source| IpcSetupError::Subscriber {
                 service: name.clone(),
                 source,
-            })?
+            })?;
+
+        let name = status_event_service_name(rig);
+        let listener = open_event(&node, &name, &STATUS_EVENT)
+            .map_err(IpcSetupError::from)?
             .listener_builder()
             .create()
             .map_err(|source| IpcSetupError::Listener {

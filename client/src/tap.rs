@@ -5,9 +5,11 @@ use iceoryx2::port::ReceiveError;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use semshare_proto::{FRAMES_SERVICE, FramePairHeader, RigName, frames_service_name};
+use semshare_proto::{
+    FRAMES_SERVICE, FramePairHeader, RigName, frames_service_name, open_pub_sub_slice,
+};
 
-use crate::ipc::{IpcSetupError, create_node, service_name, with_pubsub_settings};
+use crate::ipc::{IpcSetupError, create_node};
 
 /// The frames service's spare subscriber slot (the contract has two: the daemon and one tap).
 ///
@@ -46,24 +48,14 @@ impl FrameTap {
         let node = create_node(prefix, "semshare-tap")?;
         let name = frames_service_name(rig);
         let settings = FRAMES_SERVICE;
-        let subscriber = with_pubsub_settings(
-            node.service_builder(&service_name(&name)?)
-                .publish_subscribe::<[u8]>()
-                .user_header::<FramePairHeader>(),
-            &settings,
-        )
-        .open_or_create()
-        .map_err(|source| IpcSetupError::PublishSubscribe {
-            service: name.clone(),
-            source,
-        })?
-        .subscriber_builder()
-        .buffer_size(settings.subscriber_max_buffer_size)
-        .create()
-        .map_err(|source| IpcSetupError::Subscriber {
-            service: name.clone(),
-            source,
-        })?;
+        let subscriber = open_pub_sub_slice::<u8, FramePairHeader>(&node, &name, &settings)?
+            .subscriber_builder()
+            .buffer_size(settings.subscriber_max_buffer_size)
+            .create()
+            .map_err(|source| IpcSetupError::Subscriber {
+                service: name.clone(),
+                source,
+            })?;
         Ok(FrameTap {
             subscriber,
             _node: node,

@@ -3,8 +3,10 @@
 //! name, pixel formats, the class table, and the validation of untrusted frame headers.
 //!
 //! `README.md` next to this crate documents every byte of it for clients in other languages.
-//! This crate holds no iceoryx2 port code: it only names, sizes and checks what travels, and
-//! the rule of how a receiver waits for it ([`WaitStrategy`], shared by clients and daemon).
+//! This crate holds no iceoryx2 port code: it only names, sizes and checks what travels, opens
+//! the services with the contract's settings ([`open_pub_sub`], [`open_event`]: the one
+//! builder chain of the daemon, the clients and the test harnesses), and the rule of how a
+//! receiver waits for it ([`WaitStrategy`], shared by clients and daemon).
 
 #[cfg(not(target_endian = "little"))]
 compile_error!(
@@ -17,6 +19,7 @@ pub mod color;
 mod frame;
 mod labels;
 mod names;
+mod open;
 mod status;
 mod wait;
 
@@ -38,6 +41,7 @@ pub use names::{
     frames_event_service_name, frames_service_name, labels_event_service_name, labels_service_name,
     rejected_frames_service_name, status_event_service_name, status_service_name,
 };
+pub use open::{ServiceOpenError, open_event, open_pub_sub, open_pub_sub_slice};
 pub use status::{
     HEARTBEAT_INTERVAL_NS, NO_CAMERA, REJECT_REASON_SLOTS, REJECTED_FRAME_MAGIC,
     REJECTED_FRAME_VERSION, RejectReason, RejectedFrameEvent, STATUS_HEARTBEAT_MAGIC,

@@ -4,7 +4,8 @@ use iceoryx2::port::event_id::EventId;
 use iceoryx2::prelude::*;
 use semshare_proto::{
     CameraFrame, CameraId, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, PixelFormat, RigLimits,
-    RigName, WakeEvent, frames_event_service_name, frames_service_name,
+    RigName, WakeEvent, frames_event_service_name, frames_service_name, open_event,
+    open_pub_sub_slice,
 };
 
 /// A prefix for the shared-memory files of `test` that no other test or process uses.
@@ -41,19 +42,9 @@ fn a_frame_pair_travels_through_an_exactly_sized_service() {
         .unwrap();
     let rig = RigName::new("proto-test").unwrap();
     let settings = FRAMES_SERVICE;
-    let service = node
-        .service_builder(&ServiceName::new(&frames_service_name(&rig)).unwrap())
-        .publish_subscribe::<[u8]>()
-        .user_header::<FramePairHeader>()
-        .max_publishers(settings.max_publishers)
-        .max_subscribers(settings.max_subscribers)
-        .max_nodes(settings.max_nodes)
-        .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-        .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-        .history_size(settings.history_size)
-        .enable_safe_overflow(settings.enable_safe_overflow)
-        .create()
-        .unwrap();
+    let service =
+        open_pub_sub_slice::<u8, FramePairHeader>(&node, &frames_service_name(&rig), &settings)
+            .unwrap();
 
     let (width, height) = (16u32, 8u32);
     let image_len = (3 * width * height) as usize;
@@ -124,17 +115,7 @@ fn a_frame_pair_notification_wakes_a_waitset() {
             .create::<ipc::Service>()
             .unwrap();
         let rig = RigName::new("proto-test").unwrap();
-        let settings = FRAMES_EVENT;
-        let event = node
-            .service_builder(&ServiceName::new(&frames_event_service_name(&rig)).unwrap())
-            .event()
-            .max_notifiers(settings.max_notifiers)
-            .max_listeners(settings.max_listeners)
-            .max_nodes(settings.max_nodes)
-            .event_id_max_value(settings.event_id_max_value)
-            .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-            .create()
-            .unwrap();
+        let event = open_event(&node, &frames_event_service_name(&rig), &FRAMES_EVENT).unwrap();
         let listener = event.listener_builder().create().unwrap();
         let notifier = event
             .notifier_builder()

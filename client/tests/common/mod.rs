@@ -8,6 +8,7 @@ use semshare_client::proto::{
     CLASS_TABLE_ID, CameraId, FRAMES_SERVICE, FramePairHeader, InferenceMode, LABEL_MAP_MAGIC,
     LABEL_MAP_VERSION, LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, RigLimits, RigName, WakeEvent,
     frames_service_name, labels_event_service_name, labels_service_name, monotonic_now_ns,
+    open_event, open_pub_sub_slice,
 };
 
 /// A shared-memory prefix no other test or process uses.
@@ -47,57 +48,36 @@ impl Echo {
             .config(&config)
             .create::<ipc::Service>()
             .unwrap();
-        let settings = FRAMES_SERVICE;
-        let frames = node
-            .service_builder(&ServiceName::new(&frames_service_name(&rig())).unwrap())
-            .publish_subscribe::<[u8]>()
-            .user_header::<FramePairHeader>()
-            .max_publishers(settings.max_publishers)
-            .max_subscribers(settings.max_subscribers)
-            .max_nodes(settings.max_nodes)
-            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-            .history_size(settings.history_size)
-            .enable_safe_overflow(settings.enable_safe_overflow)
-            .open_or_create()
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(1)
-            .create()
-            .unwrap();
+        let frames = open_pub_sub_slice::<u8, FramePairHeader>(
+            &node,
+            &frames_service_name(&rig()),
+            &FRAMES_SERVICE,
+        )
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(1)
+        .create()
+        .unwrap();
         let publisher = |camera: CameraId| {
-            let settings = LABELS_SERVICE;
-            node.service_builder(&ServiceName::new(&labels_service_name(&rig(), camera)).unwrap())
-                .publish_subscribe::<[u8]>()
-                .user_header::<LabelMapHeader>()
-                .max_publishers(settings.max_publishers)
-                .max_subscribers(settings.max_subscribers)
-                .max_nodes(settings.max_nodes)
-                .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-                .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-                .history_size(settings.history_size)
-                .enable_safe_overflow(settings.enable_safe_overflow)
-                .open_or_create()
-                .unwrap()
-                .publisher_builder()
-                .initial_max_slice_len(max_label_len)
-                .allocation_strategy(AllocationStrategy::Static)
-                .max_loaned_samples(1)
-                .create()
-                .unwrap()
+            open_pub_sub_slice::<u8, LabelMapHeader>(
+                &node,
+                &labels_service_name(&rig(), camera),
+                &LABELS_SERVICE,
+            )
+            .unwrap()
+            .publisher_builder()
+            .initial_max_slice_len(max_label_len)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            .create()
+            .unwrap()
         };
         let notifier = |camera: CameraId| {
-            let settings = LABELS_EVENT;
-            node.service_builder(
-                &ServiceName::new(&labels_event_service_name(&rig(), camera)).unwrap(),
+            open_event(
+                &node,
+                &labels_event_service_name(&rig(), camera),
+                &LABELS_EVENT,
             )
-            .event()
-            .max_notifiers(settings.max_notifiers)
-            .max_listeners(settings.max_listeners)
-            .max_nodes(settings.max_nodes)
-            .event_id_max_value(settings.event_id_max_value)
-            .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-            .open_or_create()
             .unwrap()
             .notifier_builder()
             .default_event_id(EventId::new(WakeEvent::LabelMapPublished.id()))

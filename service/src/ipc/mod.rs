@@ -23,11 +23,11 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use semshare_proto::{
-    CONTROL_EVENT, CameraId, EventSettings, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader,
-    HEARTBEAT_SERVICE, LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, PubSubSettings,
-    REJECTED_FRAMES_SERVICE, RejectedFrameEvent, STATUS_EVENT, StatusHeartbeat, WakeEvent,
-    control_service_name, frames_event_service_name, frames_service_name,
-    labels_event_service_name, labels_service_name, rejected_frames_service_name,
+    CONTROL_EVENT, CameraId, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, HEARTBEAT_SERVICE,
+    LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, REJECTED_FRAMES_SERVICE, RejectedFrameEvent,
+    STATUS_EVENT, ServiceOpenError, StatusHeartbeat, WakeEvent, control_service_name,
+    frames_event_service_name, frames_service_name, labels_event_service_name, labels_service_name,
+    open_event, open_pub_sub, open_pub_sub_slice, rejected_frames_service_name,
     status_event_service_name, status_service_name,
 };
 
@@ -50,21 +50,13 @@ pub enum IpcSetupError {
     /// The iceoryx2 prefix is not a valid file name.
     #[error("iceoryx2 prefix {0:?} is not a valid file name")]
     BadPrefix(String),
-    /// A service name derived from the rig is invalid.
-    #[error("service name {0:?} is invalid")]
-    BadServiceName(String),
     /// iceoryx2 refused to create the node.
     #[error("cannot create the iceoryx2 node: {0}")]
     Node(String),
     /// iceoryx2 refused to open or create a service (e.g. one created with smaller limits or
     /// other types by another party).
-    #[error("cannot open or create service {service}: {reason}")]
-    Service {
-        /// The service name.
-        service: String,
-        /// iceoryx2's error.
-        reason: String,
-    },
+    #[error(transparent)]
+    Service(#[from] ServiceOpenError),
     /// A publisher the daemon must hold alone exists already: another daemon serves the rig.
     #[error(
         "another semshared already serves rig {rig:?} on prefix {prefix:?} (it holds the only \
@@ -298,17 +290,6 @@ pub struct DaemonPorts {
     pub control_listener: Listener<Ipc>,
 }
 
-fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
-    ServiceName::new(name).map_err(|_| IpcSetupError::BadServiceName(name.into()))
-}
-
-fn service_error(service: &str, err: impl std::fmt::Debug) -> IpcSetupError {
-    IpcSetupError::Service {
-        service: service.into(),
-        reason: format!("{err:?}"),
-    }
-}
-
 /// A publisher of a service only the daemon publishes on could not be made: with
 /// `ExceedsMaxSupportedPublishers` (each allows one) another daemon holds it.
 fn publisher_error(
@@ -334,60 +315,21 @@ fn port_error(port: &'static str, service: &str, err: impl std::fmt::Debug) -> I
     }
 }
 
-/// Opens or creates the event service `name` with `settings`.
-fn event_service(
-    node: &Node<Ipc>,
-    name: &str,
-    settings: EventSettings,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, IpcSetupError> {
-    node.service_builder(&service_name(name)?)
-        .event()
-        .max_notifiers(settings.max_notifiers)
-        .max_listeners(settings.max_listeners)
-        .max_nodes(settings.max_nodes)
-        .event_id_max_value(settings.event_id_max_value)
-        .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-        .open_or_create()
-        .map_err(|err| service_error(name, err))
-}
-
-/// Applies `settings` to a publish-subscribe service builder and opens or creates it.
-macro_rules! pub_sub_service {
-    ($builder:expr, $settings:expr, $name:expr) => {{
-        let settings: PubSubSettings = $settings;
-        $builder
-            .max_publishers(settings.max_publishers)
-            .max_subscribers(settings.max_subscribers)
-            .max_nodes(settings.max_nodes)
-            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-            .history_size(settings.history_size)
-            .enable_safe_overflow(settings.enable_safe_overflow)
-            .open_or_create()
-            .map_err(|err| service_error($name, err))?
-    }};
-}
-
 impl DaemonPorts {
     /// Opens or creates every service of `config`'s rig and creates the daemon's ports.
     pub fn open(node: &Node<Ipc>, config: &ServeConfig) -> Result<DaemonPorts, IpcSetupError> {
         let rig = &config.rig;
 
         let name = frames_service_name(rig);
-        let frames_service = pub_sub_service!(
-            node.service_builder(&service_name(&name)?)
-                .publish_subscribe::<[u8]>()
-                .user_header::<FramePairHeader>(),
-            FRAMES_SERVICE,
-            &name
-        );
+        let frames_service =
+            open_pub_sub_slice::<u8, FramePairHeader>(node, &name, &FRAMES_SERVICE)?;
         let frames = frames_service
             .subscriber_builder()
             .buffer_size(FRAMES_SERVICE.subscriber_max_buffer_size)
             .create()
             .map_err(|err| port_error("subscriber", &name, err))?;
         let name = frames_event_service_name(rig);
-        let frames_listener = event_service(node, &name, FRAMES_EVENT)?
+        let frames_listener = open_event(node, &name, &FRAMES_EVENT)?
             .listener_builder()
             .create()
             .map_err(|err| port_error("listener", &name, err))?;
@@ -398,36 +340,27 @@ impl DaemonPorts {
         ];
 
         let name = status_service_name(rig);
-        let status = pub_sub_service!(
-            node.service_builder(&service_name(&name)?)
-                .publish_subscribe::<StatusHeartbeat>(),
-            HEARTBEAT_SERVICE,
-            &name
-        )
-        .publisher_builder()
-        .max_loaned_samples(HEARTBEAT_SERVICE.publisher_max_loaned_samples)
-        .create()
-        .map_err(|err| publisher_error(config, &name, err))?;
+        let status = open_pub_sub::<StatusHeartbeat, ()>(node, &name, &HEARTBEAT_SERVICE)?
+            .publisher_builder()
+            .max_loaned_samples(HEARTBEAT_SERVICE.publisher_max_loaned_samples)
+            .create()
+            .map_err(|err| publisher_error(config, &name, err))?;
         let name = rejected_frames_service_name(rig);
-        let rejected = pub_sub_service!(
-            node.service_builder(&service_name(&name)?)
-                .publish_subscribe::<RejectedFrameEvent>(),
-            REJECTED_FRAMES_SERVICE,
-            &name
-        )
-        .publisher_builder()
-        .max_loaned_samples(REJECTED_FRAMES_SERVICE.publisher_max_loaned_samples)
-        .create()
-        .map_err(|err| publisher_error(config, &name, err))?;
+        let rejected =
+            open_pub_sub::<RejectedFrameEvent, ()>(node, &name, &REJECTED_FRAMES_SERVICE)?
+                .publisher_builder()
+                .max_loaned_samples(REJECTED_FRAMES_SERVICE.publisher_max_loaned_samples)
+                .create()
+                .map_err(|err| publisher_error(config, &name, err))?;
         let name = status_event_service_name(rig);
-        let status_notifier = event_service(node, &name, STATUS_EVENT)?
+        let status_notifier = open_event(node, &name, &STATUS_EVENT)?
             .notifier_builder()
             .default_event_id(EventId::new(WakeEvent::HeartbeatPublished.id()))
             .create()
             .map_err(|err| port_error("notifier", &name, err))?;
 
         let name = control_service_name(rig);
-        let control_listener = event_service(node, &name, CONTROL_EVENT)?
+        let control_listener = open_event(node, &name, &CONTROL_EVENT)?
             .listener_builder()
             .create()
             .map_err(|err| port_error("listener", &name, err))?;
@@ -450,21 +383,15 @@ impl DaemonPorts {
     ) -> Result<LabelPorts, IpcSetupError> {
         let (width, height) = config.camera_size(camera);
         let name = labels_service_name(&config.rig, camera);
-        let publisher = pub_sub_service!(
-            node.service_builder(&service_name(&name)?)
-                .publish_subscribe::<[u8]>()
-                .user_header::<LabelMapHeader>(),
-            LABELS_SERVICE,
-            &name
-        )
-        .publisher_builder()
-        .initial_max_slice_len(width as usize * height as usize)
-        .allocation_strategy(AllocationStrategy::Static)
-        .max_loaned_samples(LABELS_SERVICE.publisher_max_loaned_samples)
-        .create()
-        .map_err(|err| publisher_error(config, &name, err))?;
+        let publisher = open_pub_sub_slice::<u8, LabelMapHeader>(node, &name, &LABELS_SERVICE)?
+            .publisher_builder()
+            .initial_max_slice_len(width as usize * height as usize)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(LABELS_SERVICE.publisher_max_loaned_samples)
+            .create()
+            .map_err(|err| publisher_error(config, &name, err))?;
         let name = labels_event_service_name(&config.rig, camera);
-        let notifier = event_service(node, &name, LABELS_EVENT)?
+        let notifier = open_event(node, &name, &LABELS_EVENT)?
             .notifier_builder()
             .default_event_id(EventId::new(WakeEvent::LabelMapPublished.id()))
             .create()

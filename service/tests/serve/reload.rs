@@ -89,17 +89,7 @@ fn a_reload_swaps_the_model_between_pairs_and_a_file_that_does_not_fit_keeps_it(
     // A broken file, asked for over the control service: refused, the model stays.
     std::fs::write(&weights, b"not a safetensors file").unwrap();
     let name = control_service_name(&rig);
-    let settings = CONTROL_EVENT;
-    let notifier = node
-        .service_builder(&ServiceName::new(&name).unwrap())
-        .event()
-        .max_notifiers(settings.max_notifiers)
-        .max_listeners(settings.max_listeners)
-        .max_nodes(settings.max_nodes)
-        .event_id_max_value(settings.event_id_max_value)
-        .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-        .open_or_create()
-        .unwrap()
+    let notifier = event_service(&node, &name, CONTROL_EVENT)
         .notifier_builder()
         .create()
         .unwrap();

@@ -17,10 +17,11 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use semshare_proto::{
     CameraFrame, CameraId, EventSettings, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader,
-    HEARTBEAT_SERVICE, LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, PixelFormat, PubSubSettings,
+    HEARTBEAT_SERVICE, LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, PixelFormat,
     REJECTED_FRAMES_SERVICE, RejectedFrameEvent, RigName, STATUS_EVENT, StatusHeartbeat, WakeEvent,
     frames_event_service_name, frames_service_name, labels_event_service_name, labels_service_name,
-    rejected_frames_service_name, status_event_service_name, status_service_name,
+    open_event, open_pub_sub, open_pub_sub_slice, rejected_frames_service_name,
+    status_event_service_name, status_service_name,
 };
 
 /// How long a helper waits for something the daemon must do before failing the test (a hang
@@ -295,36 +296,13 @@ pub fn node(prefix: &str) -> Node<ipc::Service> {
         .unwrap()
 }
 
-fn event_service(
+/// `name`'s event service with the contract's `settings`.
+pub fn event_service(
     node: &Node<ipc::Service>,
     name: &str,
     settings: EventSettings,
 ) -> iceoryx2::service::port_factory::event::PortFactory<ipc::Service> {
-    node.service_builder(&ServiceName::new(name).unwrap())
-        .event()
-        .max_notifiers(settings.max_notifiers)
-        .max_listeners(settings.max_listeners)
-        .max_nodes(settings.max_nodes)
-        .event_id_max_value(settings.event_id_max_value)
-        .notifier_dead_event(EventId::new(WakeEvent::NotifierDied.id()))
-        .open_or_create()
-        .unwrap()
-}
-
-macro_rules! pub_sub {
-    ($builder:expr, $settings:expr) => {{
-        let settings: PubSubSettings = $settings;
-        $builder
-            .max_publishers(settings.max_publishers)
-            .max_subscribers(settings.max_subscribers)
-            .max_nodes(settings.max_nodes)
-            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
-            .subscriber_max_borrowed_samples(settings.subscriber_max_borrowed_samples)
-            .history_size(settings.history_size)
-            .enable_safe_overflow(settings.enable_safe_overflow)
-            .open_or_create()
-            .unwrap()
-    }};
+    open_event(node, name, &settings).unwrap()
 }
 
 /// A sensor driver: publishes frame pairs and notifies the frames event.
@@ -336,12 +314,12 @@ pub struct Sensor {
 
 impl Sensor {
     pub fn new(node: &Node<ipc::Service>, rig: &RigName, max_len: usize) -> Sensor {
-        let service = pub_sub!(
-            node.service_builder(&ServiceName::new(&frames_service_name(rig)).unwrap())
-                .publish_subscribe::<[u8]>()
-                .user_header::<FramePairHeader>(),
-            FRAMES_SERVICE
-        );
+        let service = open_pub_sub_slice::<u8, FramePairHeader>(
+            node,
+            &frames_service_name(rig),
+            &FRAMES_SERVICE,
+        )
+        .unwrap();
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(max_len)
@@ -414,12 +392,12 @@ pub struct Planner {
 impl Planner {
     pub fn new(node: &Node<ipc::Service>, rig: &RigName) -> Planner {
         let subscriber = |camera| {
-            pub_sub!(
-                node.service_builder(&ServiceName::new(&labels_service_name(rig, camera)).unwrap())
-                    .publish_subscribe::<[u8]>()
-                    .user_header::<LabelMapHeader>(),
-                LABELS_SERVICE
+            open_pub_sub_slice::<u8, LabelMapHeader>(
+                node,
+                &labels_service_name(rig, camera),
+                &LABELS_SERVICE,
             )
+            .unwrap()
             .subscriber_builder()
             .buffer_size(LABELS_SERVICE.subscriber_max_buffer_size)
             .create()
@@ -492,20 +470,22 @@ pub struct Monitor {
 
 impl Monitor {
     pub fn new(node: &Node<ipc::Service>, rig: &RigName) -> Monitor {
-        let status = pub_sub!(
-            node.service_builder(&ServiceName::new(&status_service_name(rig)).unwrap())
-                .publish_subscribe::<StatusHeartbeat>(),
-            HEARTBEAT_SERVICE
+        let status = open_pub_sub::<StatusHeartbeat, ()>(
+            node,
+            &status_service_name(rig),
+            &HEARTBEAT_SERVICE,
         )
+        .unwrap()
         .subscriber_builder()
         .buffer_size(HEARTBEAT_SERVICE.subscriber_max_buffer_size)
         .create()
         .unwrap();
-        let rejected = pub_sub!(
-            node.service_builder(&ServiceName::new(&rejected_frames_service_name(rig)).unwrap())
-                .publish_subscribe::<RejectedFrameEvent>(),
-            REJECTED_FRAMES_SERVICE
+        let rejected = open_pub_sub::<RejectedFrameEvent, ()>(
+            node,
+            &rejected_frames_service_name(rig),
+            &REJECTED_FRAMES_SERVICE,
         )
+        .unwrap()
         .subscriber_builder()
         .buffer_size(REJECTED_FRAMES_SERVICE.subscriber_max_buffer_size)
         .create()
