@@ -237,6 +237,10 @@ pub struct PlannerClient {
     strategy: WaitStrategy,
     tuning: WaitTuning,
     arrivals: Arrivals,
+    /// The maps a [`PlannerClient::wait_pair`] that timed out held, waiting for their partner:
+    /// the next call (or any receive of that camera) starts from them, so a pair whose two maps
+    /// straddle a timeout is not lost.
+    pending: [Option<ReceivedMap>; 2],
     node: Node<ipc::Service>,
 }
 
@@ -323,6 +327,7 @@ impl PlannerClient {
             strategy: WaitStrategy::Block,
             tuning: WaitTuning::DEFAULT,
             arrivals: Arrivals::default(),
+            pending: [None, None],
             node,
         })
     }
@@ -405,14 +410,16 @@ impl PlannerClient {
     }
 
     /// Waits up to `timeout` for maps of both cameras with the same sequence number; `None`
-    /// when the time ran out. A map whose partner was dropped (latest wins) is skipped.
+    /// when the time ran out. A map whose partner was dropped (latest wins) is skipped; one
+    /// whose partner had not come when the time ran out is kept, and the next wait (of either
+    /// kind) starts from it.
     pub fn wait_pair(
         &mut self,
         timeout: Duration,
     ) -> Result<Option<LabelPair<'_>>, LabelPairWaitError> {
         let deadline = Instant::now().checked_add(timeout);
         let idle = self.start_idle();
-        let mut held: [Option<ReceivedMap>; 2] = [None, None];
+        let mut held = std::mem::take(&mut self.pending);
         loop {
             check_termination()?;
             let mut progressed = true;
@@ -451,14 +458,20 @@ impl PlannerClient {
                 [Some(_), Some(_)] | [None, _] => CameraId::Cam120,
                 [Some(_), None] => CameraId::Cam60,
             };
-            if !self.idle(&idle, &[missing], deadline)? {
-                return Ok(None);
+            let waited = self.idle(&idle, &[missing], deadline);
+            if !matches!(waited, Ok(true)) {
+                // Kept for the next call: the partner may be one publish away.
+                self.pending = held;
+                return waited.map(|_| None).map_err(Into::into);
             }
         }
     }
 
     /// Takes the newest map of `camera` from its subscriber and validates a copy of its header.
     fn receive(&mut self, camera: CameraId) -> Result<Option<ReceivedMap>, LabelMapWaitError> {
+        if let Some(pending) = self.pending[camera.index()].take() {
+            return Ok(Some(pending));
+        }
         let Some(sample) = self.subscribers[camera.index()]
             .receive()
             .map_err(|source| LabelMapWaitError::Receive { camera, source })?

@@ -194,6 +194,47 @@ fn waits_time_out_without_maps_and_on_unmatched_maps() {
     remove_leftovers(&prefix);
 }
 
+/// A `wait_pair` that times out between a pair's two maps keeps the first: the next call
+/// returns the pair (a planner polling with short timeouts lost such pairs before).
+#[test]
+fn a_pair_whose_maps_straddle_a_timeout_is_not_lost() {
+    let prefix = isolated_prefix("straddle");
+    {
+        let echo = Echo::new(&prefix, 64);
+        let mut planner = PlannerClient::new(&prefix, &rig()).unwrap();
+        echo.publish(CameraId::Cam120, 3, (2, 2), 7, |_| {});
+        assert!(
+            planner
+                .wait_pair(Duration::from_millis(30))
+                .unwrap()
+                .is_none()
+        );
+        echo.publish(CameraId::Cam60, 3, (2, 2), 8, |_| {});
+        let pair = planner
+            .wait_pair(Duration::from_secs(5))
+            .unwrap()
+            .expect("the pair whose CAM-120 map came before the timeout");
+        assert_eq!(pair.sequence(), 3);
+        assert_eq!(pair.cam120.labels(), [7; 4]);
+        assert_eq!(pair.cam60.labels(), [8; 4]);
+        drop(pair);
+        // A held map is also what a single-camera wait gets first.
+        echo.publish(CameraId::Cam60, 4, (2, 2), 9, |_| {});
+        assert!(
+            planner
+                .wait_pair(Duration::from_millis(30))
+                .unwrap()
+                .is_none()
+        );
+        let map = planner
+            .wait_label_map(CameraId::Cam60, Duration::from_secs(5))
+            .unwrap()
+            .expect("the held map");
+        assert_eq!((map.sequence(), map.labels()), (4, &[9u8; 4][..]));
+    }
+    remove_leftovers(&prefix);
+}
+
 #[test]
 fn malformed_label_maps_are_errors_not_panics() {
     let prefix = isolated_prefix("malformed");

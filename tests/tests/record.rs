@@ -80,15 +80,37 @@ fn record(prefix: &ShmPrefix, rig: &str, out: &Path, extra: &[&str]) -> Process 
     recorder
 }
 
-/// The planner's label hashes of pairs 1..=PAIRS, per camera.
+/// The planner's label hashes per camera of the pairs it reported up to the last one,
+/// `PAIRS`. A planner is a latest-wins subscriber: under load it may miss a pair the daemon
+/// served (the recorder, which polls every 2 ms, has them all), so the comparisons below take
+/// the pairs it got, which must include the last.
 fn planner_labels(planner: &Process) -> [BTreeMap<u64, String>; 2] {
     let mut labels: [BTreeMap<u64, String>; 2] = Default::default();
-    for sequence in 1..=PAIRS {
-        let pair = wait_for_pair(planner, |pair| pair.sequence == sequence);
-        labels[0].insert(sequence, pair.cam120);
-        labels[1].insert(sequence, pair.cam60);
+    loop {
+        let pair = wait_for_pair(planner, |pair| pair.sequence <= PAIRS);
+        labels[0].insert(pair.sequence, pair.cam120);
+        labels[1].insert(pair.sequence, pair.cam60);
+        if pair.sequence == PAIRS {
+            return labels;
+        }
     }
-    labels
+}
+
+/// Asserts that every map `planner` got is the recording's map of that pair.
+fn assert_subset(
+    planner: &[BTreeMap<u64, String>; 2],
+    recorded: &[BTreeMap<u64, String>; 2],
+    what: &str,
+) {
+    for camera in 0..2 {
+        for (sequence, hash) in &planner[camera] {
+            assert_eq!(
+                recorded[camera].get(sequence),
+                Some(hash),
+                "{what}: camera {camera}, pair {sequence}"
+            );
+        }
+    }
 }
 
 #[test]
@@ -176,10 +198,12 @@ fn a_recorded_drive_reads_back_in_python_and_replays_to_the_same_labels() {
             .unwrap();
         assert!(colors.iter().all(|c| c["encoding"] == "rgb8"));
     }
-    assert_eq!(
-        recorded_labels(&recording),
-        served,
-        "the recorded label maps differ from what the planner received"
+    let recorded = recorded_labels(&recording);
+    assert_eq!(recorded[0].len() as u64, PAIRS);
+    assert_subset(
+        &served,
+        &recorded,
+        "the recorded label maps differ from what the planner received",
     );
 
     // Replay it into a second daemon, recording its labels until Ctrl-C.
@@ -221,7 +245,11 @@ fn a_recorded_drive_reads_back_in_python_and_replays_to_the_same_labels() {
     );
     let replayed_recording = read_mcap(&replayed_drive);
     assert!(replayed_recording["topics"]["/cam120/image"].is_null());
-    assert_eq!(recorded_labels(&replayed_recording), served);
+    assert_eq!(
+        recorded_labels(&replayed_recording),
+        recorded,
+        "the labels recorded off the replay differ from the first recording's"
+    );
 
     daemon.process.signal("TERM");
     assert_eq!(daemon.process.wait_exit().code(), Some(0));

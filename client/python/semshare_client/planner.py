@@ -138,6 +138,8 @@ class Planner:
         self.wait = wait
         self.tuning = tuning or WaitTuning()
         self._pairs = ArrivalPeriod()
+        # Maps a timed-out wait_pair held for their partner: the next receive starts from them.
+        self._held: list[LabelMap | None] = [None, None]
         self._newest: list[int | None] = [None, None]
         self._node = create_node(prefix, "semshare-py-planner")
         self._subscribers = []
@@ -181,6 +183,10 @@ class Planner:
         Raises :class:`~semshare_client.proto.LabelMapInvalid` or :class:`LabelMapWrongCamera`
         for a malformed map (it is dropped).
         """
+        held = self._held[camera]
+        if held is not None:
+            self._held[camera] = None
+            return held
         sample = self._subscribers[camera].receive()
         if sample is None:
             return None
@@ -227,7 +233,8 @@ class Planner:
         """
         deadline = time.monotonic() + timeout_s
         idle = Idle(self.wait, self.tuning, time.monotonic_ns())
-        held: list[LabelMap | None] = [None, None]
+        held: list[LabelMap | None] = self._held
+        self._held = [None, None]
         while True:
             if sequence is not None:
                 self._raise_if_rejected(sequence)
@@ -254,6 +261,8 @@ class Planner:
             missing = CameraId.CAM120 if cam120 is None else CameraId.CAM60
             left = deadline - time.monotonic()
             if left <= 0:
+                # Kept for the next call: the partner may be one publish away.
+                self._held = held
                 return None
             action, block_ns = idle.step(time.monotonic_ns(), self._due_ns(missing))
             if action == "yield":
