@@ -93,3 +93,27 @@ pub(crate) fn create_waitset() -> Result<WaitSet<ipc::Service>, IpcSetupError> {
         .create::<ipc::Service>()
         .map_err(IpcSetupError::WaitSet)
 }
+
+/// A subscriber of `factory` (the service `name`) with the contract's buffer size.
+pub(crate) fn subscribe<Payload, UserHeader>(
+    factory: &iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        ipc::Service,
+        Payload,
+        UserHeader,
+    >,
+    name: &str,
+    settings: &semshare_proto::PubSubSettings,
+) -> Result<iceoryx2::port::subscriber::Subscriber<ipc::Service, Payload, UserHeader>, IpcSetupError>
+where
+    Payload: IceoryxSend + std::fmt::Debug + ?Sized,
+    UserHeader: std::fmt::Debug + ZeroCopySend,
+{
+    factory
+        .subscriber_builder()
+        .buffer_size(settings.subscriber_max_buffer_size)
+        .create()
+        .map_err(|source| IpcSetupError::Subscriber {
+            service: name.to_owned(),
+            source,
+        })
+}

@@ -17,7 +17,7 @@ use semshare_proto::{
     open_pub_sub_slice,
 };
 
-use crate::ipc::{IpcSetupError, create_node, create_waitset};
+use crate::ipc::{IpcSetupError, create_node, create_waitset, subscribe};
 use crate::signal::{TerminationSignal, termination_requested};
 
 /// The longest a wait sleeps between polls of the subscriber: a daemon that sends without
@@ -298,14 +298,8 @@ impl PlannerClient {
         let subscriber = |camera: CameraId| -> Result<_, IpcSetupError> {
             let name = labels_service_name(rig, camera);
             let settings = LABELS_SERVICE;
-            open_pub_sub_slice::<u8, LabelMapHeader>(&node, &name, &settings)?
-                .subscriber_builder()
-                .buffer_size(settings.subscriber_max_buffer_size)
-                .create()
-                .map_err(|source| IpcSetupError::Subscriber {
-                    service: name.clone(),
-                    source,
-                })
+            let service = open_pub_sub_slice::<u8, LabelMapHeader>(&node, &name, &settings)?;
+            subscribe(&service, &name, &settings)
         };
         let listener = |camera: CameraId| -> Result<_, IpcSetupError> {
             let name = labels_event_service_name(rig, camera);

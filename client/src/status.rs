@@ -14,7 +14,7 @@ use semshare_proto::{
     status_event_service_name, status_service_name,
 };
 
-use crate::ipc::{IpcSetupError, create_node};
+use crate::ipc::{IpcSetupError, create_node, subscribe};
 use crate::signal::{TerminationSignal, termination_requested};
 
 /// The longest a wait sleeps between polls when no event arrives.
@@ -80,27 +80,21 @@ impl StatusClient {
 
         let name = status_service_name(rig);
         let settings = HEARTBEAT_SERVICE;
-        let heartbeats = open_pub_sub::<StatusHeartbeat, ()>(&node, &name, &settings)
-            .map_err(IpcSetupError::from)?
-            .subscriber_builder()
-            .buffer_size(settings.subscriber_max_buffer_size)
-            .create()
-            .map_err(|source| IpcSetupError::Subscriber {
-                service: name.clone(),
-                source,
-            })?;
+        let heartbeats = subscribe(
+            &open_pub_sub::<StatusHeartbeat, ()>(&node, &name, &settings)
+                .map_err(IpcSetupError::from)?,
+            &name,
+            &settings,
+        )?;
 
         let name = rejected_frames_service_name(rig);
         let settings = REJECTED_FRAMES_SERVICE;
-        let rejections = open_pub_sub::<RejectedFrameEvent, ()>(&node, &name, &settings)
-            .map_err(IpcSetupError::from)?
-            .subscriber_builder()
-            .buffer_size(settings.subscriber_max_buffer_size)
-            .create()
-            .map_err(|source| IpcSetupError::Subscriber {
-                service: name.clone(),
-                source,
-            })?;
+        let rejections = subscribe(
+            &open_pub_sub::<RejectedFrameEvent, ()>(&node, &name, &settings)
+                .map_err(IpcSetupError::from)?,
+            &name,
+            &settings,
+        )?;
 
         let name = status_event_service_name(rig);
         let listener = open_event(&node, &name, &STATUS_EVENT)

@@ -9,7 +9,7 @@ use semshare_proto::{
     FRAMES_SERVICE, FramePairHeader, RigName, frames_service_name, open_pub_sub_slice,
 };
 
-use crate::ipc::{IpcSetupError, create_node};
+use crate::ipc::{IpcSetupError, create_node, subscribe};
 
 /// The frames service's spare subscriber slot (the contract has two: the daemon and one tap).
 ///
@@ -48,14 +48,8 @@ impl FrameTap {
         let node = create_node(prefix, "semshare-tap")?;
         let name = frames_service_name(rig);
         let settings = FRAMES_SERVICE;
-        let subscriber = open_pub_sub_slice::<u8, FramePairHeader>(&node, &name, &settings)?
-            .subscriber_builder()
-            .buffer_size(settings.subscriber_max_buffer_size)
-            .create()
-            .map_err(|source| IpcSetupError::Subscriber {
-                service: name.clone(),
-                source,
-            })?;
+        let service = open_pub_sub_slice::<u8, FramePairHeader>(&node, &name, &settings)?;
+        let subscriber = subscribe(&service, &name, &settings)?;
         Ok(FrameTap {
             subscriber,
             _node: node,

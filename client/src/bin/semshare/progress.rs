@@ -45,3 +45,14 @@ impl StatusLine {
         }
     }
 }
+
+/// `daemon: processed … dropped … rejected … failed …` of the latest heartbeat, for the
+/// sensor-side status lines (`publish`, `publish --mcap`).
+pub fn daemon_text(heartbeat: Option<&semshare_client::proto::StatusHeartbeat>) -> String {
+    heartbeat.map_or(String::from("daemon: no heartbeat"), |h| {
+        format!(
+            "daemon: processed {} dropped {} rejected {} failed {}",
+            h.frames_processed, h.frames_dropped_stale, h.frames_rejected, h.frames_failed
+        )
+    })
+}

@@ -57,12 +57,7 @@ pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Resu
         } else {
             0.0
         };
-        let daemon_text = daemon.map_or(String::from("daemon: no heartbeat"), |h| {
-            format!(
-                "daemon: processed {} dropped {} rejected {} failed {}",
-                h.frames_processed, h.frames_dropped_stale, h.frames_rejected, h.frames_failed
-            )
-        });
+        let daemon_text = crate::progress::daemon_text(daemon.as_ref());
         line.show(
             &format!(
                 "sent {sent} (seq {})  rate {:.1} Hz  undelivered {undelivered}  {daemon_text}",
