@@ -213,7 +213,9 @@ pub fn run(common: &Common, options: Options) -> Result<Ended> {
     Ok(ended)
 }
 
-/// The status line: what is in the file and what the recorder missed.
+/// The status line: what is in the file, the frame pairs the recorder missed (gaps in the
+/// sensor's sequence) and the gaps in each camera's label maps (pairs the daemon dropped as
+/// superseded, or maps the recorder missed).
 fn progress(
     elapsed: Duration,
     counts: &RecordingCounts,
@@ -233,7 +235,7 @@ fn progress(
             .iter()
             .map(|&camera| {
                 format!(
-                    "{camera} {} (missed {})",
+                    "{camera} {} (gaps {})",
                     counts.label_maps[camera.index()],
                     label_gaps[camera.index()].missed
                 )
