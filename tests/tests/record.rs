@@ -69,12 +69,16 @@ fn recorded_labels(recording: &serde_json::Value) -> [BTreeMap<u64, String>; 2] 
     })
 }
 
-fn record(prefix: &ShmPrefix, rig: &str, out: &Path, extra: &[&str]) -> Process {
+/// `semshare SUBCOMMAND --prefix P --rig R`, to which the caller adds the rest.
+fn semshare(subcommand: &str, prefix: &ShmPrefix, rig: &str) -> Command {
     let mut command = Command::new(semshare_bin());
+    command.args([subcommand, "--prefix", prefix.as_str(), "--rig", rig]);
     command
-        .args(["record", "--prefix", prefix.as_str(), "--rig", rig, "--out"])
-        .arg(out)
-        .args(extra);
+}
+
+fn record(prefix: &ShmPrefix, rig: &str, out: &Path, extra: &[&str]) -> Process {
+    let mut command = semshare("record", prefix, rig);
+    command.arg("--out").arg(out).args(extra);
     let recorder = Process::spawn("record", command);
     recorder.wait_for_log("recording the ");
     recorder
@@ -125,16 +129,9 @@ fn a_recorded_drive_reads_back_in_python_and_replays_to_the_same_labels() {
     let planner = start_planner(&prefix, rig);
     let count = PAIRS.to_string();
     let mut recorder = record(&prefix, rig, &drive, &["--count", &count]);
-    let mut command = Command::new(semshare_bin());
+    let mut command = semshare("publish", &prefix, rig);
     command
-        .args([
-            "publish",
-            "--prefix",
-            prefix.as_str(),
-            "--rig",
-            rig,
-            "--sim",
-        ])
+        .arg("--sim")
         .args(["--sim-size", &format!("{}x{}", CAM120.0, CAM120.1)])
         .args(["--sim-size60", &format!("{}x{}", CAM60.0, CAM60.1)])
         .args(["--sim-frames", &count, "--count", &count, "--rate", "5"]);
@@ -212,18 +209,8 @@ fn a_recorded_drive_reads_back_in_python_and_replays_to_the_same_labels() {
     let planner = start_planner(&prefix, rig);
     let replayed_drive = dir.join("replayed.mcap");
     let mut recorder = record(&prefix, rig, &replayed_drive, &["--labels"]);
-    let mut command = Command::new(semshare_bin());
-    command
-        .args([
-            "publish",
-            "--prefix",
-            prefix.as_str(),
-            "--rig",
-            rig,
-            "--mcap",
-        ])
-        .arg(&drive)
-        .args(["--rate", "5"]);
+    let mut command = semshare("publish", &prefix, rig);
+    command.arg("--mcap").arg(&drive).args(["--rate", "5"]);
     let mut replay = Process::spawn("replay", command);
     let replayed = planner_labels(&planner);
     assert!(
@@ -262,15 +249,8 @@ fn record_refuses_to_overwrite_and_replay_names_a_bad_file() {
     let existing = dir.join("existing.mcap");
     std::fs::write(&existing, b"keep me").unwrap();
     let prefix = ShmPrefix::new("rec_err");
-    let output = Command::new(semshare_bin())
-        .args([
-            "record",
-            "--prefix",
-            prefix.as_str(),
-            "--rig",
-            "rec",
-            "--out",
-        ])
+    let output = semshare("record", &prefix, "rec")
+        .arg("--out")
         .arg(&existing)
         .output()
         .unwrap();
@@ -279,15 +259,8 @@ fn record_refuses_to_overwrite_and_replay_names_a_bad_file() {
     assert!(stderr.contains("exists; give --force"), "{stderr}");
     assert_eq!(std::fs::read(&existing).unwrap(), b"keep me");
 
-    let output = Command::new(semshare_bin())
-        .args([
-            "publish",
-            "--prefix",
-            prefix.as_str(),
-            "--rig",
-            "rec",
-            "--mcap",
-        ])
+    let output = semshare("publish", &prefix, "rec")
+        .arg("--mcap")
         .arg(&existing)
         .output()
         .unwrap();
@@ -295,8 +268,7 @@ fn record_refuses_to_overwrite_and_replay_names_a_bad_file() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("not a readable MCAP file"), "{stderr}");
 
-    let output = Command::new(semshare_bin())
-        .args(["publish", "--prefix", prefix.as_str(), "--rig", "rec"])
+    let output = semshare("publish", &prefix, "rec")
         .args(["--pattern", "8x8", "--rate", "recorded", "--count", "1"])
         .output()
         .unwrap();

@@ -131,7 +131,10 @@ pub struct RecordingWriter<W: Write + Seek> {
     /// `[cam120 image, cam60 image, header]`, once the first pair is written.
     frame_channels: Option<[u16; 3]>,
     label_channels: [Option<LabelChannels>; 2],
+    /// The encoded message being written (reused: no allocation per image once grown).
     scratch: Vec<u8>,
+    /// The colour view being encoded (reused likewise).
+    colors: Vec<u8>,
     counts: RecordingCounts,
 }
 
@@ -153,7 +156,12 @@ fn class_table_json() -> String {
 }
 
 fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|byte| format!("{byte:02x}")).collect()
+    use std::fmt::Write as _;
+    let mut text = String::with_capacity(2 * bytes.len());
+    for byte in bytes {
+        let _ = write!(text, "{byte:02x}");
+    }
+    text
 }
 
 fn camera_json(frame: &CameraFrame) -> Value {
@@ -316,6 +324,7 @@ impl<W: Write + Seek> RecordingWriter<W> {
             frame_channels: None,
             label_channels: [None, None],
             scratch: Vec::new(),
+            colors: Vec::new(),
             counts: RecordingCounts::default(),
         })
     }
@@ -498,21 +507,22 @@ impl<W: Write + Seek> RecordingWriter<W> {
             data: labels,
         };
         self.image_message(channels.labels, sequence, publish, &mono)?;
-        let colors: Vec<u8> = labels
-            .iter()
-            .flat_map(|&label| {
-                CLASSES
-                    .get(usize::from(label))
-                    .map_or([0, 0, 0], |class| class.color())
-            })
-            .collect();
+        let mut colors = std::mem::take(&mut self.colors);
+        colors.clear();
+        colors.extend(labels.iter().flat_map(|&label| {
+            CLASSES
+                .get(usize::from(label))
+                .map_or([0, 0, 0], |class| class.color())
+        }));
         let color = RawImage {
             encoding: "rgb8",
             step: 3 * width,
             data: &colors,
             ..mono
         };
-        self.image_message(channels.color, sequence, publish, &color)?;
+        let result = self.image_message(channels.color, sequence, publish, &color);
+        self.colors = colors;
+        result?;
         self.counts.label_maps[camera.index()] += 1;
         Ok(())
     }

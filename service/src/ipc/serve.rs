@@ -137,7 +137,8 @@ impl FrameArrivals {
     }
 }
 
-/// Serves until the shutdown is requested and the pipeline is drained; `stages` are the first model's; a reload swaps others in.
+/// Serves until the shutdown is requested and the pipeline is drained. `stages` are the first
+/// model's; a reload swaps others in.
 pub fn serve(ctx: ServeContext<'_>, stages: ModelStages) -> Result<(), ServingError> {
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)

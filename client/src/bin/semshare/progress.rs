@@ -46,13 +46,35 @@ impl StatusLine {
     }
 }
 
-/// `daemon: processed … dropped … rejected … failed …` of the latest heartbeat, for the
-/// sensor-side status lines (`publish`, `publish --mcap`).
-pub fn daemon_text(heartbeat: Option<&semshare_client::proto::StatusHeartbeat>) -> String {
-    heartbeat.map_or(String::from("daemon: no heartbeat"), |h| {
-        format!(
-            "daemon: processed {} dropped {} rejected {} failed {}",
-            h.frames_processed, h.frames_dropped_stale, h.frames_rejected, h.frames_failed
-        )
-    })
+/// The daemon's counters for the sensor-side status lines (`publish`, `publish --mcap`): the
+/// latest heartbeat, when the status service can be opened.
+#[derive(Debug)]
+pub struct DaemonWatch {
+    status: Option<semshare_client::StatusClient>,
+    latest: Option<semshare_client::proto::StatusHeartbeat>,
+}
+
+impl DaemonWatch {
+    pub fn new(common: &crate::Common) -> DaemonWatch {
+        DaemonWatch {
+            status: semshare_client::StatusClient::new(&common.prefix, &common.rig).ok(),
+            latest: None,
+        }
+    }
+
+    /// `daemon: processed … dropped … rejected … failed …` of the newest heartbeat so far.
+    pub fn text(&mut self) -> String {
+        if let Some(status) = &self.status {
+            while let Ok(Some(heartbeat)) = status.try_heartbeat() {
+                self.latest = Some(heartbeat);
+            }
+        }
+        self.latest
+            .map_or(String::from("daemon: no heartbeat"), |h| {
+                format!(
+                    "daemon: processed {} dropped {} rejected {} failed {}",
+                    h.frames_processed, h.frames_dropped_stale, h.frames_rejected, h.frames_failed
+                )
+            })
+    }
 }

@@ -3,9 +3,9 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use semshare_client::{SensorClient, StatusClient, catch_termination_signals, sleep_until};
+use semshare_client::{SensorClient, catch_termination_signals, sleep_until};
 
-use crate::progress::StatusLine;
+use crate::progress::{DaemonWatch, StatusLine};
 use crate::source::FrameSource;
 use crate::{Common, Ended};
 
@@ -14,14 +14,13 @@ use crate::{Common, Ended};
 pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Result<Ended> {
     let mut sensor = SensorClient::new(&common.prefix, &common.rig, frames.geometry())
         .context("cannot open the frames service")?;
-    let status = StatusClient::new(&common.prefix, &common.rig).ok();
+    let mut daemon = DaemonWatch::new(common);
     // From here on SIGINT/SIGTERM end the run with its summary.
     catch_termination_signals();
     let period = Duration::from_secs_f64(1.0 / rate);
     let mut line = StatusLine::new();
     let start = Instant::now();
     let (mut sent, mut undelivered) = (0u64, 0u64);
-    let mut daemon = None;
     let mut ended = Ended::Complete;
     eprintln!(
         "publishing {} {} pairs to semshare/{}/frames at {rate} Hz{}",
@@ -46,18 +45,13 @@ pub fn run(common: &Common, frames: &FrameSource, rate: f64, count: u64) -> Resu
         if published.delivered_to == 0 {
             undelivered += 1;
         }
-        if let Some(status) = &status {
-            while let Ok(Some(heartbeat)) = status.try_heartbeat() {
-                daemon = Some(heartbeat);
-            }
-        }
         let elapsed = start.elapsed().as_secs_f64();
         let measured_rate = if sent > 1 && elapsed > 0.0 {
             (sent - 1) as f64 / elapsed
         } else {
             0.0
         };
-        let daemon_text = crate::progress::daemon_text(daemon.as_ref());
+        let daemon_text = daemon.text();
         line.show(
             &format!(
                 "sent {sent} (seq {})  rate {:.1} Hz  undelivered {undelivered}  {daemon_text}",

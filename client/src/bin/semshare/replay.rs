@@ -10,11 +10,10 @@ use anyhow::{Context, Result, bail};
 use semshare_client::proto::{CameraId, FramePairHeader, PixelFormat, monotonic_now_ns};
 use semshare_client::recording::{Recorded, RecordedPair, RecordingReader};
 use semshare_client::{
-    ImageGeometry, SensorClient, SensorGeometry, StatusClient, catch_termination_signals,
-    sleep_until,
+    ImageGeometry, SensorClient, SensorGeometry, catch_termination_signals, sleep_until,
 };
 
-use crate::progress::StatusLine;
+use crate::progress::{DaemonWatch, StatusLine};
 use crate::{Common, Ended, Rate};
 
 type Reader = RecordingReader<BufReader<File>>;
@@ -101,7 +100,7 @@ pub fn run(
     let geometry = geometry_of(&first.header);
     let mut sensor = SensorClient::new(&common.prefix, &common.rig, geometry)
         .context("cannot open the frames service")?;
-    let status = StatusClient::new(&common.prefix, &common.rig).ok();
+    let mut daemon = DaemonWatch::new(common);
     catch_termination_signals();
     let describe = |camera: CameraId| {
         let g = geometry.camera(camera);
@@ -128,7 +127,6 @@ pub fn run(
     let (mut sent, mut undelivered, mut passes) = (0u64, 0u64, 1u64);
     let mut pending = Some(first);
     let mut ended = Ended::Complete;
-    let mut daemon = None;
     while count == 0 || sent < count {
         let pair = match pending.take() {
             Some(pair) => pair,
@@ -183,12 +181,7 @@ pub fn run(
         if published.delivered_to == 0 {
             undelivered += 1;
         }
-        if let Some(status) = &status {
-            while let Ok(Some(heartbeat)) = status.try_heartbeat() {
-                daemon = Some(heartbeat);
-            }
-        }
-        let daemon_text = crate::progress::daemon_text(daemon.as_ref());
+        let daemon_text = daemon.text();
         line.show(
             &format!(
                 "sent {sent} (seq {}, pass {passes})  undelivered {undelivered}  {daemon_text}",
