@@ -6,12 +6,12 @@ use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use semshare_benches::values;
-use semshare_service::engine::kernels::Activation;
 use semshare_service::engine::kernels::conv::{
     Conv2dParams, Conv2dWeights, InputNormalization, conv2d, conv2d_from_image, conv2d_from_rgb8,
     conv2d_scratch_len,
 };
 use semshare_service::engine::kernels::gemm::{Epilogue, PackedB, gemm};
+use semshare_service::engine::kernels::{Activation, AlignedBuf};
 use semshare_service::engine::{CameraImage, Isa, PixelFormat, Shape};
 
 const THREADS: [usize; 2] = [1, 2];
@@ -39,10 +39,11 @@ fn bench_gemm(c: &mut Criterion) {
         (9120, 40, 120),
     ];
     for (m, k, n) in shapes {
-        let a = values(m * k, 1);
+        // Cache-line aligned, as the network's planned buffers are.
+        let a = AlignedBuf::from_slice(&values(m * k, 1));
         let b = PackedB::pack(k, n, &values(k * n, 2));
         let bias = values(n, 3);
-        let mut out = vec![0.0; m * n];
+        let mut out = AlignedBuf::zeros(m * n);
         let epilogue = Epilogue {
             bias: Some(&bias),
             activation: Activation::Hardswish,

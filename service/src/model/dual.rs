@@ -52,6 +52,7 @@ use std::fmt;
 
 use crate::engine::CameraImage;
 use crate::engine::Isa;
+use crate::engine::kernels::AlignedBuf;
 use crate::engine::kernels::resize::upsample_argmax;
 use crate::engine::tensor::Shape;
 use crate::engine::weights::{WeightFile, WeightLoadError};
@@ -344,24 +345,26 @@ impl DualModel {
         let stage_one = rig.homography_120_to_60(size120, size60)?;
         let (h, w) = (size60.1 as usize, size60.0 as usize);
         let own = match (self.mode, &self.tight) {
-            (DualMode::Baseline, _) => Cam60Features::Segmentation(self.seg.workspace(h, w)),
-            (_, Some((light, _))) => Cam60Features::Pyramid(light.workspace(h, w)),
-            (_, None) => Cam60Features::Light(
+            (DualMode::Baseline, _) => {
+                Cam60Features::Segmentation(Box::new(self.seg.workspace(h, w)))
+            }
+            (_, Some((light, _))) => Cam60Features::Pyramid(Box::new(light.workspace(h, w))),
+            (_, None) => Cam60Features::Light(Box::new(
                 self.seg
                     .backbone()
                     .workspace(h, w)
                     .expect("every layer is padded, so any non-empty input has outputs"),
-            ),
+            )),
         };
         let flow = self.pwc.as_ref().map(|(net, scale)| {
             let (nh, nw) = Self::pwc_input_size(*scale, size60);
             let level = net.config().finest_level;
             let grid_shape = Shape::new(nh >> level, nw >> level, 2);
             PwcStage {
-                net60: vec![0.0; nh * nw * 3],
-                warped120: vec![0.0; nh * nw * 3],
+                net60: AlignedBuf::zeros(nh * nw * 3),
+                warped120: AlignedBuf::zeros(nh * nw * 3),
                 network: net.workspace(nh, nw),
-                grid_flow: vec![0.0; grid_shape.len()],
+                grid_flow: AlignedBuf::zeros(grid_shape.len()),
                 grid_shape,
             }
         });
@@ -401,15 +404,15 @@ impl DualModel {
         let sharing = self.ffm.as_ref().map(|ffm| SharingBuffers {
             map60: Correspondence::new(logits60_shape.h, logits60_shape.w),
             map120: Correspondence::new(logits120_shape.h, logits120_shape.w),
-            shared60: vec![0.0; logits60_shape.len()],
-            shared120: vec![0.0; logits120_shape.len()],
+            shared60: AlignedBuf::zeros(logits60_shape.len()),
+            shared120: AlignedBuf::zeros(logits120_shape.len()),
             ffm60: ffm.ffm60.workspace(logits60_shape.h, logits60_shape.w),
             ffm120: ffm.ffm120.workspace(logits120_shape.h, logits120_shape.w),
         });
         Ok(JoinWorkspace {
             stage_one,
-            logits60: vec![0.0; logits60_shape.len()],
-            logits120: vec![0.0; logits120_shape.len()],
+            logits60: AlignedBuf::zeros(logits60_shape.len()),
+            logits120: AlignedBuf::zeros(logits120_shape.len()),
             logits60_shape,
             logits120_shape,
             sharing,
@@ -683,23 +686,23 @@ impl Cam120Workspace {
 #[derive(Debug)]
 enum Cam60Features {
     /// Baseline: the whole segmentation network.
-    Segmentation(SegmentationWorkspace),
+    Segmentation(Box<SegmentationWorkspace>),
     /// Loosely coupled: the backbone to 1/8.
-    Light(BackboneWorkspace),
+    Light(Box<BackboneWorkspace>),
     /// Tightly coupled: the `light.` pyramid.
-    Pyramid(PyramidWorkspace),
+    Pyramid(Box<PyramidWorkspace>),
 }
 
 /// Stage I and the loosely coupled PWC-Net.
 #[derive(Debug)]
 struct PwcStage {
     /// CAM-60 on the network's grid, RGB in `[0, 1]`.
-    net60: Vec<f32>,
+    net60: AlignedBuf,
     /// CAM-120 warped into CAM-60's view on the same grid.
-    warped120: Vec<f32>,
+    warped120: AlignedBuf,
     network: PwcWorkspace,
     /// The network's flow × 20 / 2^L: on its finest grid, in that grid's pixels.
-    grid_flow: Vec<f32>,
+    grid_flow: AlignedBuf,
     grid_shape: Shape,
 }
 
@@ -739,8 +742,8 @@ impl Cam60Workspace {
 struct SharingBuffers {
     map60: Correspondence,
     map120: Correspondence,
-    shared60: Vec<f32>,
-    shared120: Vec<f32>,
+    shared60: AlignedBuf,
+    shared120: AlignedBuf,
     ffm60: FusionWorkspace,
     ffm120: FusionWorkspace,
 }
@@ -750,8 +753,8 @@ struct SharingBuffers {
 #[derive(Debug)]
 pub struct JoinWorkspace {
     stage_one: StageOneHomography,
-    logits60: Vec<f32>,
-    logits120: Vec<f32>,
+    logits60: AlignedBuf,
+    logits120: AlignedBuf,
     logits60_shape: Shape,
     logits120_shape: Shape,
     sharing: Option<SharingBuffers>,

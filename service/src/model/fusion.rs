@@ -17,10 +17,10 @@ use std::fmt;
 use std::str::FromStr;
 
 use crate::engine::Isa;
-use crate::engine::kernels::Activation;
 use crate::engine::kernels::conv::{Conv2dParams, Conv2dWeights, conv2d};
 use crate::engine::kernels::elementwise::{activation_in_place, add_in_place, copy_into_channels};
 use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm};
+use crate::engine::kernels::{Activation, AlignedBuf};
 use crate::engine::tensor::Shape;
 use crate::engine::weights::{WeightLoadError, Weights};
 use crate::model::layers::{FoldedBatchNorm, PointwiseConvBn};
@@ -172,9 +172,9 @@ pub struct FeatureFusion {
 pub struct FusionWorkspace {
     height: usize,
     width: usize,
-    concat: Vec<f32>,
-    hidden_a: Vec<f32>,
-    hidden_b: Vec<f32>,
+    concat: AlignedBuf,
+    hidden_a: AlignedBuf,
+    hidden_b: AlignedBuf,
 }
 
 /// Hidden width of a module, read off its first hidden weight.
@@ -300,9 +300,9 @@ impl FeatureFusion {
         FusionWorkspace {
             height,
             width,
-            concat: vec![0.0; concat],
-            hidden_a: vec![0.0; a],
-            hidden_b: vec![0.0; b],
+            concat: AlignedBuf::zeros(concat),
+            hidden_a: AlignedBuf::zeros(a),
+            hidden_b: AlignedBuf::zeros(b),
         }
     }
 

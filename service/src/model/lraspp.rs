@@ -10,11 +10,11 @@
 
 use std::fmt;
 
-use crate::engine::kernels::Activation;
 use crate::engine::kernels::elementwise::scale_channels;
 use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm};
 use crate::engine::kernels::pool::global_avg_pool;
 use crate::engine::kernels::resize::{resize_bilinear, upsample_argmax};
+use crate::engine::kernels::{Activation, AlignedBuf};
 use crate::engine::weights::{WeightFile, WeightLoadError, Weights};
 use crate::engine::{CameraImage, Isa, Shape};
 
@@ -46,10 +46,10 @@ pub struct SegmentationWorkspace {
     backbone: BackboneWorkspace,
     pooled: Vec<f32>,
     attention: Vec<f32>,
-    head_high: Vec<f32>,
-    head_upsampled: Vec<f32>,
-    low_logits: Vec<f32>,
-    logits: Vec<f32>,
+    head_high: AlignedBuf,
+    head_upsampled: AlignedBuf,
+    low_logits: AlignedBuf,
+    logits: AlignedBuf,
     high_shape: Shape,
     logits_shape: Shape,
 }
@@ -201,10 +201,10 @@ impl LrasppMobileNetV3 {
         SegmentationWorkspace {
             pooled: vec![0.0; LAST_CHANNELS],
             attention: vec![0.0; INTER_CHANNELS],
-            head_high: vec![0.0; high_shape.pixels() * INTER_CHANNELS],
-            head_upsampled: vec![0.0; low_shape.pixels() * INTER_CHANNELS],
-            low_logits: vec![0.0; logits_shape.len()],
-            logits: vec![0.0; logits_shape.len()],
+            head_high: AlignedBuf::zeros(high_shape.pixels() * INTER_CHANNELS),
+            head_upsampled: AlignedBuf::zeros(low_shape.pixels() * INTER_CHANNELS),
+            low_logits: AlignedBuf::zeros(logits_shape.len()),
+            logits: AlignedBuf::zeros(logits_shape.len()),
             high_shape: high_shape.with_channels(INTER_CHANNELS),
             logits_shape,
             backbone,

@@ -15,6 +15,7 @@
 //! stays in cache; all three compute the same bits.
 
 use crate::engine::kernels::Activation;
+use crate::engine::kernels::AlignedBuf;
 use crate::engine::kernels::conv::Conv2dParams;
 use crate::engine::kernels::depthwise::{ChannelSums, DepthwiseParams, input_rows};
 use crate::engine::kernels::gemm::PackedB;
@@ -196,9 +197,9 @@ pub struct BackboneWorkspace {
     height: usize,
     width: usize,
     /// Output of `features.i` and its shape, for i in 0..=16.
-    features: Vec<(Vec<f32>, Shape)>,
-    expanded: Vec<f32>,
-    depthwise: Vec<f32>,
+    features: Vec<(AlignedBuf, Shape)>,
+    expanded: AlignedBuf,
+    depthwise: AlignedBuf,
     sums: Vec<f32>,
     hidden: Vec<f32>,
     scales: Vec<f32>,
@@ -300,9 +301,9 @@ enum Banding {
 #[derive(Debug)]
 struct ChunkScratch {
     /// Expanded input rows of the current band (depthwise input).
-    window: Vec<f32>,
+    window: AlignedBuf,
     /// Depthwise output rows of the current band (blocks without squeeze-excitation).
-    depthwise: Vec<f32>,
+    depthwise: AlignedBuf,
 }
 
 /// The most chunks a banded block's output rows are split into (two per thread, at most this).
@@ -433,7 +434,7 @@ impl MobileNetV3Large {
     ) -> Option<BackboneWorkspace> {
         let mut features = Vec::with_capacity(LAST_FEATURE + 1);
         let mut shape = self.stem.output_shape(height, width)?;
-        features.push((vec![0.0; shape.len()], shape));
+        features.push((AlignedBuf::zeros(shape.len()), shape));
         let (mut expanded_len, mut depthwise_len, mut widest) = (0, 0, 0);
         let mut scaled_project = Vec::with_capacity(self.blocks.len());
         let mut banded = Vec::with_capacity(self.blocks.len());
@@ -478,16 +479,16 @@ impl MobileNetV3Large {
                     .map(|_| block.project.weights().clone()),
             );
             shape = dw_shape.with_channels(block.project.out_channels());
-            features.push((vec![0.0; shape.len()], shape));
+            features.push((AlignedBuf::zeros(shape.len()), shape));
         }
         shape = shape.with_channels(self.last.out_channels());
-        features.push((vec![0.0; shape.len()], shape));
+        features.push((AlignedBuf::zeros(shape.len()), shape));
         Some(BackboneWorkspace {
             height,
             width,
             features,
-            expanded: vec![0.0; expanded_len],
-            depthwise: vec![0.0; depthwise_len],
+            expanded: AlignedBuf::zeros(expanded_len),
+            depthwise: AlignedBuf::zeros(depthwise_len),
             sums: vec![0.0; widest],
             hidden: vec![0.0; widest],
             scales: vec![0.0; widest],
@@ -495,8 +496,8 @@ impl MobileNetV3Large {
             chunks: if banded.iter().any(Option::is_some) || sliced.iter().any(Option::is_some) {
                 (0..MAX_CHUNKS)
                     .map(|_| ChunkScratch {
-                        window: vec![0.0; window_len],
-                        depthwise: vec![0.0; band_dw_len],
+                        window: AlignedBuf::zeros(window_len),
+                        depthwise: AlignedBuf::zeros(band_dw_len),
                     })
                     .collect()
             } else {
@@ -606,7 +607,7 @@ impl MobileNetV3Large {
             }
         };
         drop(dw_span);
-        let residual = block.residual.then_some(input.as_slice());
+        let residual = block.residual.then_some(&input[..]);
         let _span = tracing::trace_span!("project").entered();
         block.project.forward(
             isa,

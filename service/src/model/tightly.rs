@@ -21,11 +21,11 @@
 //! The CAM-60 thread runs the pyramid while the CAM-120 thread runs the segmentation network;
 //! everything that needs both (the warps, the decoders) runs in the join.
 
-use crate::engine::kernels::Activation;
 use crate::engine::kernels::conv::InputNormalization;
 use crate::engine::kernels::correlation::{CostVolumeOut, cost_volume, cost_volume_channels};
 use crate::engine::kernels::elementwise::copy_into_channels;
 use crate::engine::kernels::warp::backward_warp;
+use crate::engine::kernels::{Activation, AlignedBuf};
 use crate::engine::weights::{WeightLoadError, Weights};
 use crate::engine::{CameraImage, Isa, Shape};
 use crate::model::mobilenet_v3::BackboneWorkspace;
@@ -59,8 +59,8 @@ pub struct LightPyramid {
 #[derive(Debug)]
 pub struct PyramidWorkspace {
     /// Level `l` at index `l − 1`, with its shape.
-    levels: [(Vec<f32>, Shape); 4],
-    scratch: Vec<f32>,
+    levels: [(AlignedBuf, Shape); 4],
+    scratch: AlignedBuf,
 }
 
 impl PyramidWorkspace {
@@ -94,12 +94,12 @@ impl LightPyramid {
         let mut shape = Shape::new(height, width, 3);
         let levels = std::array::from_fn(|i| {
             shape = self.levels[i][1].output_shape(self.levels[i][0].output_shape(shape));
-            (vec![0.0; shape.len()], shape)
+            (AlignedBuf::zeros(shape.len()), shape)
         });
         let scratch = levels.iter().map(|(v, _)| v.len()).max().unwrap_or(0);
         PyramidWorkspace {
             levels,
-            scratch: vec![0.0; scratch],
+            scratch: AlignedBuf::zeros(scratch),
         }
     }
 
@@ -203,7 +203,7 @@ impl TightFlow {
         stage_one: StageOneHomography,
     ) -> TightJoinWorkspace {
         let shapes: [Shape; 3] = std::array::from_fn(|i| pyramid.level(i + FINEST_LEVEL).1);
-        let warped = std::array::from_fn(|i| vec![0.0; shapes[i].len()]);
+        let warped = std::array::from_fn(|i| AlignedBuf::zeros(shapes[i].len()));
         let maps = std::array::from_fn(|i| Correspondence::new(shapes[i].h, shapes[i].w));
         let seg_shapes = std::array::from_fn(|i| backbone120.feature(SEG_FEATURES[i]).1);
         let max = |f: &dyn Fn(usize, Shape) -> usize| {
@@ -224,14 +224,14 @@ impl TightFlow {
             seg_shapes,
             maps,
             warped,
-            target: vec![0.0; max(&|_, s| s.len())],
-            x: vec![0.0; x_len],
-            chain: [vec![0.0; chain_len], vec![0.0; chain_len]],
-            flow: vec![0.0; 2 * pixels],
-            up_full: [vec![0.0; 8 * pixels], vec![0.0; 8 * pixels]],
-            up_flow: vec![0.0; 2 * pixels],
-            up_feat: vec![0.0; 2 * pixels],
-            grid_flow: vec![0.0; finest.h * finest.w * 2],
+            target: AlignedBuf::zeros(max(&|_, s| s.len())),
+            x: AlignedBuf::zeros(x_len),
+            chain: [AlignedBuf::zeros(chain_len), AlignedBuf::zeros(chain_len)],
+            flow: AlignedBuf::zeros(2 * pixels),
+            up_full: [AlignedBuf::zeros(8 * pixels), AlignedBuf::zeros(8 * pixels)],
+            up_flow: AlignedBuf::zeros(2 * pixels),
+            up_feat: AlignedBuf::zeros(2 * pixels),
+            grid_flow: AlignedBuf::zeros(finest.h * finest.w * 2),
             grid_shape: finest.with_channels(2),
         }
     }
@@ -372,17 +372,17 @@ pub struct TightJoinWorkspace {
     seg_shapes: [Shape; 3],
     maps: [Correspondence; 3],
     /// The CAM-120 features on CAM-60's grids, levels 2, 3, 4.
-    warped: [Vec<f32>; 3],
+    warped: [AlignedBuf; 3],
     /// `warped` backward-warped by the upsampled flow.
-    target: Vec<f32>,
-    x: Vec<f32>,
-    chain: [Vec<f32>; 2],
-    flow: Vec<f32>,
+    target: AlignedBuf,
+    x: AlignedBuf,
+    chain: [AlignedBuf; 2],
+    flow: AlignedBuf,
     /// The coarser level's upsampled flow and features (2h × 2w).
-    up_full: [Vec<f32>; 2],
-    up_flow: Vec<f32>,
-    up_feat: Vec<f32>,
-    grid_flow: Vec<f32>,
+    up_full: [AlignedBuf; 2],
+    up_flow: AlignedBuf,
+    up_feat: AlignedBuf,
+    grid_flow: AlignedBuf,
     grid_shape: Shape,
 }
 

@@ -747,13 +747,24 @@ mod avx2 {
             };
             for panel in 0..b.panels {
                 let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
-                // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`.
-                unsafe { row_tiles!(band, 6, 4, tile, 1, b, &band, panel, cols) }
+                // An `A` of several taps (the column blocks of a sliced projection: 30 runs of
+                // 32 values per row, 285 KiB apart) defeats the hardware prefetcher, which
+                // stops at every run: the first panel, which brings `A` into L2, asks for the
+                // next tile's runs itself (2280 × 960 × 160 in 30 blocks: 9.8 → 8.6 ms, Zen 3).
+                // (A convolution's taps are neighbouring pixels, which the prefetcher follows.)
+                let prefetch_a = panel == 0
+                    && job.window.taps_x > 1
+                    && job.window.a_step_x.unsigned_abs() >= PAGE_FLOATS;
+                // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`; prefetches
+                // only form addresses, they never fault.
+                unsafe { row_tiles!(band, 6, 4, tile, 1, b, &band, panel, cols, prefetch_a) }
             }
             r += rows;
         }
     }
 
+    /// `f32` in a 4 KiB page: taps whose `A` runs are farther apart are prefetched by hand.
+    const PAGE_FLOATS: usize = 1024;
     /// Reductions up to this length take [`BAND_ROWS`] bands of rows across all panels.
     const SHORT_REDUCTION: usize = 64;
     /// Rows of a band: a multiple of the 6-row tile, its C rows (`n` ≤ a few hundred values)
@@ -806,6 +817,7 @@ mod avx2 {
         job: &RowBlock,
         panel: usize,
         cols: usize,
+        prefetch_a: bool,
         row0: usize,
         rows: usize,
     ) {
@@ -846,6 +858,16 @@ mod avx2 {
                 for tx in 0..w.taps_x {
                     let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
                     let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
+                    if prefetch_a && !PARTIAL {
+                        for r in 0..MR {
+                            let next = a_tap.wrapping_add((MR + r) * job.lda);
+                            let mut p = 0;
+                            while p < job.k {
+                                _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(p).cast());
+                                p += 16;
+                            }
+                        }
+                    }
                     for p in 0..job.k {
                         let b_row: [[__m256; 2]; NV] = std::array::from_fn(|v| {
                             let row = b_tap.add(v * panel_stride + p * PANEL_WIDTH);

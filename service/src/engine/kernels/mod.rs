@@ -12,6 +12,7 @@
 //!   must compute; property tests compare them on every supported [`Isa`](crate::engine::Isa).
 
 pub mod activation;
+pub mod buffer;
 pub mod conv;
 pub mod correlation;
 pub mod deconv;
@@ -24,3 +25,4 @@ pub(crate) mod simd;
 pub mod warp;
 
 pub use activation::Activation;
+pub use buffer::AlignedBuf;

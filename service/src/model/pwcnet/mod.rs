@@ -24,7 +24,6 @@ pub use config::{
     network_size,
 };
 
-use crate::engine::kernels::Activation;
 use crate::engine::kernels::conv::{
     Conv2dParams, Conv2dWeights, InputNormalization, conv2d, conv2d_concat, conv2d_from_image,
 };
@@ -34,6 +33,7 @@ use crate::engine::kernels::deconv::{ConvTranspose2dWeights, conv_transpose_4x4_
 use crate::engine::kernels::elementwise::{add_in_place, copy_into_channels};
 use crate::engine::kernels::resize::resize_bilinear;
 use crate::engine::kernels::warp::backward_warp;
+use crate::engine::kernels::{Activation, AlignedBuf};
 use crate::engine::weights::{WeightFile, WeightLoadError, Weights};
 use crate::engine::{CameraImage, Isa, Rgb8Image, Shape};
 use crate::model::ModelLoadError;
@@ -224,8 +224,8 @@ impl FeaturePyramid {
         isa: Isa,
         image: &[f32],
         in_shape: Shape,
-        features: &mut [Vec<f32>; 6],
-        scratch: &mut [Vec<f32>; 2],
+        features: &mut [AlignedBuf; 6],
+        scratch: &mut [AlignedBuf; 2],
     ) {
         let mut shape = in_shape;
         for (level, convs) in self.levels.iter().enumerate() {
@@ -405,18 +405,18 @@ pub struct PwcWorkspace {
     height: usize,
     width: usize,
     /// Per image, level `l` features at index `l − 1`.
-    features: [[Vec<f32>; 6]; 2],
-    pyramid_scratch: [Vec<f32>; 2],
+    features: [[AlignedBuf; 6]; 2],
+    pyramid_scratch: [AlignedBuf; 2],
     /// The decoder input (dense: the whole concatenation).
-    x: Vec<f32>,
+    x: AlignedBuf,
     /// Chain decoders' conv outputs, alternately.
-    chain: [Vec<f32>; 2],
-    warped: Vec<f32>,
-    flow: Vec<f32>,
-    up_flow: Vec<f32>,
-    up_feat: Vec<f32>,
-    context: [Vec<f32>; 2],
-    context_flow: Vec<f32>,
+    chain: [AlignedBuf; 2],
+    warped: AlignedBuf,
+    flow: AlignedBuf,
+    up_flow: AlignedBuf,
+    up_feat: AlignedBuf,
+    context: [AlignedBuf; 2],
+    context_flow: AlignedBuf,
 }
 
 impl PwcWorkspace {
@@ -433,13 +433,13 @@ pub struct FlowWorkspace {
     height: usize,
     width: usize,
     /// One image in `[0, 1]`, BGR, at its own size.
-    image: Vec<f32>,
+    image: AlignedBuf,
     /// The two network inputs.
-    inputs: [Vec<f32>; 2],
+    inputs: [AlignedBuf; 2],
     /// The flow at the network input size.
-    upsampled: Vec<f32>,
+    upsampled: AlignedBuf,
     /// The result: `height × width × (u, v)` in pixels.
-    flow: Vec<f32>,
+    flow: AlignedBuf,
     network: PwcWorkspace,
 }
 
@@ -528,7 +528,7 @@ impl PwcNet {
         let cfg = &self.config;
         let at = |level: usize, channels: usize| Self::level_shape(height, width, level, channels);
         let features = std::array::from_fn(|_| {
-            std::array::from_fn(|i| vec![0.0; at(i + 1, cfg.pyramid_channels[i]).len()])
+            std::array::from_fn(|i| AlignedBuf::zeros(at(i + 1, cfg.pyramid_channels[i]).len()))
         });
         let scratch_len = (1..=COARSEST_LEVEL)
             .map(|l| at(l, cfg.pyramid_channels[l - 1]).len())
@@ -564,15 +564,21 @@ impl PwcNet {
             height,
             width,
             features,
-            pyramid_scratch: [vec![0.0; scratch_len], vec![0.0; scratch_len]],
-            x: vec![0.0; x_len],
-            chain: [vec![0.0; chain_len], vec![0.0; chain_len]],
-            warped: vec![0.0; warped_len],
-            flow: vec![0.0; flow_len],
-            up_flow: vec![0.0; flow_len],
-            up_feat: vec![0.0; flow_len],
-            context: [vec![0.0; context_len], vec![0.0; context_len]],
-            context_flow: vec![0.0; if cfg.context { flow_len } else { 0 }],
+            pyramid_scratch: [
+                AlignedBuf::zeros(scratch_len),
+                AlignedBuf::zeros(scratch_len),
+            ],
+            x: AlignedBuf::zeros(x_len),
+            chain: [AlignedBuf::zeros(chain_len), AlignedBuf::zeros(chain_len)],
+            warped: AlignedBuf::zeros(warped_len),
+            flow: AlignedBuf::zeros(flow_len),
+            up_flow: AlignedBuf::zeros(flow_len),
+            up_feat: AlignedBuf::zeros(flow_len),
+            context: [
+                AlignedBuf::zeros(context_len),
+                AlignedBuf::zeros(context_len),
+            ],
+            context_flow: AlignedBuf::zeros(if cfg.context { flow_len } else { 0 }),
         }
     }
 
@@ -677,8 +683,8 @@ impl PwcNet {
             } else {
                 let [a, b] = &mut ws.chain;
                 let mut shape = x_shape;
-                let mut src: &mut Vec<f32> = a;
-                let mut dst: &mut Vec<f32> = b;
+                let mut src: &mut AlignedBuf = a;
+                let mut dst: &mut AlignedBuf = b;
                 shape = decoder.convs[0].forward(isa, x, shape, src);
                 for conv in &decoder.convs[1..] {
                     shape = conv.forward(isa, &src[..shape.len()], shape, dst);
@@ -725,10 +731,13 @@ impl PwcNet {
         FlowWorkspace {
             height,
             width,
-            image: vec![0.0; height * width * 3],
-            inputs: [vec![0.0; nh * nw * 3], vec![0.0; nh * nw * 3]],
-            upsampled: vec![0.0; nh * nw * 2],
-            flow: vec![0.0; height * width * 2],
+            image: AlignedBuf::zeros(height * width * 3),
+            inputs: [
+                AlignedBuf::zeros(nh * nw * 3),
+                AlignedBuf::zeros(nh * nw * 3),
+            ],
+            upsampled: AlignedBuf::zeros(nh * nw * 2),
+            flow: AlignedBuf::zeros(height * width * 2),
             network: self.workspace(nh, nw),
         }
     }
