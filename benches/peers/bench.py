@@ -137,6 +137,23 @@ def ensure_engine(args: argparse.Namespace) -> Path:
     return binary
 
 
+def fma_peak(threads: list[int]) -> dict[str, dict]:
+    """The machine's FMA peak per thread count (`fma-peak`, built here when missing): what the
+    table's "share of the FMA peak" is a share of."""
+    binary = REPO / "target" / "release" / "fma-peak"
+    if not binary.exists():
+        cmd = ["cargo", "build", "--release", "-p", "semshare-benches", "--bin", "fma-peak"]
+        log(f"building the FMA peak probe: {' '.join(cmd)}")
+        subprocess.run(cmd, cwd=REPO, check=True)
+    peaks = {}
+    for t in threads:
+        run = subprocess.run([str(binary), "--threads", str(t), "--seconds", "1"],
+                             capture_output=True, text=True, check=True)
+        peaks[str(t)] = json.loads(run.stdout)
+        log(f"FMA peak, {t} thread(s): {peaks[str(t)]['gflops']:.1f} GFLOP/s ({peaks[str(t)]['isa']})")
+    return peaks
+
+
 # --------------------------------------------------------------------------- files
 
 
@@ -242,6 +259,7 @@ def main() -> None:
     if policy.wait:
         log(f"waiting for a quiet machine (others < {args.other_max} cores) ...")
         wait_quiet(args.other_max, args.wait_timeout_s, log)
+    result["fma_peak"] = fma_peak(args.threads)
 
     def save() -> None:
         result["loadavg_end"] = loadavg()
@@ -261,6 +279,7 @@ def main() -> None:
                               seg_key, ["image"], ["logits"], args.reexport)
             engine_args = ["--weights", str(seg_weights), "--image", str(png)]
             check_args = engine_args + ["--labels-out", str(work / f"labels_{w}x{h}.png")]
+            flops = nets.conv_flops(seg.eval(), (torch.from_numpy(feeds["image"]),))
         else:
             a = nets.test_image(h, w, 2)
             b = nets.shifted(a, 3)
@@ -274,12 +293,14 @@ def main() -> None:
                               ["a", "b"], ["flow"], args.reexport)
             engine_args = ["--model", "pwcnet", "--weights", str(pwc_weights), "--pair", *map(str, pngs)]
             check_args = engine_args + ["--flow-out", str(work / f"flow_{w}x{h}.flo")]
+            flops = nets.conv_flops(nets.FlowPipeline(pwc).eval(), tuple(torch.from_numpy(v) for v in feeds.values()))
         log(f"  ONNX: {onnx.name} ({how})")
         engine.run(check_args, max(args.threads), 0, None)  # outputs for the agreement check
 
         peer_out = None
         for threads in args.threads:
-            row = {"network": network, "input": f"{w}x{h}", "threads": threads, "rounds": []}
+            row = {"network": network, "input": f"{w}x{h}", "threads": threads, "rounds": [],
+                   "conv_gflop": round(flops / 1e9, 3)}
             for r in range(max(1, args.rounds)):
                 tag = f" t={threads}" + (f" round {r + 1}/{args.rounds}" if args.rounds > 1 else "")
                 blocks = {}

@@ -145,3 +145,32 @@ def export_onnx(model: torch.nn.Module, inputs: tuple[torch.Tensor, ...], path: 
             errors.append(f"dynamo={dynamo}: {type(err).__name__}: {str(err)[:300]}")
             log(f"  ONNX export failed ({errors[-1]})")
     raise RuntimeError("; ".join(errors))
+
+
+def conv_flops(model: torch.nn.Module, inputs: tuple[torch.Tensor, ...]) -> int:
+    """FLOPs (2 per multiply-add) of one forward pass through every `Conv2d`, `ConvTranspose2d`
+    and `Linear` of `model` on `inputs`: the GEMM-shaped work, which is nearly all of LR-ASPP.
+    PWC-Net's cost volume, warps and resizes are not counted (a few percent of its work)."""
+    total = 0
+
+    def hook(module: torch.nn.Module, args: tuple, out: torch.Tensor) -> None:
+        nonlocal total
+        if isinstance(module, torch.nn.Conv2d):
+            per_output = module.in_channels // module.groups * module.kernel_size[0] * module.kernel_size[1]
+            total += 2 * out.numel() * per_output
+        elif isinstance(module, torch.nn.ConvTranspose2d):
+            x = args[0]
+            per_input = module.out_channels // module.groups * module.kernel_size[0] * module.kernel_size[1]
+            total += 2 * x.numel() * per_input
+        elif isinstance(module, torch.nn.Linear):
+            total += 2 * out.numel() * module.in_features
+
+    kinds = (torch.nn.Conv2d, torch.nn.ConvTranspose2d, torch.nn.Linear)
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, kinds)]
+    try:
+        with torch.no_grad():
+            model(*inputs)
+    finally:
+        for h in handles:
+            h.remove()
+    return total

@@ -74,6 +74,11 @@ def markdown(result: dict) -> str:
         "- semshare runs `semshared infer` from the u8 PNG (LR-ASPP: normalising stem, network, fused "
         "upsample + argmax to u8 labels; PWC-Net: ptlflow's pipeline to flow in pixels); the peers run "
         "the exported network from the already normalised f32 tensor to full-resolution logits / flow",
+        *([f"- FMA peak (`fma-peak`, register-only FMA chains, {next(iter(peaks.values()))['isa']}): "
+           + ", ".join(f"{p['gflops']:.1f} GFLOP/s on {t} thread{'s' if t != '1' else ''}"
+                       for t, p in peaks.items())
+           + "; share of it = the network's convolution FLOPs (2 per multiply-add, counted by torch "
+           "hooks) per second over the peak"] if (peaks := result.get("fma_peak")) else []),
         "- others = cores used by other processes during the row's noisiest block; "
         + (f"a block above {st['other_max']:g} was re-run (up to {st['retries']} tries)"
            if st["wait_quiet"] else "**not waited for a quiet machine (--no-wait-quiet)**")
@@ -87,6 +92,9 @@ def markdown(result: dict) -> str:
     head += ["ONNX Runtime ms", "OpenVINO f32 ms"]
     if bf16:
         head.append("OpenVINO bf16 ms")
+    peaks = result.get("fma_peak", {})
+    if peaks:
+        head.append("share of the FMA peak: semshare / faster peer")
     head.append("semshare / faster peer")
     if avx2_beside:
         head.append("avx2 / faster peer")
@@ -103,6 +111,14 @@ def markdown(result: dict) -> str:
         cells += [_ms(b, "onnxruntime"), _ms(b, "openvino_f32")]
         if bf16:
             cells.append(_ms(b, "openvino_bf16"))
+        peak = peaks.get(str(row["threads"]))
+        if peaks:
+            if peak and row.get("conv_gflop"):
+                share = lambda ms: row["conv_gflop"] / (ms / 1e3) / peak["gflops"]  # noqa: E731
+                cells.append(f"{100 * share(b['semshare']['ms']):.0f} % / "
+                             f"{100 * share(b[row['faster_peer']]['ms']):.0f} %")
+            else:
+                cells.append("–")
         spread = row.get("ratio_rounds", [])
         cells.append(f"{row['ratio_semshare']:.2f} (vs {peer})"
                      + (f"; rounds {min(spread):.2f}–{max(spread):.2f}, median {_median(spread):.2f}"
