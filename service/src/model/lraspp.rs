@@ -10,7 +10,6 @@
 
 use std::fmt;
 
-use crate::engine::kernels::elementwise::scale_channels;
 use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm};
 use crate::engine::kernels::pool::global_avg_pool;
 use crate::engine::kernels::resize::{resize_bilinear, upsample_argmax};
@@ -47,8 +46,11 @@ pub struct SegmentationWorkspace {
     pooled: Vec<f32>,
     attention: Vec<f32>,
     head_high: AlignedBuf,
-    head_upsampled: AlignedBuf,
-    low_logits: AlignedBuf,
+    /// `high_classifier` with its input channels scaled by this frame's attention.
+    scaled_high_classifier: PackedB,
+    /// The high branch's logits at 1/16 and upsampled to 1/8.
+    high_logits: AlignedBuf,
+    high_logits_upsampled: AlignedBuf,
     logits: AlignedBuf,
     high_shape: Shape,
     logits_shape: Shape,
@@ -202,8 +204,9 @@ impl LrasppMobileNetV3 {
             pooled: vec![0.0; LAST_CHANNELS],
             attention: vec![0.0; INTER_CHANNELS],
             head_high: AlignedBuf::zeros(high_shape.pixels() * INTER_CHANNELS),
-            head_upsampled: AlignedBuf::zeros(low_shape.pixels() * INTER_CHANNELS),
-            low_logits: AlignedBuf::zeros(logits_shape.len()),
+            scaled_high_classifier: self.high_classifier.clone(),
+            high_logits: AlignedBuf::zeros(high_shape.pixels() * self.num_classes),
+            high_logits_upsampled: AlignedBuf::zeros(logits_shape.len()),
             logits: AlignedBuf::zeros(logits_shape.len()),
             high_shape: high_shape.with_channels(INTER_CHANNELS),
             logits_shape,
@@ -246,21 +249,41 @@ impl LrasppMobileNetV3 {
             let dot: f32 = row.iter().zip(&ws.pooled).map(|(w, x)| w * x).sum();
             *a = Activation::Sigmoid.apply(dot);
         }
-        scale_channels(isa, &mut ws.head_high, INTER_CHANNELS, &ws.attention);
-        let upsampled_shape = low_shape.with_channels(INTER_CHANNELS);
+        // torchvision: `high_classifier(upsample(cbr ⊙ attention)) + low_classifier(low)`. The
+        // attention scales the classifier's input channels and the bilinear upsample commutes
+        // with a 1×1 convolution (its weights sum to one), so the classes are computed at 1/16
+        // and only they are upsampled: 6 channels instead of 128 (the same function, rounded in
+        // another order).
+        ws.scaled_high_classifier
+            .assign_scaled_rows(&self.high_classifier, &ws.attention);
+        let n = self.num_classes;
+        let high_epilogue = Epilogue {
+            bias: Some(&self.high_bias),
+            activation: Activation::None,
+            residual: None,
+        };
+        gemm(
+            isa,
+            high_shape.pixels(),
+            &ws.head_high,
+            INTER_CHANNELS,
+            &ws.scaled_high_classifier,
+            &mut ws.high_logits,
+            n,
+            &high_epilogue,
+        );
         resize_bilinear(
             isa,
-            &ws.head_high,
-            ws.high_shape,
-            &mut ws.head_upsampled,
-            upsampled_shape,
+            &ws.high_logits,
+            ws.high_shape.with_channels(n),
+            &mut ws.high_logits_upsampled,
+            ws.logits_shape,
             false,
         );
-        let n = self.num_classes;
         let low_epilogue = Epilogue {
             bias: Some(&self.low_bias),
             activation: Activation::None,
-            residual: None,
+            residual: Some((&ws.high_logits_upsampled, n)),
         };
         gemm(
             isa,
@@ -268,24 +291,9 @@ impl LrasppMobileNetV3 {
             low,
             LOW_CHANNELS,
             &self.low_classifier,
-            &mut ws.low_logits,
-            n,
-            &low_epilogue,
-        );
-        let high_epilogue = Epilogue {
-            bias: Some(&self.high_bias),
-            activation: Activation::None,
-            residual: Some((&ws.low_logits, n)),
-        };
-        gemm(
-            isa,
-            low_shape.pixels(),
-            &ws.head_upsampled,
-            INTER_CHANNELS,
-            &self.high_classifier,
             &mut ws.logits,
             n,
-            &high_epilogue,
+            &low_epilogue,
         );
         Ok(())
     }
