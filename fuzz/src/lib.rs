@@ -7,7 +7,7 @@
 //! |---|---|---|
 //! | [`frame_pair`] | `FramePairHeader::from_bytes` + `validate`, then the engine's image view and colour-decoding stem on every kernel path, as the daemon's IPC thread and branches do | the header round-trips through its wire form; a validated image always gives an engine view; the stem's row loaders read every pixel as `CameraImage::rgb` defines it |
 //! | [`label_map`] | `LabelMapHeader::from_bytes` + `validate`, as `PlannerClient` reads a map | round-trip; a validated map's last pixel is inside the payload |
-//! | [`weights`] | `WeightFile::from_bytes` (safetensors, metadata) + `ServedModel::load`, as `semshared serve` loads `--weights` | a refusal has a message |
+//! | [`weights`] | `WeightFile::from_bytes` (safetensors, metadata) + `ServedModel::from_file`, as `semshared serve` loads `--weights` | a refusal has a message |
 //! | [`config`] | `ServeConfig::from_toml_str`, as `semshared serve --config` | an accepted config gives rig limits the validator accepts a frame of |
 //! | [`recording`] | `RecordingReader` (MCAP records, `foxglove.RawImage` protobuf, the JSON header messages), as `semshare publish --mcap` reads a drive | a frame pair's images have the lengths its validated header gives; a label map `width·height` bytes; a refusal names the message |
 //! | [`png`] | `image::decode_rgb_png` and `decode_gray_png`, as `semshared infer` / `eval` read images, label maps and masks | a decoded image holds `width·height·3` bytes and gives an engine view; a gray one `width·height` |
@@ -216,7 +216,7 @@ pub fn weights(data: &[u8]) -> Outcome {
     let _ = file.keys();
     // The file parsed: what follows is the model's own checks (a refusal is expected of the
     // small seeds, a load of a complete model file).
-    match ServedModel::load(&file) {
+    match ServedModel::from_file(&file) {
         Ok(model) => {
             let _ = model.mode();
         }

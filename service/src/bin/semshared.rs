@@ -14,9 +14,9 @@ use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Shape, Tensor};
 use semshare_service::flo::write_flo;
 use semshare_service::image::{RgbImage, read_rgb_png, write_label_png, write_overlay_png};
-use semshare_service::model::LrasppMobileNetV3;
 use semshare_service::model::dual::{DualModel, FlowKind};
 use semshare_service::model::pwcnet::{self, PwcNet};
+use semshare_service::model::{LrasppMobileNetV3, ServedModel};
 use semshare_service::pipeline::{self, DaemonExitCode, ReloadRequest, Shutdown};
 use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
 
@@ -259,7 +259,7 @@ fn infer(args: &InferArgs) -> Result<()> {
         .build()
         .context("cannot start the engine's threads")?;
     let file = WeightFile::open(&args.weights)?;
-    let is_dual = file.metadata().contains_key("semshare.mode");
+    let is_dual = ServedModel::is_dual_file(&file);
     match (args.model, is_dual) {
         (Some(InferModel::Pwcnet), _) => infer_flow(args, &file, isa, &pool),
         (Some(InferModel::Dual) | None, true) => infer_dual(args, &file, isa, &pool),

@@ -151,15 +151,58 @@ pub enum DualModelLoadError {
 /// A loaded dual-camera model.
 #[derive(Debug)]
 pub struct DualModel {
-    mode: DualMode,
-    flow: FlowKind,
+    /// The segmentation network (CAM-120's; in baseline, CAM-60's too).
     seg: LrasppMobileNetV3,
-    /// CAM-60's and CAM-120's fusion modules (none in baseline).
-    ffm: Option<Fusions>,
-    /// Loosely coupled with `flow = pwc`: the PWC-Net and its working scale.
-    pwc: Option<(PwcNet, f32)>,
-    /// Tightly coupled: the CAM-60 pyramid and the flow decoders.
-    tight: Option<(LightPyramid, TightFlow)>,
+    /// What the mode adds to it: each mode's parts and nothing else.
+    sharing: Sharing,
+}
+
+/// A dual model's parts beside the segmentation network, one variant per mode, so that a
+/// model with, say, a PWC-Net but no fusion modules cannot be represented.
+#[derive(Debug)]
+#[expect(
+    clippy::large_enum_variant,
+    reason = "one per loaded model, held by value: the variants are the parts of each mode"
+)]
+enum Sharing {
+    /// Each camera runs the segmentation network; nothing is shared.
+    Baseline,
+    /// CAM-60 runs the backbone to 1/8; stage I (the homography), with `pwc` the PWC-Net and
+    /// its working scale after it; both fusion modules.
+    Loosely {
+        ffm: Fusions,
+        pwc: Option<(PwcNet, f32)>,
+    },
+    /// CAM-60 runs the `light.` pyramid; the flow decoders on both cameras' features; both
+    /// fusion modules.
+    Tightly {
+        ffm: Fusions,
+        light: LightPyramid,
+        flow: TightFlow,
+    },
+}
+
+impl Sharing {
+    fn fusions(&self) -> Option<&Fusions> {
+        match self {
+            Sharing::Baseline => None,
+            Sharing::Loosely { ffm, .. } | Sharing::Tightly { ffm, .. } => Some(ffm),
+        }
+    }
+
+    fn pwc(&self) -> Option<&(PwcNet, f32)> {
+        match self {
+            Sharing::Loosely { pwc, .. } => pwc.as_ref(),
+            _ => None,
+        }
+    }
+
+    fn tight(&self) -> Option<(&LightPyramid, &TightFlow)> {
+        match self {
+            Sharing::Tightly { light, flow, .. } => Some((light, flow)),
+            _ => None,
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -213,12 +256,8 @@ impl DualModel {
         if mode == DualMode::Baseline {
             file.check_all_used()?;
             return Ok(DualModel {
-                mode,
-                flow: FlowKind::None,
                 seg,
-                ffm: None,
-                pwc: None,
-                tight: None,
+                sharing: Sharing::Baseline,
             });
         }
         let flow = match (mode, metadata(file, &meta, "semshare.flow")?) {
@@ -283,24 +322,30 @@ impl DualModel {
         let ffm60 = FeatureFusion::load(&root.pp("ffm60"), kind60, LIGHT_CHANNELS, classes)?;
         let ffm120 = FeatureFusion::load(&root.pp("ffm120"), kind120, classes, classes)?;
         file.check_all_used()?;
-        Ok(DualModel {
-            mode,
-            flow,
-            seg,
-            ffm: Some(Fusions { ffm60, ffm120 }),
-            pwc,
-            tight,
-        })
+        let ffm = Fusions { ffm60, ffm120 };
+        let sharing = match tight {
+            Some((light, flow)) => Sharing::Tightly { ffm, light, flow },
+            None => Sharing::Loosely { ffm, pwc },
+        };
+        Ok(DualModel { seg, sharing })
     }
 
     /// The sharing structure.
     pub fn mode(&self) -> DualMode {
-        self.mode
+        match self.sharing {
+            Sharing::Baseline => DualMode::Baseline,
+            Sharing::Loosely { .. } => DualMode::Loosely,
+            Sharing::Tightly { .. } => DualMode::Tightly,
+        }
     }
 
     /// What corrects the homography.
     pub fn flow(&self) -> FlowKind {
-        self.flow
+        match self.sharing {
+            Sharing::Baseline | Sharing::Loosely { pwc: None, .. } => FlowKind::None,
+            Sharing::Loosely { pwc: Some(_), .. } => FlowKind::Pwc,
+            Sharing::Tightly { .. } => FlowKind::Tight,
+        }
     }
 
     /// Number of classes.
@@ -310,8 +355,8 @@ impl DualModel {
 
     /// The fusion modules' types, CAM-60 then CAM-120 (`None` in baseline).
     pub fn ffm_kinds(&self) -> Option<(FfmKind, FfmKind)> {
-        self.ffm
-            .as_ref()
+        self.sharing
+            .fusions()
             .map(|ffm| (ffm.ffm60.kind(), ffm.ffm120.kind()))
     }
 
@@ -344,19 +389,19 @@ impl DualModel {
     ) -> Result<Cam60Workspace, RigGeometryError> {
         let stage_one = rig.homography_120_to_60(size120, size60)?;
         let (h, w) = (size60.1 as usize, size60.0 as usize);
-        let own = match (self.mode, &self.tight) {
-            (DualMode::Baseline, _) => {
-                Cam60Features::Segmentation(Box::new(self.seg.workspace(h, w)))
+        let own = match &self.sharing {
+            Sharing::Baseline => Cam60Features::Segmentation(Box::new(self.seg.workspace(h, w))),
+            Sharing::Tightly { light, .. } => {
+                Cam60Features::Pyramid(Box::new(light.workspace(h, w)))
             }
-            (_, Some((light, _))) => Cam60Features::Pyramid(Box::new(light.workspace(h, w))),
-            (_, None) => Cam60Features::Light(Box::new(
+            Sharing::Loosely { .. } => Cam60Features::Light(Box::new(
                 self.seg
                     .backbone()
                     .workspace(h, w)
                     .expect("every layer is padded, so any non-empty input has outputs"),
             )),
         };
-        let flow = self.pwc.as_ref().map(|(net, scale)| {
+        let flow = self.sharing.pwc().map(|(net, scale)| {
             let (nh, nw) = Self::pwc_input_size(*scale, size60);
             let level = net.config().finest_level;
             let grid_shape = Shape::new(nh >> level, nw >> level, 2);
@@ -395,13 +440,13 @@ impl DualModel {
             }
             Cam60Features::Pyramid(pyramid) => pyramid.level(LIGHT_LEVEL).1.with_channels(classes),
         };
-        let tight = match (&self.tight, &cam60.own) {
+        let tight = match (self.sharing.tight(), &cam60.own) {
             (Some((_, flow)), Cam60Features::Pyramid(pyramid)) => {
                 Some(flow.workspace(pyramid, seg120.backbone(), stage_one))
             }
             _ => None,
         };
-        let sharing = self.ffm.as_ref().map(|ffm| SharingBuffers {
+        let sharing = self.sharing.fusions().map(|ffm| SharingBuffers {
             map60: Correspondence::new(logits60_shape.h, logits60_shape.w),
             map120: Correspondence::new(logits120_shape.h, logits120_shape.w),
             shared60: AlignedBuf::zeros(logits60_shape.len()),
@@ -446,7 +491,7 @@ impl DualModel {
         cam60: impl Into<CameraImage<'b>>,
         ws: &mut DualWorkspace,
     ) {
-        let _span = tracing::trace_span!("dual_model", mode = self.mode.name()).entered();
+        let _span = tracing::trace_span!("dual_model", mode = self.mode().name()).entered();
         let cam120 = cam120.into();
         self.forward_cam120(isa, &cam120, &mut ws.cam120);
         self.forward_cam60(isa, &cam120, &cam60.into(), &mut ws.cam60);
@@ -493,13 +538,13 @@ impl DualModel {
             }
             Cam60Features::Pyramid(pyramid) => {
                 let (light, _) = self
-                    .tight
-                    .as_ref()
+                    .sharing
+                    .tight()
                     .expect("a pyramid workspace is planned for a tightly coupled model");
                 light.forward(isa, cam60, pyramid);
             }
         }
-        if let (Some((net, _)), Some(stage)) = (&self.pwc, &mut ws.flow) {
+        if let (Some((net, _)), Some(stage)) = (self.sharing.pwc(), &mut ws.flow) {
             let _span = tracing::trace_span!("stage_one_and_flow").entered();
             assert_eq!(
                 (cam120.width() as u32, cam120.height() as u32),
@@ -548,7 +593,7 @@ impl DualModel {
             tight,
             ..
         } = ws;
-        let (light, sharing, ffm) = match (&cam60.own, sharing, &self.ffm) {
+        let (light, sharing, ffm) = match (&cam60.own, sharing, self.sharing.fusions()) {
             (Cam60Features::Segmentation(seg), None, None) => {
                 fused120.copy_from_slice(logits120);
                 logits60.copy_from_slice(seg.logits().0);
@@ -562,7 +607,7 @@ impl DualModel {
             }
             _ => panic!("the CAM-60 and join workspaces were planned for another model"),
         };
-        let flow = match (&cam60.flow, &self.tight, &cam60.own, tight) {
+        let flow = match (&cam60.flow, self.sharing.tight(), &cam60.own, tight) {
             (Some(stage), _, _, _) => Some(FlowField {
                 data: &stage.grid_flow,
                 height: stage.grid_shape.h,

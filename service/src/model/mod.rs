@@ -8,6 +8,7 @@
 //! - [`sharing`]: the maps between the views (homography + flow) and the feature warp.
 //! - [`fusion`]: the three feature fusion modules.
 //! - [`dual`]: the dual-camera model that puts them together.
+//! - [`served`]: which of the two a weights file holds, checked against the class table.
 
 pub mod dual;
 pub mod fusion;
@@ -16,12 +17,14 @@ pub mod lraspp;
 pub mod mobilenet_v3;
 pub mod pwcnet;
 pub mod rig;
+pub mod served;
 pub mod sharing;
 pub mod tightly;
 
 pub use lraspp::{LrasppMobileNetV3, SegmentationWorkspace};
 pub use mobilenet_v3::{BackboneStage, MobileNetV3Large};
 pub use pwcnet::{PwcConfig, PwcNet};
+pub use served::{DUAL_MODE_KEY, ServedModel, ServedModelLoadError};
 
 use crate::engine::weights::WeightLoadError;
 

@@ -151,7 +151,7 @@ impl<'env> Generations<'env> {
         if id == serving_id {
             return Ok(ReloadOutcome::Unchanged);
         }
-        let model = ServedModel::load(&file).map_err(|err| err.to_string())?;
+        let model = ServedModel::from_file(&file).map_err(|err| err.to_string())?;
         drop(file);
         let (mode, dual) = (model.mode(), matches!(model, ServedModel::Dual(_)));
         if mode != serving_mode {

@@ -39,23 +39,24 @@ pub mod pools;
 use std::sync::Arc;
 
 use crossbeam_channel::{Receiver, Sender, bounded};
-use semshare_proto::{CLASS_TABLE_ID, CLASSES, CameraId, InferenceMode};
+use semshare_proto::CameraId;
 use sha2::{Digest, Sha256};
 
 use crate::config::{Schedule, ServeConfig};
 use crate::engine::Isa;
 use crate::engine::isa::IsaSelectError;
-use crate::engine::weights::{WeightFile, WeightLoadError};
+use crate::engine::weights::WeightLoadError;
 use crate::handoff::{
     BranchJob, BranchWorkspace, JoinInput, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm,
 };
 use crate::ipc::{self, DaemonNode, IpcOpenError, PairWaker, ServingError, WakerError};
 use crate::memory::{self, MemoryBudget, MemoryBudgetError, Planned};
 use crate::metrics::{Metrics, MetricsServer, MetricsServerError};
-use crate::model::dual::{DualMode, DualModel, DualModelLoadError};
+pub use crate::model::ServedModel;
+use crate::model::dual::DualModel;
 use crate::model::lraspp::SegmentError;
 use crate::model::rig::RigGeometryError;
-use crate::model::{LrasppMobileNetV3, ModelLoadError};
+use crate::model::{LrasppMobileNetV3, ServedModelLoadError};
 use generation::{Generations, ScopedReloader};
 use pools::{EnginePool, StagePools};
 
@@ -93,27 +94,9 @@ pub enum ServeError {
     /// The weights file cannot be read.
     #[error("cannot open weights: {0}")]
     WeightFile(#[from] WeightLoadError),
-    /// The weights do not build the segmentation network.
-    #[error("cannot load the segmentation network: {0}")]
-    Model(#[from] ModelLoadError),
-    /// The weights are a dual-camera model file that does not describe a model this build
-    /// runs (the error names the metadata key or tensor).
-    #[error("cannot load the dual-camera model: {0}")]
-    DualModel(#[from] DualModelLoadError),
-    /// The weights' class count is not that of the label maps' class table.
-    #[error(
-        "{path}: `{key}` gives {classes} classes, but label maps carry class table \
-         {CLASS_TABLE_ID} of {} classes",
-        CLASSES.len()
-    )]
-    ClassTable {
-        /// The weights file.
-        path: String,
-        /// The metadata key or tensor that fixes the class count.
-        key: &'static str,
-        /// Classes the weights have.
-        classes: usize,
-    },
+    /// The weights hold no network this build serves, or one with another class table.
+    #[error(transparent)]
+    Model(#[from] ServedModelLoadError),
     /// The config's `inference.mode` is not the mode of the weights file.
     #[error(
         "config key `inference.mode` asks for {expected:?}, but the weights {path} are {found:?} \
@@ -226,69 +209,6 @@ pub enum StageWarmUpError {
     },
 }
 
-/// The network the daemon serves, chosen by the weights file: a dual-camera model file names
-/// its mode in its `semshare.mode` metadata; any other file is a plain segmentation network.
-#[derive(Debug)]
-pub enum ServedModel {
-    /// torchvision's `lraspp_mobilenet_v3_large` state dict: the per-branch baseline.
-    Segmentation(Box<LrasppMobileNetV3>),
-    /// A dual-camera model (any mode; its baseline too).
-    Dual(Box<DualModel>),
-}
-
-impl ServedModel {
-    /// Loads `file` as a dual-camera model when its metadata has `semshare.mode`, else as a
-    /// segmentation network; refuses a class count other than the label class table's.
-    pub fn load(file: &WeightFile) -> Result<ServedModel, ServeError> {
-        let path = || file.path().display().to_string();
-        let (model, key, classes) = if file.metadata().contains_key("semshare.mode") {
-            let model = DualModel::from_file(file)?;
-            let classes = model.num_classes();
-            (
-                ServedModel::Dual(Box::new(model)),
-                "semshare.classes",
-                classes,
-            )
-        } else {
-            let model = LrasppMobileNetV3::from_file(file)?;
-            let classes = model.num_classes();
-            (
-                ServedModel::Segmentation(Box::new(model)),
-                "classifier.low_classifier.weight",
-                classes,
-            )
-        };
-        if classes != CLASSES.len() {
-            return Err(ServeError::ClassTable {
-                path: path(),
-                key,
-                classes,
-            });
-        }
-        Ok(model)
-    }
-
-    /// The mode its label maps carry.
-    pub fn mode(&self) -> InferenceMode {
-        match self {
-            ServedModel::Segmentation(_) => InferenceMode::Baseline,
-            ServedModel::Dual(model) => match model.mode() {
-                DualMode::Baseline => InferenceMode::Baseline,
-                DualMode::Loosely => InferenceMode::LooselyCoupled,
-                DualMode::Tightly => InferenceMode::TightlyCoupled,
-            },
-        }
-    }
-
-    /// Where the mode comes from, for error messages.
-    fn mode_source(&self) -> &'static str {
-        match self {
-            ServedModel::Segmentation(_) => "a plain segmentation file: the per-branch baseline",
-            ServedModel::Dual(_) => "its `semshare.mode` metadata",
-        }
-    }
-}
-
 /// The first 8 bytes (little-endian) of the SHA-256 of the weights file: the `model_id` of every
 /// label map.
 pub fn model_id(weights: &[u8]) -> u64 {
@@ -338,7 +258,7 @@ pub fn run(
     tracing::info!(kernels = %isa.level(), "kernel path selected");
     log_rig_geometry(config);
     let file = config.weights.open()?;
-    let model = ServedModel::load(&file)?;
+    let model = ServedModel::from_file(&file)?;
     let mode = model.mode();
     if let Some(expected) = config.mode
         && expected != mode

@@ -39,8 +39,8 @@ use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Rgb8Image};
 use semshare_service::flo::read_flo;
 use semshare_service::image::{RgbImage, read_gray_png, read_rgb_png};
-use semshare_service::model::LrasppMobileNetV3;
-use semshare_service::model::dual::{DualModel, DualWorkspace};
+use semshare_service::model::ServedModel;
+use semshare_service::model::dual::DualWorkspace;
 use semshare_service::model::lraspp::SegmentationWorkspace;
 use semshare_service::model::rig::{RigGeometry, StageOneHomography};
 use semshare_service::model::sharing::{Correspondence, FlowField, map_60_to_120, warp_features};
@@ -399,11 +399,6 @@ fn iou_json(c: &Confusion) -> String {
     )
 }
 
-enum EvalModel {
-    Plain(Box<LrasppMobileNetV3>),
-    Dual(Box<DualModel>),
-}
-
 enum EvalWorkspace {
     Plain(Box<[SegmentationWorkspace; 2]>),
     Dual(Box<DualWorkspace>),
@@ -629,39 +624,32 @@ fn evaluate(
 ) -> Result<ModelEval> {
     let file = WeightFile::open(weights)?;
     let params = parameters(&file);
-    let (model, description, mode, flow, ffm) = if file.metadata().contains_key("semshare.mode") {
-        let model = DualModel::from_file(&file)?;
-        let ffm = model.ffm_kinds().map(|(a, b)| format!("{a} / {b}"));
-        let kinds = ffm
-            .as_ref()
-            .map(|k| format!(", FFM {k}"))
-            .unwrap_or_default();
-        let desc = format!("{} (flow {}{kinds})", model.mode(), model.flow().name());
-        let (mode, flow) = (model.mode().to_string(), model.flow().name().to_string());
-        (EvalModel::Dual(Box::new(model)), desc, mode, flow, ffm)
-    } else {
-        let model = LrasppMobileNetV3::from_file(&file)?;
-        (
-            EvalModel::Plain(Box::new(model)),
+    let model = ServedModel::from_file(&file)?;
+    drop(file);
+    let classes = model.num_classes();
+    let (description, mode, flow, ffm) = match &model {
+        ServedModel::Dual(model) => {
+            let ffm = model.ffm_kinds().map(|(a, b)| format!("{a} / {b}"));
+            let kinds = ffm
+                .as_ref()
+                .map(|k| format!(", FFM {k}"))
+                .unwrap_or_default();
+            let desc = format!("{} (flow {}{kinds})", model.mode(), model.flow().name());
+            (
+                desc,
+                model.mode().to_string(),
+                model.flow().name().to_string(),
+                ffm,
+            )
+        }
+        ServedModel::Segmentation(_) => (
             "segmentation network on both cameras (baseline)".into(),
             "baseline".into(),
             "none".into(),
             None,
-        )
+        ),
     };
-    drop(file);
-    let classes = match &model {
-        EvalModel::Plain(m) => m.num_classes(),
-        EvalModel::Dual(m) => m.num_classes(),
-    };
-    if classes != CLASSES.len() {
-        bail!(
-            "{}: the model has {classes} classes, the synthetic labels {}",
-            weights.display(),
-            CLASSES.len()
-        );
-    }
-    let with_flow = matches!(&model, EvalModel::Dual(m) if m.flow() != semshare_service::model::dual::FlowKind::None);
+    let with_flow = matches!(&model, ServedModel::Dual(m) if m.flow() != semshare_service::model::dual::FlowKind::None);
     let mut conf = [
         Confusion::default(),
         Confusion::default(),
@@ -691,10 +679,10 @@ fn evaluate(
         let sizes = (w120, h120, w60, h60);
         if planned.as_ref().is_none_or(|(s, _)| *s != sizes) {
             let ws = match &model {
-                EvalModel::Plain(m) => {
+                ServedModel::Segmentation(m) => {
                     EvalWorkspace::Plain(Box::new([m.workspace(h120, w120), m.workspace(h60, w60)]))
                 }
-                EvalModel::Dual(m) => EvalWorkspace::Dual(Box::new(
+                ServedModel::Dual(m) => EvalWorkspace::Dual(Box::new(
                     m.workspace(rig, (w120 as u32, h120 as u32), (w60 as u32, h60 as u32))
                         .map_err(|err| anyhow::anyhow!("{err}"))?,
                 )),
@@ -710,12 +698,12 @@ fn evaluate(
         let start = Instant::now();
         pool.install(|| -> Result<()> {
             match (&model, &mut *ws) {
-                (EvalModel::Plain(m), EvalWorkspace::Plain(pair)) => {
+                (ServedModel::Segmentation(m), EvalWorkspace::Plain(pair)) => {
                     let [a, b] = &mut **pair;
                     m.segment(isa, view120, a, &mut pred120, w120)?;
                     m.segment(isa, view60, b, &mut pred60, w60)?;
                 }
-                (EvalModel::Dual(m), EvalWorkspace::Dual(dw)) => {
+                (ServedModel::Dual(m), EvalWorkspace::Dual(dw)) => {
                     m.forward(isa, view120, view60, dw);
                     m.write_labels(isa, &dw.join, &mut pred120, w120, &mut pred60, w60);
                 }
