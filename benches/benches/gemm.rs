@@ -7,10 +7,12 @@ use std::time::Duration;
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use semshare_benches::values;
 use semshare_service::engine::kernels::conv::{
-    Conv2dParams, Conv2dWeights, InputNormalization, conv2d, conv2d_from_image, conv2d_from_rgb8,
-    conv2d_scratch_len,
+    Conv2dParams, Conv2dWeights, conv2d, conv2d_scratch_len,
 };
 use semshare_service::engine::kernels::gemm::{Epilogue, PackedB, gemm};
+use semshare_service::engine::kernels::stem::{
+    InputNormalization, conv2d_from_image, conv2d_from_rgb8,
+};
 use semshare_service::engine::kernels::{Activation, AlignedBuf};
 use semshare_service::engine::{CameraImage, Isa, PixelFormat, Shape};
 

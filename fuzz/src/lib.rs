@@ -38,9 +38,8 @@ use semshare_proto::{
 };
 use semshare_service::config::ServeConfig;
 use semshare_service::engine::kernels::Activation;
-use semshare_service::engine::kernels::conv::{
-    Conv2dParams, Conv2dWeights, InputNormalization, conv2d_from_image,
-};
+use semshare_service::engine::kernels::conv::{Conv2dParams, Conv2dWeights};
+use semshare_service::engine::kernels::stem::{InputNormalization, conv2d_from_image};
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{CameraImage, Isa, Shape};
 use semshare_service::handoff::ImagePlacement;

@@ -3,9 +3,10 @@
 
 use crate::engine::Isa;
 use crate::engine::kernels::Activation;
-use crate::engine::kernels::conv::{Conv2dParams, Conv2dWeights, InputNormalization};
+use crate::engine::kernels::conv::{Conv2dParams, Conv2dWeights};
 use crate::engine::kernels::depthwise::{ChannelSums, DepthwiseParams, DepthwiseWeights};
 use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm, gemm_column_blocks, gemm_on_caller};
+use crate::engine::kernels::stem::InputNormalization;
 use crate::engine::weights::{WeightLoadError, Weights};
 use crate::engine::{CameraImage, Shape};
 use std::ops::Range;
@@ -373,7 +374,7 @@ impl RgbStemConvBn {
 
     /// Converts, normalises and convolves `image` into `out`.
     pub fn forward(&self, isa: Isa, image: &CameraImage<'_>, out: &mut [f32], out_shape: Shape) {
-        crate::engine::kernels::conv::conv2d_from_image(
+        crate::engine::kernels::stem::conv2d_from_image(
             isa,
             image,
             &imagenet_normalization(),

@@ -21,9 +21,9 @@
 //! The CAM-60 thread runs the pyramid while the CAM-120 thread runs the segmentation network;
 //! everything that needs both (the warps, the decoders) runs in the join.
 
-use crate::engine::kernels::conv::InputNormalization;
 use crate::engine::kernels::correlation::{CostVolumeOut, cost_volume, cost_volume_channels};
 use crate::engine::kernels::elementwise::copy_into_channels;
+use crate::engine::kernels::stem::InputNormalization;
 use crate::engine::kernels::warp::backward_warp;
 use crate::engine::kernels::{Activation, AlignedBuf};
 use crate::engine::weights::{WeightLoadError, Weights};

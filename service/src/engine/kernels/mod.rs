@@ -22,6 +22,7 @@ pub mod gemm;
 pub mod pool;
 pub mod resize;
 pub(crate) mod simd;
+pub mod stem;
 pub mod warp;
 
 pub use activation::Activation;

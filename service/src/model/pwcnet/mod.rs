@@ -24,14 +24,13 @@ pub use config::{
     network_size,
 };
 
-use crate::engine::kernels::conv::{
-    Conv2dParams, Conv2dWeights, InputNormalization, conv2d, conv2d_concat, conv2d_from_image,
-};
+use crate::engine::kernels::conv::{Conv2dParams, Conv2dWeights, conv2d, conv2d_concat};
 pub use crate::engine::kernels::correlation::cost_volume_channels;
 use crate::engine::kernels::correlation::{CostVolumeOut, cost_volume};
 use crate::engine::kernels::deconv::{ConvTranspose2dWeights, conv_transpose_4x4_s2};
 use crate::engine::kernels::elementwise::{add_in_place, copy_into_channels};
 use crate::engine::kernels::resize::resize_bilinear;
+use crate::engine::kernels::stem::{InputNormalization, conv2d_from_image};
 use crate::engine::kernels::warp::backward_warp;
 use crate::engine::kernels::{Activation, AlignedBuf};
 use crate::engine::weights::{WeightFile, WeightLoadError, Weights};
