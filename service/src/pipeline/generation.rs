@@ -15,7 +15,7 @@ use crossbeam_channel::{Receiver, Sender, bounded};
 
 use super::pools::StagePools;
 use super::{
-    DualStages, SegmentationStages, ServeError, ServedModel, StageWarmUpError, join, model_id,
+    DualStages, SegmentationStages, ServedModel, StageWarmUpError, StartupError, join, model_id,
     spawn, spawn_dual, spawn_segmentation,
 };
 use crate::config::ServeConfig;
@@ -51,7 +51,7 @@ impl<'env> Generations<'env> {
         scope: &'scope Scope<'scope, 'env>,
         model: ServedModel,
         model_id: u64,
-    ) -> Result<ModelStages, ServeError> {
+    ) -> Result<ModelStages, StartupError> {
         let (job_tx_120, job_rx_120) = bounded::<BranchJob>(PAIRS_IN_FLIGHT);
         let (job_tx_60, job_rx_60) = bounded::<BranchJob>(PAIRS_IN_FLIGHT);
         // Per pair in flight: two reports and (dual models) one labels message.
@@ -118,14 +118,14 @@ impl<'env> Generations<'env> {
                     }
                 });
             })
-            .map_err(|_| ServeError::PipelineStopped("generation"))?;
+            .map_err(|_| StartupError::PipelineStopped("generation"))?;
         let stages = if dual { 3 } else { 2 };
         for _ in 0..stages {
             match ready_rx.recv() {
                 Ok(Ok(stage)) => tracing::debug!(stage, "warmed up"),
                 // Returning drops the job queues: the stages that did warm up end.
                 Ok(Err(err)) => return Err(err.into()),
-                Err(_) => return Err(ServeError::PipelineStopped("warm-up")),
+                Err(_) => return Err(StartupError::PipelineStopped("warm-up")),
             }
         }
         Ok(ModelStages {
@@ -179,7 +179,7 @@ impl<'env> Generations<'env> {
                 kind(serving_dual)
             ));
         }
-        super::log_loaded(&model, config, id);
+        super::startup::log_loaded(&model, config, id);
         self.start(scope, model, id)
             .map(ReloadOutcome::Swap)
             .map_err(|err| err.to_string())

@@ -32,206 +32,34 @@
 
 mod branch;
 mod dual_branch;
+mod error;
 mod generation;
 mod join;
 pub mod pools;
+mod startup;
 
 use std::sync::Arc;
 
 use crossbeam_channel::{Receiver, Sender, bounded};
 use semshare_proto::CameraId;
-use sha2::{Digest, Sha256};
 
 use crate::config::{Schedule, ServeConfig};
 use crate::engine::Isa;
-use crate::engine::isa::IsaSelectError;
-use crate::engine::weights::WeightLoadError;
 use crate::handoff::{
     BranchJob, BranchWorkspace, JoinInput, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm,
 };
-use crate::ipc::{self, DaemonNode, IpcOpenError, PairWaker, ServingError, WakerError};
-use crate::memory::{self, MemoryBudget, MemoryBudgetError, Planned};
-use crate::metrics::{Metrics, MetricsServer, MetricsServerError};
+use crate::ipc::{self, PairWaker};
+use crate::metrics::Metrics;
+use crate::model::LrasppMobileNetV3;
 pub use crate::model::ServedModel;
 use crate::model::dual::DualModel;
-use crate::model::lraspp::SegmentError;
-use crate::model::rig::RigGeometryError;
-use crate::model::{LrasppMobileNetV3, ServedModelLoadError};
 use generation::{Generations, ScopedReloader};
 use pools::{EnginePool, StagePools};
 
 pub use crate::handoff::{ReloadRequest, Shutdown};
-
-/// The process exit codes of `semshared`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u8)]
-pub enum DaemonExitCode {
-    /// Stopped on request after draining.
-    Success = 0,
-    /// Failed while serving.
-    Runtime = 1,
-    /// The configuration or command line is invalid.
-    Config = 2,
-    /// Startup failed (weights, shared memory, iceoryx2, threads).
-    Startup = 3,
-    /// A second SIGINT/SIGTERM arrived before the drain finished.
-    ForcedStop = 130,
-}
-
-impl DaemonExitCode {
-    /// The numeric exit status.
-    pub const fn code(self) -> u8 {
-        self as u8
-    }
-}
-
-/// `semshared serve` failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ServeError {
-    /// `SEMSHARE_KERNELS` names no usable kernel path.
-    #[error(transparent)]
-    Kernels(#[from] IsaSelectError),
-    /// The weights file cannot be read.
-    #[error("cannot open weights: {0}")]
-    WeightFile(#[from] WeightLoadError),
-    /// The weights hold no network this build serves, or one with another class table.
-    #[error(transparent)]
-    Model(#[from] ServedModelLoadError),
-    /// The config's `inference.mode` is not the mode of the weights file.
-    #[error(
-        "config key `inference.mode` asks for {expected:?}, but the weights {path} are {found:?} \
-         ({source_key})"
-    )]
-    ModeMismatch {
-        /// The weights file.
-        path: String,
-        /// The config's mode.
-        expected: &'static str,
-        /// The file's mode.
-        found: &'static str,
-        /// Where the file's mode comes from: its `semshare.mode` metadata, or a plain
-        /// segmentation file (baseline).
-        source_key: &'static str,
-    },
-    /// `/dev/shm` is too small, or the node, a service or a port could not be made.
-    #[error(transparent)]
-    Ipc(#[from] IpcOpenError),
-    /// The waker socket pair could not be made.
-    #[error(transparent)]
-    Waker(#[from] WakerError),
-    /// The OS refused `SCHED_FIFO` for the IPC thread.
-    #[error(
-        "config key `threads.ipc_realtime_priority` = {priority}: the OS refused SCHED_FIFO for \
-         the IPC thread ({source}); run with CAP_SYS_NICE (or as root), raise RLIMIT_RTPRIO \
-         (`ulimit -r`), or set it to 0"
-    )]
-    RealtimePriority {
-        /// The priority asked for.
-        priority: u8,
-        /// The OS's answer.
-        source: std::io::Error,
-    },
-    /// The OS refused to pin the IPC thread to the CPUs of `threads.affinity.ipc`.
-    #[error(
-        "config key `threads.affinity.ipc` = {cpus:?}: the OS refused to pin the IPC thread ({source})"
-    )]
-    Affinity {
-        /// The CPUs asked for.
-        cpus: Vec<usize>,
-        /// The OS's answer.
-        source: std::io::Error,
-    },
-    /// The shared memory and engine workspaces would exceed the host's memory or
-    /// `limits.memory_mib`.
-    #[error(transparent)]
-    Memory(#[from] MemoryBudgetError),
-    /// A branch or the join stage failed to start or warm up.
-    #[error(transparent)]
-    WarmUp(#[from] StageWarmUpError),
-    /// A pipeline thread could not be started, or ended before it was warm.
-    #[error("pipeline thread {0} stopped unexpectedly")]
-    PipelineStopped(&'static str),
-    /// The IPC thread's loop stopped serving.
-    #[error(transparent)]
-    Serving(#[from] ServingError),
-    /// The metrics server could not bind its address.
-    #[error(transparent)]
-    Metrics(#[from] MetricsServerError),
-}
-
-impl ServeError {
-    /// The exit code this error ends the process with.
-    pub fn exit_code(&self) -> DaemonExitCode {
-        match self {
-            ServeError::PipelineStopped(_) | ServeError::Serving(_) => DaemonExitCode::Runtime,
-            _ => DaemonExitCode::Startup,
-        }
-    }
-}
-
-/// A branch or the join stage could not start.
-#[derive(Debug, thiserror::Error)]
-pub enum StageWarmUpError {
-    /// Its thread pool could not be built.
-    #[error("{stage}: cannot start {threads} engine thread(s): {reason}")]
-    ThreadPool {
-        /// The stage (`cam120 branch`, `cam60 branch`, `join`).
-        stage: &'static str,
-        /// Threads asked for.
-        threads: usize,
-        /// rayon's error.
-        reason: String,
-    },
-    /// The warm-up pass failed.
-    #[error("{camera} branch: warm-up pass failed: {source}")]
-    WarmUp {
-        /// The branch.
-        camera: CameraId,
-        /// The engine's error.
-        source: SegmentError,
-    },
-    /// The warm-up pass panicked (an engine bug).
-    #[error("{stage}: warm-up pass panicked: {message}")]
-    WarmUpPanicked {
-        /// The stage.
-        stage: &'static str,
-        /// The panic's message.
-        message: String,
-    },
-    /// The rig's stage I cannot be planned at the camera sizes (ruled out by the config
-    /// loader).
-    #[error("{stage}: cannot plan the rig geometry: {source}")]
-    Geometry {
-        /// The stage.
-        stage: &'static str,
-        /// The geometry's error.
-        source: RigGeometryError,
-    },
-}
-
-/// The first 8 bytes (little-endian) of the SHA-256 of the weights file: the `model_id` of every
-/// label map.
-pub fn model_id(weights: &[u8]) -> u64 {
-    let digest = Sha256::digest(weights);
-    u64::from_le_bytes(digest[..8].try_into().expect("a SHA-256 has 32 bytes"))
-}
-
-/// Logs stage I at the camera resolutions (the config loader has already checked it).
-fn log_rig_geometry(config: &ServeConfig) {
-    let geometry = &config.geometry;
-    let sizes = (
-        config.camera_size(CameraId::Cam120),
-        config.camera_size(CameraId::Cam60),
-    );
-    if let Ok(stage_one) = geometry.homography_120_to_60(sizes.0, sizes.1) {
-        tracing::info!(
-            cam120_hfov_deg = format_args!("{:.1}", geometry.cam120.horizontal_fov_deg()),
-            cam60_hfov_deg = format_args!("{:.1}", geometry.cam60.horizontal_fov_deg()),
-            cam60_seen_by_cam120 = format_args!("{:.1}%", 100.0 * stage_one.overlap_fraction()),
-            "rig geometry checked: H(120→60) = K60·R·K120⁻¹"
-        );
-    }
-}
+pub use error::{DaemonExitCode, ServeError, StageWarmUpError, StartupError};
+use startup::Started;
+pub use startup::model_id;
 
 /// Runs the daemon until `shutdown` is requested, then drains the pairs in flight and returns.
 ///
@@ -249,61 +77,16 @@ pub fn run(
     reload: &ReloadRequest,
 ) -> Result<(), ServeError> {
     let metrics = Arc::new(Metrics::new());
-    // Before the model loads: `/ready` says "starting" meanwhile; stops when dropped.
-    let _metrics_server = match config.metrics_listen {
-        Some(addr) => Some(MetricsServer::start(addr, Arc::clone(&metrics))?),
-        None => None,
-    };
-    let isa = Isa::from_env()?;
-    tracing::info!(kernels = %isa.level(), "kernel path selected");
-    log_rig_geometry(config);
-    let file = config.weights.open()?;
-    let model = ServedModel::from_file(&file)?;
-    let mode = model.mode();
-    if let Some(expected) = config.mode
-        && expected != mode
-    {
-        return Err(ServeError::ModeMismatch {
-            path: config.weights.to_string(),
-            expected: expected.name(),
-            found: mode.name(),
-            source_key: model.mode_source(),
-        });
-    }
-    let model_id = model_id(file.bytes());
-    metrics.set_model(mode.name(), model_id);
-    log_loaded(&model, config, model_id);
-    drop(file);
-    check_memory(&model, config)?;
-
-    let node = DaemonNode::open(config)?;
-    let (waker_tx, waker_rx) = ipc::waker_pair()?;
+    let Started {
+        metrics_server: _metrics_server,
+        isa,
+        model,
+        model_id,
+        node,
+        waker: (waker_tx, waker_rx),
+        pools,
+    } = startup::start(config, &metrics)?;
     let (done_tx, done_rx) = bounded::<PairDone>(PAIRS_IN_FLIGHT);
-
-    let pools = StagePools::build(config, matches!(model, ServedModel::Dual(_)))?;
-    tracing::info!(
-        schedule = config.schedule.name(),
-        engine_threads = pools.branches[0].current_num_threads(),
-        shared = Arc::ptr_eq(&pools.branches[0], &pools.branches[1]),
-        engine_nice = config.engine_nice,
-        pairs_in_flight = config.schedule.pairs_in_flight(),
-        "engine pools built"
-    );
-    if let Some(priority) = config.ipc_realtime_priority {
-        pools::set_realtime(priority)
-            .map_err(|source| ServeError::RealtimePriority { priority, source })?;
-        tracing::info!(priority, "IPC thread under SCHED_FIFO");
-    }
-    if !config.ipc_cpus.is_empty() {
-        crate::cpus::pin_current_thread(&config.ipc_cpus).map_err(|source| {
-            ServeError::Affinity {
-                cpus: config.ipc_cpus.clone(),
-                source,
-            }
-        })?;
-        tracing::info!(cpus = ?config.ipc_cpus, "IPC thread pinned");
-    }
-
     let alarm = PipelineAlarm::default();
     let generations = Generations {
         config,
@@ -340,59 +123,6 @@ pub fn run(
     })
 }
 
-/// Logs what the weights file holds.
-fn log_loaded(model: &ServedModel, config: &ServeConfig, model_id: u64) {
-    match model {
-        ServedModel::Segmentation(_) => tracing::info!(
-            weights = %config.weights,
-            model_id = format_args!("{model_id:#018x}"),
-            "segmentation network loaded: serving the per-branch baseline"
-        ),
-        ServedModel::Dual(dual) => tracing::info!(
-            weights = %config.weights,
-            model_id = format_args!("{model_id:#018x}"),
-            mode = model.mode().name(),
-            ffm = ?dual.ffm_kinds(),
-            flow = ?dual.flow(),
-            "dual-camera model loaded"
-        ),
-    }
-}
-
-/// Refuses a config whose shared memory and engine workspaces exceed the host's `MemAvailable`
-/// or `limits.memory_mib`, before any of it is allocated ([`crate::memory`]).
-fn check_memory(model: &ServedModel, config: &ServeConfig) -> Result<(), ServeError> {
-    let planned = match model {
-        ServedModel::Segmentation(net) => Planned::Segmentation(net),
-        ServedModel::Dual(dual) => Planned::Dual(dual),
-    };
-    let budget = MemoryBudget::estimate(planned, config, ipc::shm_bytes_needed(config)).map_err(
-        |source| StageWarmUpError::Geometry {
-            stage: "memory budget",
-            source,
-        },
-    )?;
-    let available = memory::mem_available()
-        .inspect_err(|err| tracing::warn!("cannot read MemAvailable: {err}"))
-        .ok();
-    let needed = budget.check(config.cameras, available, config.memory_limit)?;
-    match budget.workspaces {
-        Some(workspaces) => tracing::info!(
-            needed_mib = needed >> 20,
-            shared_memory_mib = budget.shared_memory >> 20,
-            workspaces_mib = workspaces >> 20,
-            available_mib = available.map(|bytes| bytes >> 20),
-            limit_mib = config.memory_limit.map(|bytes| bytes >> 20),
-            "memory budget checked"
-        ),
-        None => tracing::info!(
-            shared_memory_mib = budget.shared_memory >> 20,
-            "memory budget: workspaces not measured (no metered allocator), shared memory checked"
-        ),
-    }
-    Ok(())
-}
-
 /// What the threads of a plain segmentation file run with.
 struct SegmentationStages<'a> {
     config: &'a ServeConfig,
@@ -411,7 +141,7 @@ fn spawn_segmentation<'scope>(
     alarm: &PipelineAlarm,
     threads: &mut Vec<std::thread::ScopedJoinHandle<'scope, ()>>,
     stages: SegmentationStages<'scope>,
-) -> Result<(), ServeError> {
+) -> Result<(), StartupError> {
     let SegmentationStages {
         config,
         model,
@@ -490,7 +220,7 @@ fn spawn_dual<'scope>(
     alarm: &PipelineAlarm,
     threads: &mut Vec<std::thread::ScopedJoinHandle<'scope, ()>>,
     stages: DualStages<'scope>,
-) -> Result<(), ServeError> {
+) -> Result<(), StartupError> {
     let DualStages {
         config,
         model,
@@ -583,7 +313,7 @@ fn spawn<'scope>(
     alarm: &PipelineAlarm,
     name: &'static str,
     work: impl FnOnce() + Send + 'scope,
-) -> Result<std::thread::ScopedJoinHandle<'scope, ()>, ServeError> {
+) -> Result<std::thread::ScopedJoinHandle<'scope, ()>, StartupError> {
     let guard = alarm.guard(name);
     std::thread::Builder::new()
         .name(name.into())
@@ -591,5 +321,5 @@ fn spawn<'scope>(
             let _guard = guard;
             work();
         })
-        .map_err(|_| ServeError::PipelineStopped(name))
+        .map_err(|_| StartupError::PipelineStopped(name))
 }
