@@ -1,84 +1,12 @@
 //! The rig description the simulator renders: two pinhole cameras and how CAM-60 sits in
-//! CAM-120's frame.
-//!
-//! The conventions are the daemon's (`service/src/model/rig.rs`), repeated here because this
-//! crate does not depend on the service:
-//! - camera frames are OpenCV's (x right, y down, z forward);
-//! - pixel centres are at integer coordinates, an image of width `W` spans `[-0.5, W - 0.5]`;
-//!   intrinsics measured at one size move to another by `fx' = fx·W'/W`,
-//!   `cx' = (cx + 0.5)·W'/W − 0.5` (likewise for y);
-//! - `euler_xyz_rad = (x, y, z)` gives `R(120←60) = Rz(z)·Ry(y)·Rx(x)`, whose columns are
-//!   CAM-60's axes in CAM-120 coordinates; `translation_m` is CAM-60's optical centre in
-//!   CAM-120's frame;
-//! - stage I is `H(120→60) = K60 · R(120←60)ᵀ · K120⁻¹`.
+//! CAM-120's frame. The camera model, its conventions and the authors' calibration are
+//! `semshare-geometry`'s, the daemon's own.
 
 use nalgebra::{Matrix3, Vector3};
+use semshare_geometry::{authors, rotation_60_in_120, stage_one_matrix};
 use serde::{Deserialize, Serialize};
 
-/// A pinhole camera's intrinsics in pixels, at the image size they were measured at.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Intrinsics {
-    /// Focal length along x.
-    pub fx: f64,
-    /// Focal length along y.
-    pub fy: f64,
-    /// Principal point, column.
-    pub cx: f64,
-    /// Principal point, row.
-    pub cy: f64,
-    /// Image width these values refer to.
-    pub width: u32,
-    /// Image height these values refer to.
-    pub height: u32,
-}
-
-impl Intrinsics {
-    /// The calibration matrix `K`.
-    pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(
-            self.fx, 0.0, self.cx, //
-            0.0, self.fy, self.cy, //
-            0.0, 0.0, 1.0,
-        )
-    }
-
-    /// The same camera seen at `width × height` (the image edges map onto each other).
-    pub fn rescaled(&self, width: u32, height: u32) -> Intrinsics {
-        let sx = f64::from(width) / f64::from(self.width);
-        let sy = f64::from(height) / f64::from(self.height);
-        Intrinsics {
-            fx: self.fx * sx,
-            fy: self.fy * sy,
-            cx: (self.cx + 0.5) * sx - 0.5,
-            cy: (self.cy + 0.5) * sy - 0.5,
-            width,
-            height,
-        }
-    }
-
-    /// Horizontal field of view in degrees.
-    pub fn horizontal_fov_deg(&self) -> f64 {
-        ((f64::from(self.width) / 2.0 / self.fx).atan() * 2.0).to_degrees()
-    }
-
-    /// Pixel coordinates of a point in this camera's frame; `None` at or behind the camera.
-    pub fn project(&self, point: &Vector3<f64>) -> Option<[f64; 2]> {
-        (point.z > 0.0).then(|| {
-            [
-                self.fx * point.x / point.z + self.cx,
-                self.fy * point.y / point.z + self.cy,
-            ]
-        })
-    }
-
-    /// Whether pixel coordinates lie in the image span `[-0.5, W - 0.5] × [-0.5, H - 0.5]`.
-    pub fn contains(&self, pixel: [f64; 2]) -> bool {
-        pixel[0] >= -0.5
-            && pixel[0] <= f64::from(self.width) - 0.5
-            && pixel[1] >= -0.5
-            && pixel[1] <= f64::from(self.height) - 0.5
-    }
-}
+pub use semshare_geometry::Intrinsics;
 
 /// The two cameras and their relative pose.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -99,37 +27,16 @@ impl Rig {
     /// default too).
     pub fn authors() -> Rig {
         Rig {
-            cam120: Intrinsics {
-                fx: 967.1104,
-                fy: 964.5299,
-                cx: 967.1469,
-                cy: 629.2708,
-                width: 1920,
-                height: 1208,
-            },
-            cam60: Intrinsics {
-                fx: 1796.6985,
-                fy: 1793.8564,
-                cx: 982.1333,
-                cy: 696.3526,
-                width: 1920,
-                height: 1208,
-            },
-            euler_xyz_rad: [-0.01, 0.01, 0.005],
-            translation_m: [0.06, 0.0, 0.0],
+            cam120: authors::CAM120,
+            cam60: authors::CAM60,
+            euler_xyz_rad: authors::EULER_XYZ_RAD,
+            translation_m: authors::TRANSLATION_M,
         }
     }
 
     /// `R(120←60)`: CAM-60 directions to CAM-120 directions.
     pub fn rotation_120_from_60(&self) -> Matrix3<f64> {
-        let [x, y, z] = self.euler_xyz_rad;
-        let (sx, cx) = x.sin_cos();
-        let (sy, cy) = y.sin_cos();
-        let (sz, cz) = z.sin_cos();
-        let rx = Matrix3::new(1.0, 0.0, 0.0, 0.0, cx, -sx, 0.0, sx, cx);
-        let ry = Matrix3::new(cy, 0.0, sy, 0.0, 1.0, 0.0, -sy, 0.0, cy);
-        let rz = Matrix3::new(cz, -sz, 0.0, sz, cz, 0.0, 0.0, 0.0, 1.0);
-        rz * ry * rx
+        rotation_60_in_120(self.euler_xyz_rad).into_inner()
     }
 
     /// CAM-60's optical centre in CAM-120's frame.
@@ -148,11 +55,8 @@ impl Rig {
     /// Stage I, `H(120→60) = K60 · R(120←60)ᵀ · K120⁻¹`, in pixels of images of the given sizes.
     pub fn homography_120_to_60(&self, size120: (u32, u32), size60: (u32, u32)) -> Matrix3<f64> {
         let [k120, k60] = self.intrinsics_at(size120, size60);
-        let k120_inverse = k120
-            .matrix()
-            .try_inverse()
-            .expect("a pinhole K with positive focal lengths is invertible");
-        k60.matrix() * self.rotation_120_from_60().transpose() * k120_inverse
+        stage_one_matrix(&k120, &k60, self.euler_xyz_rad)
+            .expect("a pinhole K with positive focal lengths is invertible")
     }
 }
 

@@ -1,106 +1,16 @@
 //! Rig geometry: each camera's pinhole intrinsics, the rotation between the two cameras, and
 //! stage I of the semantics sharing module, the homography `H(120→60) = K60 · R · K120⁻¹`.
 //!
-//! # Conventions
-//! - **Camera frames** are OpenCV's: x right, y down, z forward (out of the lens).
-//! - **Pixel coordinates** put the centre of pixel `(col, row)` at `(col, row)`; the image spans
-//!   `[-0.5, width - 0.5] × [-0.5, height - 0.5]`. Intrinsics measured at one image size are
-//!   moved to another by scaling that span: `x' = (x + 0.5) · w'/w − 0.5`, so
-//!   `fx' = fx · w'/w` and `cx' = (cx + 0.5) · w'/w − 0.5` (likewise for y with the heights).
-//! - **The rotation** is given as CAM-60's orientation in CAM-120's frame, Euler angles
-//!   `(x, y, z)` in radians composed `R(120←60) = Rz(z) · Ry(y) · Rx(x)`: its columns are CAM-60's
-//!   axes in CAM-120 coordinates. A direction `d` in CAM-120 coordinates is
-//!   `R(60←120) · d = R(120←60)ᵀ · d` in CAM-60 coordinates. With the authors' angles this gives
-//!   their `H = K60 · Rᵀ · K120⁻¹`.
-//! - **The homography** maps homogeneous CAM-120 pixels to CAM-60 pixels:
-//!   `H(120→60) = K60 · R(60←120) · K120⁻¹`. It is exact for a pure rotation (or for points at
-//!   infinity); the translation between the cameras is the parallax stage II (optical flow)
-//!   corrects, and is kept only for the record and the simulator.
+//! The camera model and its conventions (OpenCV frames, pixel centres at integers and the
+//! rescaling of intrinsics, the Euler composition `R(120←60) = Rz·Ry·Rx`, stage I's
+//! `H(120→60) = K60 · R(60←120) · K120⁻¹`) are `semshare-geometry`'s, which the simulator
+//! renders with too. This module checks a configured rig and plans stage I for given image
+//! sizes, with errors that name the config key.
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
+use semshare_geometry::{authors, rotation_60_in_120, stage_one_matrix};
 
-/// A pinhole camera's intrinsics, in pixels, at the image size they were measured at.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Intrinsics {
-    /// Focal length along x.
-    pub fx: f64,
-    /// Focal length along y.
-    pub fy: f64,
-    /// Principal point, column.
-    pub cx: f64,
-    /// Principal point, row.
-    pub cy: f64,
-    /// Image width these values refer to.
-    pub width: u32,
-    /// Image height these values refer to.
-    pub height: u32,
-}
-
-impl Intrinsics {
-    /// The calibration matrix `K`.
-    pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(
-            self.fx, 0.0, self.cx, //
-            0.0, self.fy, self.cy, //
-            0.0, 0.0, 1.0,
-        )
-    }
-
-    /// The same camera seen at `width × height` (the image edges map onto each other; see the
-    /// module's conventions).
-    pub fn rescaled(&self, width: u32, height: u32) -> Intrinsics {
-        let sx = f64::from(width) / f64::from(self.width);
-        let sy = f64::from(height) / f64::from(self.height);
-        Intrinsics {
-            fx: self.fx * sx,
-            fy: self.fy * sy,
-            cx: (self.cx + 0.5) * sx - 0.5,
-            cy: (self.cy + 0.5) * sy - 0.5,
-            width,
-            height,
-        }
-    }
-
-    /// Horizontal field of view in degrees.
-    pub fn horizontal_fov_deg(&self) -> f64 {
-        let half = f64::from(self.width) / 2.0;
-        ((half / self.fx).atan() * 2.0).to_degrees()
-    }
-
-    fn check(&self, field: &str) -> Result<(), RigGeometryError> {
-        if self.width == 0 || self.height == 0 {
-            return Err(RigGeometryError::new(
-                format!("{field}.width"),
-                format!(
-                    "the intrinsics' image size {}×{} is empty",
-                    self.width, self.height
-                ),
-            ));
-        }
-        for (name, value) in [
-            ("fx", self.fx),
-            ("fy", self.fy),
-            ("cx", self.cx),
-            ("cy", self.cy),
-        ] {
-            if !value.is_finite() {
-                return Err(RigGeometryError::new(
-                    format!("{field}.{name}"),
-                    format!("{value} is not a finite number"),
-                ));
-            }
-        }
-        for (name, value) in [("fx", self.fx), ("fy", self.fy)] {
-            if value <= 0.0 {
-                return Err(RigGeometryError::new(
-                    format!("{field}.{name}"),
-                    format!("a focal length must be positive, not {value}"),
-                ));
-            }
-        }
-        Ok(())
-    }
-}
+pub use semshare_geometry::Intrinsics;
 
 /// The rig's two cameras and how they sit relative to each other.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -141,32 +51,15 @@ impl RigGeometry {
     /// images. The authors publish no translation; 6 cm along x is our assumption, used only by
     /// the simulator.
     pub const AUTHORS: RigGeometry = RigGeometry {
-        cam120: Intrinsics {
-            fx: 967.1104,
-            fy: 964.5299,
-            cx: 967.1469,
-            cy: 629.2708,
-            width: 1920,
-            height: 1208,
-        },
-        cam60: Intrinsics {
-            fx: 1796.6985,
-            fy: 1793.8564,
-            cx: 982.1333,
-            cy: 696.3526,
-            width: 1920,
-            height: 1208,
-        },
-        euler_xyz_rad: [-0.01, 0.01, 0.005],
-        translation_m: [0.06, 0.0, 0.0],
+        cam120: authors::CAM120,
+        cam60: authors::CAM60,
+        euler_xyz_rad: authors::EULER_XYZ_RAD,
+        translation_m: authors::TRANSLATION_M,
     };
 
     /// `R(120←60) = Rz · Ry · Rx` of the Euler angles.
     pub fn rotation_60_in_120(&self) -> Rotation3<f64> {
-        let [x, y, z] = self.euler_xyz_rad;
-        Rotation3::from_axis_angle(&Vector3::z_axis(), z)
-            * Rotation3::from_axis_angle(&Vector3::y_axis(), y)
-            * Rotation3::from_axis_angle(&Vector3::x_axis(), x)
+        rotation_60_in_120(self.euler_xyz_rad)
     }
 
     /// `R(60←120)`: turns a direction in CAM-120 coordinates into CAM-60 coordinates.
@@ -178,8 +71,8 @@ impl RigGeometry {
     /// CAM-60's view overlaps CAM-120's image. Returns the fraction of CAM-60's image that
     /// CAM-120 sees.
     pub fn validate(&self) -> Result<f64, RigGeometryError> {
-        self.cam120.check("cam120.intrinsics")?;
-        self.cam60.check("cam60.intrinsics")?;
+        check_intrinsics(&self.cam120, "cam120.intrinsics")?;
+        check_intrinsics(&self.cam60, "cam60.intrinsics")?;
         for (i, value) in self.euler_xyz_rad.iter().enumerate() {
             if !value.is_finite() {
                 return Err(RigGeometryError::new(
@@ -229,15 +122,14 @@ impl RigGeometry {
                 ));
             }
         }
-        let k120 = self.cam120.rescaled(size120.0, size120.1).matrix();
-        let k60 = self.cam60.rescaled(size60.0, size60.1).matrix();
-        let k120_inv = k120.try_inverse().ok_or_else(|| {
+        let k120 = self.cam120.rescaled(size120.0, size120.1);
+        let k60 = self.cam60.rescaled(size60.0, size60.1);
+        let forward = stage_one_matrix(&k120, &k60, self.euler_xyz_rad).ok_or_else(|| {
             RigGeometryError::new(
                 "cam120.intrinsics".into(),
                 "the calibration matrix is singular".into(),
             )
         })?;
-        let forward = k60 * self.rotation_120_to_60().matrix() * k120_inv;
         let inverse = forward
             .try_inverse()
             .filter(|m| m.iter().all(|v| v.is_finite()));
@@ -309,6 +201,42 @@ impl StageOneHomography {
         }
         f64::from(inside) / f64::from(n * n)
     }
+}
+
+/// Checks that `intrinsics` (the config table `field`) are finite with positive focal lengths
+/// and a non-empty image size.
+fn check_intrinsics(intrinsics: &Intrinsics, field: &str) -> Result<(), RigGeometryError> {
+    if intrinsics.width == 0 || intrinsics.height == 0 {
+        return Err(RigGeometryError::new(
+            format!("{field}.width"),
+            format!(
+                "the intrinsics' image size {}×{} is empty",
+                intrinsics.width, intrinsics.height
+            ),
+        ));
+    }
+    for (name, value) in [
+        ("fx", intrinsics.fx),
+        ("fy", intrinsics.fy),
+        ("cx", intrinsics.cx),
+        ("cy", intrinsics.cy),
+    ] {
+        if !value.is_finite() {
+            return Err(RigGeometryError::new(
+                format!("{field}.{name}"),
+                format!("{value} is not a finite number"),
+            ));
+        }
+    }
+    for (name, value) in [("fx", intrinsics.fx), ("fy", intrinsics.fy)] {
+        if value <= 0.0 {
+            return Err(RigGeometryError::new(
+                format!("{field}.{name}"),
+                format!("a focal length must be positive, not {value}"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
