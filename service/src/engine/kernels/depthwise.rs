@@ -12,7 +12,7 @@ use std::sync::Mutex;
 
 use rayon::prelude::*;
 
-use crate::engine::isa::{Isa, IsaLevel};
+use crate::engine::isa::Isa;
 use crate::engine::kernels::Activation;
 use crate::engine::kernels::simd::{self, Simd};
 use crate::engine::tensor::Shape;
@@ -597,13 +597,7 @@ fn band(
 
 /// The row kernel for `geo`'s filter shape on `isa`.
 fn row_kernel(isa: Isa, geo: &Geometry) -> RowFn {
-    match isa.level() {
-        #[cfg(target_arch = "x86_64")]
-        IsaLevel::Avx512 => avx512_rows::select(geo),
-        #[cfg(target_arch = "x86_64")]
-        IsaLevel::Avx2Fma => avx2_rows::select(geo),
-        _ => portable_rows::select(geo),
-    }
+    crate::engine::kernels::simd::by_isa!(isa, |path| path::select(geo))
 }
 
 /// `f32` buffer aligned for any vector width.
@@ -741,21 +735,7 @@ macro_rules! row_kernels {
     };
 }
 
-#[cfg(target_arch = "x86_64")]
-row_kernels!(
-    avx512_rows,
-    crate::engine::kernels::simd::Avx512,
-    [target_feature(
-        enable = "avx512f,avx512bw,avx512dq,avx512vl,fma"
-    )]
-);
-#[cfg(target_arch = "x86_64")]
-row_kernels!(
-    avx2_rows,
-    crate::engine::kernels::simd::Avx2,
-    [target_feature(enable = "avx2,fma")]
-);
-row_kernels!(portable_rows, crate::engine::kernels::simd::Portable, []);
+crate::engine::kernels::simd::for_each_isa!(row_kernels);
 
 /// The arguments of a [`RowFn`], as one value.
 type RowArgs<'a> = (

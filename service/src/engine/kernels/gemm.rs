@@ -558,6 +558,7 @@ macro_rules! row_tiles {
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, column_block_width, tile_row_offsets};
+    use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
 
     /// # Safety
@@ -580,42 +581,6 @@ mod avx512 {
             }
             panel += nv;
         }
-    }
-
-    /// Applies `activation` to 16 lanes (Hardswish/Hardsigmoid divide by 6 as a multiply by
-    /// `1/6`, within one rounding of the formula). Sigmoid never reaches the micro-kernels.
-    // A macro rather than a function: an out-of-line call (SIMD arguments go by reference)
-    // would force the accumulators into memory inside the reduction loop.
-    macro_rules! activate {
-        ($x:expr, $activation:expr) => {{
-            let x = $x;
-            let activation = $activation;
-            let zero = _mm512_setzero_ps();
-            match activation {
-                Activation::None => x,
-                Activation::Relu => _mm512_max_ps(x, zero),
-                Activation::Hardswish => {
-                    let gate = _mm512_min_ps(
-                        _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), zero),
-                        _mm512_set1_ps(6.0),
-                    );
-                    _mm512_mul_ps(_mm512_mul_ps(x, gate), _mm512_set1_ps(1.0 / 6.0))
-                }
-                Activation::Hardsigmoid => {
-                    let gate = _mm512_min_ps(
-                        _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), zero),
-                        _mm512_set1_ps(6.0),
-                    );
-                    _mm512_mul_ps(gate, _mm512_set1_ps(1.0 / 6.0))
-                }
-                Activation::LeakyRelu(slope) => {
-                    let non_negative = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
-                    _mm512_mask_blend_ps(non_negative, _mm512_mul_ps(x, _mm512_set1_ps(slope)), x)
-                }
-                // Applied after the store by `compute_row_block`.
-                Activation::Sigmoid => x,
-            }
-        }};
     }
 
     /// One `MR × (NV·16)` tile at output row `row0` (`rows ≤ MR` of them stored).
@@ -641,6 +606,12 @@ mod avx512 {
         });
         let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
         let w = job.window;
+        // Sigmoid never reaches the micro-kernels (`compute_row_block` applies it after the
+        // store); the shared activation of the kernel paths does the rest, `1/6` multiplied.
+        let activation = match job.activation {
+            Activation::Sigmoid => Activation::None,
+            other => other,
+        };
         // SAFETY: all pointers below stay within the regions the contract of
         // `compute_row_block` names: B rows < k inside panels < b.panels, A values of rows
         // < job.rows (partial tiles clamp to the last row), bias/residual/c columns < n
@@ -692,7 +663,7 @@ mod avx512 {
                 let c_row = job.c.add((row0 + r) * job.ldc + col0);
                 for v in 0..NV {
                     let sum = acc[r][v];
-                    let mut x = activate!(sum, job.activation);
+                    let mut x = simd::activate::<simd::Avx512>(sum, activation, false);
                     if !job.residual.is_null() {
                         let res = job.residual.add((row0 + r) * job.ld_residual + col0);
                         x = _mm512_add_ps(
@@ -710,6 +681,7 @@ mod avx512 {
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
+    use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
 
     /// # Safety
@@ -771,41 +743,6 @@ mod avx2 {
     /// a few KiB.
     const BAND_ROWS: usize = 24;
 
-    /// Applies `activation` to 8 lanes (see the AVX-512 version for the rounding).
-    // A macro rather than a function: an out-of-line call (SIMD arguments go by reference)
-    // would force the accumulators into memory inside the reduction loop.
-    macro_rules! activate {
-        ($x:expr, $activation:expr) => {{
-            let x = $x;
-            let activation = $activation;
-            let zero = _mm256_setzero_ps();
-            match activation {
-                Activation::None => x,
-                Activation::Relu => _mm256_max_ps(x, zero),
-                Activation::Hardswish => {
-                    let gate = _mm256_min_ps(
-                        _mm256_max_ps(_mm256_add_ps(x, _mm256_set1_ps(3.0)), zero),
-                        _mm256_set1_ps(6.0),
-                    );
-                    _mm256_mul_ps(_mm256_mul_ps(x, gate), _mm256_set1_ps(1.0 / 6.0))
-                }
-                Activation::Hardsigmoid => {
-                    let gate = _mm256_min_ps(
-                        _mm256_max_ps(_mm256_add_ps(x, _mm256_set1_ps(3.0)), zero),
-                        _mm256_set1_ps(6.0),
-                    );
-                    _mm256_mul_ps(gate, _mm256_set1_ps(1.0 / 6.0))
-                }
-                Activation::LeakyRelu(slope) => {
-                    let non_negative = _mm256_cmp_ps::<_CMP_GE_OQ>(x, zero);
-                    _mm256_blendv_ps(_mm256_mul_ps(x, _mm256_set1_ps(slope)), x, non_negative)
-                }
-                // Applied after the store by `compute_row_block`.
-                Activation::Sigmoid => x,
-            }
-        }};
-    }
-
     /// One `MR × (NV·16)` tile, two ymm per panel (used with `NV = 1`); see the AVX-512 version.
     ///
     /// # Safety
@@ -833,6 +770,12 @@ mod avx2 {
         });
         let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
         let w = job.window;
+        // Sigmoid never reaches the micro-kernels (`compute_row_block` applies it after the
+        // store); the shared activation of the kernel paths does the rest, `1/6` multiplied.
+        let activation = match job.activation {
+            Activation::Sigmoid => Activation::None,
+            other => other,
+        };
         // SAFETY: as in the AVX-512 tile; half panels without a valid lane are skipped, partial
         // ones use masked loads and stores.
         unsafe {
@@ -898,7 +841,7 @@ mod avx2 {
                         }
                         let offset = v * PANEL_WIDTH + h * 8;
                         let sum = acc[r][v][h];
-                        let mut x = activate!(sum, job.activation);
+                        let mut x = simd::activate::<simd::Avx2>(sum, activation, false);
                         if !job.residual.is_null() {
                             let res = job
                                 .residual

@@ -14,8 +14,54 @@
 
 use rayon::prelude::*;
 
-use crate::engine::isa::{Isa, IsaLevel};
+use crate::engine::isa::Isa;
+use crate::engine::kernels::simd::{by_isa, for_each_isa};
 use crate::engine::tensor::Shape;
+
+/// The row kernels compiled once per kernel path ([`for_each_isa!`]): plain Rust bodies that
+/// LLVM vectorises for the path's features.
+macro_rules! resize_paths {
+    ($module:ident, $simd:ty, [$($attr:meta),*]) => {
+        mod $module {
+            use super::{Axis, Shape};
+
+            /// [`resize_row`](super::resize_row) compiled for this path.
+            ///
+            /// # Safety
+            /// The CPU must have this path's features.
+            $(#[$attr])*
+            pub(super) unsafe fn resize_row(
+                input: &[f32],
+                in_shape: Shape,
+                ax_h: Axis,
+                ax_w: Axis,
+                oy: usize,
+                row: &mut [f32],
+            ) {
+                super::resize_row(input, in_shape, ax_h, ax_w, oy, row)
+            }
+
+            /// [`argmax_band`](super::argmax_band) compiled for this path.
+            ///
+            /// # Safety
+            /// The CPU must have this path's features.
+            $(#[$attr])*
+            pub(super) unsafe fn argmax_band(
+                logits: &[f32],
+                in_shape: Shape,
+                ax_h: Axis,
+                ax_w: Axis,
+                oy0: usize,
+                rows: usize,
+                band: &mut [u8],
+                stride: usize,
+            ) {
+                super::argmax_band(logits, in_shape, ax_h, ax_w, oy0, rows, band, stride)
+            }
+        }
+    };
+}
+for_each_isa!(resize_paths);
 
 /// Source coordinates along one axis.
 #[derive(Clone, Copy, Debug)]
@@ -125,18 +171,11 @@ pub fn resize_bilinear(
     let ax_h = Axis::new(in_shape.h, out_shape.h, align_corners);
     let ax_w = Axis::new(in_shape.w, out_shape.w, align_corners);
     let row_len = out_shape.w * out_shape.c;
-    let run = |oy: usize, row: &mut [f32]| match isa.level() {
-        #[cfg(target_arch = "x86_64")]
-        IsaLevel::Avx512 => {
-            // SAFETY: the `Isa` token proves AVX-512F/BW/DQ/VL and FMA are available.
-            unsafe { resize_row_avx512(input, in_shape, ax_h, ax_w, oy, row) }
-        }
-        #[cfg(target_arch = "x86_64")]
-        IsaLevel::Avx2Fma => {
-            // SAFETY: the `Isa` token proves AVX2 and FMA are available.
-            unsafe { resize_row_avx2(input, in_shape, ax_h, ax_w, oy, row) }
-        }
-        _ => resize_row(input, in_shape, ax_h, ax_w, oy, row),
+    let run = |oy: usize, row: &mut [f32]| {
+        by_isa!(isa, |path| {
+            // SAFETY: the `Isa` token proves the CPU has the features of its path.
+            unsafe { path::resize_row(input, in_shape, ax_h, ax_w, oy, row) }
+        })
     };
     if out_shape.len() < (1 << 15) || rayon::current_num_threads() == 1 {
         for (oy, row) in out.chunks_exact_mut(row_len).enumerate() {
@@ -164,32 +203,6 @@ fn resize_row(input: &[f32], in_shape: Shape, ax_h: Axis, ax_w: Axis, oy: usize,
             o[ch] = lerp2(h, w, a[ch], b[ch], d[ch], e[ch]);
         }
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
-fn resize_row_avx512(
-    input: &[f32],
-    in_shape: Shape,
-    ax_h: Axis,
-    ax_w: Axis,
-    oy: usize,
-    row: &mut [f32],
-) {
-    resize_row(input, in_shape, ax_h, ax_w, oy, row)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn resize_row_avx2(
-    input: &[f32],
-    in_shape: Shape,
-    ax_h: Axis,
-    ax_w: Axis,
-    oy: usize,
-    row: &mut [f32],
-) {
-    resize_row(input, in_shape, ax_h, ax_w, oy, row)
 }
 
 /// Floats of horizontally interpolated logits per buffer (two buffers on the stack per task).
@@ -230,50 +243,21 @@ pub fn upsample_argmax(
     let labels = &mut labels[..(out_h - 1) * label_row_stride + out_w];
     let run = |oy0: usize, band: &mut [u8]| {
         let rows = band.len().div_ceil(label_row_stride);
-        match isa.level() {
-            #[cfg(target_arch = "x86_64")]
-            IsaLevel::Avx512 => {
-                // SAFETY: the `Isa` token proves AVX-512F/BW/DQ/VL and FMA are available.
-                unsafe {
-                    argmax_band_avx512(
-                        logits,
-                        in_shape,
-                        ax_h,
-                        ax_w,
-                        oy0,
-                        rows,
-                        band,
-                        label_row_stride,
-                    )
-                }
+        by_isa!(isa, |path| {
+            // SAFETY: the `Isa` token proves the CPU has the features of its path.
+            unsafe {
+                path::argmax_band(
+                    logits,
+                    in_shape,
+                    ax_h,
+                    ax_w,
+                    oy0,
+                    rows,
+                    band,
+                    label_row_stride,
+                )
             }
-            #[cfg(target_arch = "x86_64")]
-            IsaLevel::Avx2Fma => {
-                // SAFETY: the `Isa` token proves AVX2 and FMA are available.
-                unsafe {
-                    argmax_band_avx2(
-                        logits,
-                        in_shape,
-                        ax_h,
-                        ax_w,
-                        oy0,
-                        rows,
-                        band,
-                        label_row_stride,
-                    )
-                }
-            }
-            _ => argmax_band(
-                logits,
-                in_shape,
-                ax_h,
-                ax_w,
-                oy0,
-                rows,
-                band,
-                label_row_stride,
-            ),
-        }
+        })
     };
     let threads = rayon::current_num_threads();
     let work = out_h * out_w * in_shape.c;
@@ -323,36 +307,6 @@ fn check_argmax(
             (out_h - 1) * label_row_stride + out_w
         );
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
-fn argmax_band_avx512(
-    logits: &[f32],
-    in_shape: Shape,
-    ax_h: Axis,
-    ax_w: Axis,
-    oy0: usize,
-    rows: usize,
-    band: &mut [u8],
-    stride: usize,
-) {
-    argmax_band(logits, in_shape, ax_h, ax_w, oy0, rows, band, stride)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn argmax_band_avx2(
-    logits: &[f32],
-    in_shape: Shape,
-    ax_h: Axis,
-    ax_w: Axis,
-    oy0: usize,
-    rows: usize,
-    band: &mut [u8],
-    stride: usize,
-) {
-    argmax_band(logits, in_shape, ax_h, ax_w, oy0, rows, band, stride)
 }
 
 /// Horizontally interpolated input row `iy` for output columns `[x0, x0 + n)`, class-planar:

@@ -405,6 +405,57 @@ mod x86 {
     }
 }
 
+/// The kernel paths, the one table of them: expands `$m!(module, SimdType, [attributes])` once
+/// per path this target can have — `avx512` ([`Avx512`], AVX-512F/BW/DQ/VL + FMA), `avx2`
+/// ([`Avx2`], AVX2 + FMA) and `portable` ([`Portable`], no attribute) — so that a kernel
+/// compiled per path is written once and a new path (NEON) is added here. [`by_isa!`] picks
+/// the module of an [`Isa`](crate::engine::Isa) token's path.
+macro_rules! for_each_isa {
+    ($m:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        $m!(
+            avx512,
+            $crate::engine::kernels::simd::Avx512,
+            [target_feature(
+                enable = "avx512f,avx512bw,avx512dq,avx512vl,fma"
+            )]
+        );
+        #[cfg(target_arch = "x86_64")]
+        $m!(
+            avx2,
+            $crate::engine::kernels::simd::Avx2,
+            [target_feature(enable = "avx2,fma")]
+        );
+        $m!(portable, $crate::engine::kernels::simd::Portable, []);
+    };
+}
+pub(crate) use for_each_isa;
+
+/// `by_isa!(isa, |m| expr)`: `expr` with `m` naming the module that [`for_each_isa!`] made for
+/// the path of the [`Isa`](crate::engine::Isa) token `isa` (`avx512`, `avx2` or `portable`,
+/// in the caller's module).
+macro_rules! by_isa {
+    ($isa:expr, |$m:ident| $e:expr) => {
+        match $isa.level() {
+            #[cfg(target_arch = "x86_64")]
+            $crate::engine::isa::IsaLevel::Avx512 => {
+                use self::avx512 as $m;
+                $e
+            }
+            #[cfg(target_arch = "x86_64")]
+            $crate::engine::isa::IsaLevel::Avx2Fma => {
+                use self::avx2 as $m;
+                $e
+            }
+            _ => {
+                use self::portable as $m;
+                $e
+            }
+        }
+    };
+}
+pub(crate) use by_isa;
+
 /// Defines `fn $name(isa: Isa, args...)` that runs the generic `unsafe fn $body::<S: Simd>(args...)`
 /// (an `#[inline(always)]` body whose only contract is that `S` is supported) inside a
 /// `#[target_feature]` wrapper for the token's ISA, so LLVM vectorises it for that ISA.
