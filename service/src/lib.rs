@@ -5,6 +5,7 @@
 //! - [`model`]: torchvision's LR-ASPP MobileNetV3-large and PWC-Net, loaded from their own state dicts.
 //! - [`image`]: PNG input/output for the offline tools.
 //! - [`flo`]: Middlebury `.flo` optical flow files.
+//! - [`eval`]: the figures of `semshared eval` (IoU, flow error, unsupervised losses, warps).
 //! - [`config`]: the daemon's TOML configuration.
 //! - [`ipc`]: the daemon's iceoryx2 node, ports and IPC thread (the only iceoryx2 code).
 //! - [`pipeline`]: `semshared serve`: startup, branch threads, join stage, shutdown.
@@ -12,6 +13,7 @@
 pub mod config;
 pub mod cpus;
 pub mod engine;
+pub mod eval;
 pub mod flo;
 pub mod handoff;
 pub mod image;

@@ -28,15 +28,18 @@
 //!   one the reference of the differences: Table II per class and camera, a summary row per model
 //!   (mode, flow, FFM types: Tables II and VI) and the flow networks' errors (Table III).
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use semshare_proto::CLASSES;
 use semshare_service::config::{ConfigOverrides, ServeConfig};
 use semshare_service::engine::tensor::Shape;
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Rgb8Image};
+use semshare_service::eval::{
+    Confusion, EndPointError, UNKNOWN_FLOW, UnsupervisedLoss, class_names, one_hot, warp_labels,
+};
 use semshare_service::flo::read_flo;
 use semshare_service::image::{RgbImage, read_gray_png, read_rgb_png};
 use semshare_service::model::ServedModel;
@@ -44,12 +47,6 @@ use semshare_service::model::dual::DualWorkspace;
 use semshare_service::model::lraspp::SegmentationWorkspace;
 use semshare_service::model::rig::{RigGeometry, StageOneHomography};
 use semshare_service::model::sharing::{Correspondence, FlowField, map_60_to_120, warp_features};
-
-/// The classes of the synthetic rig's labels, in index order.
-pub const CLASSES: [&str; 6] = ["background", "road", "person", "car", "barrier", "cycle"];
-
-/// Middlebury's "unknown flow": components above this.
-const UNKNOWN_FLOW: f32 = 1e9;
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
@@ -77,188 +74,6 @@ pub struct EvalArgs {
     /// Also write the markdown table to this file.
     #[arg(long)]
     markdown: Option<PathBuf>,
-}
-
-/// A confusion matrix over [`CLASSES`]: `counts[truth][prediction]`.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Confusion {
-    counts: [[u64; CLASSES.len()]; CLASSES.len()],
-}
-
-impl Confusion {
-    /// Adds the pixels where `include` is true (all of them without a mask).
-    pub fn add(&mut self, truth: &[u8], prediction: &[u8], include: Option<&[bool]>) {
-        assert_eq!(truth.len(), prediction.len());
-        for (k, (&t, &p)) in truth.iter().zip(prediction).enumerate() {
-            if include.is_none_or(|mask| mask[k]) {
-                self.counts[usize::from(t)][usize::from(p)] += 1;
-            }
-        }
-    }
-
-    /// IoU per class, `None` for a class absent from both truth and prediction.
-    pub fn iou(&self) -> [Option<f64>; CLASSES.len()] {
-        std::array::from_fn(|c| {
-            let tp = self.counts[c][c];
-            let fn_: u64 = self.counts[c].iter().sum::<u64>() - tp;
-            let fp: u64 = self.counts.iter().map(|row| row[c]).sum::<u64>() - tp;
-            let union = tp + fp + fn_;
-            (union > 0).then(|| tp as f64 / union as f64)
-        })
-    }
-
-    /// Mean IoU over the classes that have one.
-    pub fn miou(&self) -> Option<f64> {
-        let ious: Vec<f64> = self.iou().into_iter().flatten().collect();
-        (!ious.is_empty()).then(|| ious.iter().sum::<f64>() / ious.len() as f64)
-    }
-
-    /// Fraction of correctly labelled pixels.
-    pub fn pixel_accuracy(&self) -> Option<f64> {
-        let total: u64 = self.counts.iter().flatten().sum();
-        let correct: u64 = (0..CLASSES.len()).map(|c| self.counts[c][c]).sum();
-        (total > 0).then(|| correct as f64 / total as f64)
-    }
-
-    /// Pixels counted.
-    pub fn pixels(&self) -> u64 {
-        self.counts.iter().flatten().sum()
-    }
-}
-
-/// Sums of the end-point error over the pixels with a known, visible ground truth.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct EndPointError {
-    model: f64,
-    stage_one: f64,
-    pixels: u64,
-}
-
-impl EndPointError {
-    /// Adds one pair: `estimate` and `truth` are `(u, v)` per pixel, `visible` the pixels whose
-    /// point CAM-120 sees.
-    pub fn add(&mut self, estimate: &[f32], truth: &[f32], visible: &[bool]) {
-        for (k, &seen) in visible.iter().enumerate() {
-            let (gu, gv) = (truth[2 * k], truth[2 * k + 1]);
-            if !seen || gu.abs() > UNKNOWN_FLOW || gv.abs() > UNKNOWN_FLOW {
-                continue;
-            }
-            let (du, dv) = (estimate[2 * k] - gu, estimate[2 * k + 1] - gv);
-            self.model += f64::from(du.hypot(dv));
-            self.stage_one += f64::from(gu.hypot(gv));
-            self.pixels += 1;
-        }
-    }
-
-    /// Mean EPE of the model and of a zero flow (stage I alone).
-    pub fn means(&self) -> Option<(f64, f64)> {
-        (self.pixels > 0).then(|| {
-            (
-                self.model / self.pixels as f64,
-                self.stage_one / self.pixels as f64,
-            )
-        })
-    }
-}
-
-/// The unsupervised losses of a flow, the paper's Table III (and `train/semshare_train/flow_train.py`'s
-/// `unsupervised_loss` terms, unweighted): CAM-120 sampled at `m(p) = H⁻¹(p + f(p))` for every
-/// CAM-60 pixel `p` (bilinear, the sharing module's map at full resolution) against CAM-60, over
-/// the pixels where `m(p)` lies inside CAM-120, images in `[0, 1]`:
-/// - L1: the mean absolute difference per pixel and channel, reported in 8-bit levels (× 255);
-/// - SSIM: the mean of `(1 − SSIM) / 2` on 3×3 windows (zero padding, as `avg_pool2d`), clamped
-///   to `[0, 1]`, per pixel and channel;
-/// - smooth: the first-order edge-aware smoothness of `f / 20` over the whole image,
-///   `mean |∂x f| e^(−10 |∂x I|) + mean |∂y f| e^(−10 |∂y I|)` (`|∂I|`: the mean over the channels
-///   of CAM-60's gradient).
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct UnsupervisedLoss {
-    l1: f64,
-    ssim: f64,
-    pixels: u64,
-    smooth: [f64; 2],
-    smooth_terms: [u64; 2],
-}
-
-impl UnsupervisedLoss {
-    /// Adds one pair: `img60` and `warped` NHWC `h × w × 3`, `inside` per pixel, `flow` the
-    /// `(u, v)` per pixel at full resolution (`None`: the zero flow of stage I).
-    pub fn add(
-        &mut self,
-        img60: &[f32],
-        warped: &[f32],
-        inside: &[bool],
-        flow: Option<&[f32]>,
-        (w, h): (usize, usize),
-    ) {
-        for (k, _) in inside.iter().enumerate().filter(|(_, inside)| **inside) {
-            for c in 0..3 {
-                let i = 3 * k + c;
-                self.l1 += f64::from((warped[i] - img60[i]).abs());
-                self.ssim += dssim_at(warped, img60, (w, h), (k % w, k / w), c);
-            }
-            self.pixels += 1;
-        }
-        let terms = [2 * h * (w - 1), 2 * (h - 1) * w];
-        for (count, n) in self.smooth_terms.iter_mut().zip(terms) {
-            *count += n as u64;
-        }
-        let Some(flow) = flow else {
-            return; // the zero flow is perfectly smooth
-        };
-        let grad = |a: usize, b: usize| {
-            (0..3)
-                .map(|c| (img60[3 * a + c] - img60[3 * b + c]).abs())
-                .sum::<f32>()
-                / 3.0
-        };
-        for (axis, (dx, dy)) in [(1usize, 0usize), (0, 1)].into_iter().enumerate() {
-            for y in 0..h - dy {
-                for x in 0..w - dx {
-                    let (a, b) = (y * w + x, (y + dy) * w + x + dx);
-                    let weight = f64::from((-10.0 * grad(b, a)).exp());
-                    for c in 0..2 {
-                        let df = (flow[2 * b + c] - flow[2 * a + c]).abs() / 20.0;
-                        self.smooth[axis] += f64::from(df) * weight;
-                    }
-                }
-            }
-        }
-    }
-
-    /// (L1 in 8-bit levels, SSIM, smooth).
-    pub fn means(&self) -> Option<(f64, f64, f64)> {
-        (self.pixels > 0).then(|| {
-            let n = 3.0 * self.pixels as f64;
-            let smooth = (0..2)
-                .map(|a| self.smooth[a] / self.smooth_terms[a].max(1) as f64)
-                .sum();
-            (255.0 * self.l1 / n, self.ssim / n, smooth)
-        })
-    }
-}
-
-/// `(1 − SSIM(a, b)) / 2` at pixel `(x, y)`, channel `c` of two NHWC `h × w × 3` images, on the
-/// 3×3 window with zero padding (the divisor always 9), clamped to `[0, 1]`; in f64 (`E[a²] −
-/// E[a]²` of a flat window cancels to noise in f32, and `C2` is only 9e-4).
-fn dssim_at(a: &[f32], b: &[f32], (w, h): (usize, usize), (x, y): (usize, usize), c: usize) -> f64 {
-    const C1: f64 = 0.01 * 0.01;
-    const C2: f64 = 0.03 * 0.03;
-    let mut m = [0.0f64; 5];
-    for yy in y.saturating_sub(1)..(y + 2).min(h) {
-        for xx in x.saturating_sub(1)..(x + 2).min(w) {
-            let i = 3 * (yy * w + xx) + c;
-            let (a, b) = (f64::from(a[i]), f64::from(b[i]));
-            for (acc, v) in m.iter_mut().zip([a, b, a * a, b * b, a * b]) {
-                *acc += v;
-            }
-        }
-    }
-    let [mu_a, mu_b, aa, bb, ab] = m.map(|v| v / 9.0);
-    let (var_a, var_b, cov) = (aa - mu_a * mu_a, bb - mu_b * mu_b, ab - mu_a * mu_b);
-    let ssim = ((2.0 * mu_a * mu_b + C1) * (2.0 * cov + C2))
-        / ((mu_a * mu_a + mu_b * mu_b + C1) * (var_a + var_b + C2));
-    ((1.0 - ssim) / 2.0).clamp(0.0, 1.0)
 }
 
 /// The unsupervised losses of stage I, of the model's flow (models with a flow network) and of
@@ -335,44 +150,6 @@ impl WarpPlan {
     }
 }
 
-/// CAM-60's labels from CAM-120's `logits` (NHWC over CAM-120) warped along
-/// `m(p) = H⁻¹(p + f(p))`, into `labels` (class 0 where the map leaves CAM-120); `map` and
-/// `warped` are the plan's scratch.
-fn warp_labels(
-    stage_one: &StageOneHomography,
-    flow: Option<FlowField<'_>>,
-    logits: &[f32],
-    shape: Shape,
-    map: &mut Correspondence,
-    warped: &mut [f32],
-    labels: &mut [u8],
-) {
-    map_60_to_120(stage_one, flow, (shape.h, shape.w), map);
-    warp_features(logits, shape, map, warped);
-    argmax_labels(warped, shape.c, labels);
-}
-
-/// `labels` as a one-hot NHWC map of `classes` channels.
-fn one_hot(labels: &[u8], classes: usize, out: &mut [f32]) {
-    out.fill(0.0);
-    for (pixel, &label) in out.chunks_exact_mut(classes).zip(labels) {
-        pixel[usize::from(label)] = 1.0;
-    }
-}
-
-/// Arg-max over the channels of an NHWC map of `classes` channels (the first of equal maxima).
-fn argmax_labels(logits: &[f32], classes: usize, out: &mut [u8]) {
-    for (label, pixel) in out.iter_mut().zip(logits.chunks_exact(classes)) {
-        let mut best = 0;
-        for (c, &v) in pixel.iter().enumerate() {
-            if v > pixel[best] {
-                best = c;
-            }
-        }
-        *label = best as u8;
-    }
-}
-
 /// A markdown table row per confusion: per-class IoU, mIoU, pixel accuracy.
 fn iou_row(name: &str, c: &Confusion) -> String {
     let mut row = format!("| {name} |");
@@ -388,15 +165,13 @@ fn iou_row(name: &str, c: &Confusion) -> String {
 }
 
 /// A confusion's figures as a JSON object.
-fn iou_json(c: &Confusion) -> String {
-    let ious: Vec<String> = c.iou().into_iter().map(json_num).collect();
-    format!(
-        "{{\"iou\": [{}], \"miou\": {}, \"pixel_accuracy\": {}, \"pixels\": {}}}",
-        ious.join(", "),
-        json_num(c.miou()),
-        json_num(c.pixel_accuracy()),
-        c.pixels()
-    )
+fn iou_json(c: &Confusion) -> serde_json::Value {
+    serde_json::json!({
+        "iou": c.iou(),
+        "miou": c.miou(),
+        "pixel_accuracy": c.pixel_accuracy(),
+        "pixels": c.pixels(),
+    })
 }
 
 enum EvalWorkspace {
@@ -505,10 +280,6 @@ fn fmt_pct(v: Option<f64>) -> String {
     v.map_or_else(|| "—".into(), |v| format!("{:.1}", 100.0 * v))
 }
 
-fn json_num(v: Option<f64>) -> String {
-    v.map_or_else(|| "null".into(), |v| format!("{v:.6}"))
-}
-
 /// Parameters of a weights file: every tensor but batch-norm statistics.
 fn parameters(file: &WeightFile) -> u64 {
     file.keys()
@@ -601,13 +372,13 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     if let Some(path) = &args.json {
         let json = match &results[..] {
             [one] => json(one),
-            many => format!(
-                "{{\"pairs\": {}, \"models\": [{}]}}",
-                stems.len(),
-                many.iter().map(json).collect::<Vec<_>>().join(", ")
-            ),
+            many => serde_json::json!({
+                "pairs": stems.len(),
+                "models": many.iter().map(json).collect::<Vec<_>>(),
+            }),
         };
-        std::fs::write(path, json + "\n")
+        let text = serde_json::to_string_pretty(&json).expect("a JSON value serialises");
+        std::fs::write(path, text + "\n")
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
@@ -852,7 +623,7 @@ fn table_ii(results: &[ModelEval], named: bool) -> String {
     } else {
         "| camera |"
     });
-    for c in CLASSES {
+    for c in class_names() {
         md.push_str(&format!(" {c} |"));
     }
     md.push_str(" mIoU | pixel acc. | params | FPS |\n|---|");
@@ -903,7 +674,7 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
     if let Some((model_epe, stage_one_epe)) = r.epe.means() {
         md.push_str(&format!(
             "Flow end-point error (CAM-60 pixels visible in CAM-120): {model_epe:.3} px; stage I alone (zero flow): {stage_one_epe:.3} px, over {} pixels.\n",
-            r.epe.pixels
+            r.epe.pixels()
         ));
     }
     let ablation = &r.ablation;
@@ -912,7 +683,7 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
             "\nCAM-60 from CAM-120's segmentation alone, warped into CAM-60's view without fusion (the paper's Table V), over the {} CAM-60 pixels inside CAM-120:\n\n| CAM-60 labels |",
             ablation.own.pixels()
         ));
-        for c in CLASSES {
+        for c in class_names() {
             md.push_str(&format!(" {c} |"));
         }
         md.push_str(" mIoU | pixel acc. |\n|---|");
@@ -940,7 +711,7 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
         ));
     }
     let unsupervised = &r.unsupervised;
-    if unsupervised.homography.pixels > 0 {
+    if unsupervised.homography.pixels() > 0 {
         md.push_str("\nUnsupervised losses of the flow (the paper's Table III): CAM-120 warped into CAM-60 by H⁻¹(p + f(p)) against CAM-60 (L1 in 8-bit levels, (1 − SSIM) / 2 on 3×3 windows), and the edge-aware smoothness of f / 20:\n\n| flow | L1 | SSIM | smooth |\n|---|---:|---:|---:|\n");
         let rows = [
             ("zero (H alone, stage I)", Some(&unsupervised.homography)),
@@ -991,7 +762,7 @@ fn comparison(results: &[ModelEval]) -> String {
             r.fps()
         ));
     }
-    let flows: Vec<&ModelEval> = results.iter().filter(|r| r.epe.pixels > 0).collect();
+    let flows: Vec<&ModelEval> = results.iter().filter(|r| r.epe.pixels() > 0).collect();
     if !flows.is_empty() {
         md.push_str("\nThe flow networks (the paper's Table III): the end-point error against the exact flow over the CAM-60 pixels visible in CAM-120, the unsupervised losses of the model's flow (L1 in 8-bit levels, SSIM, smooth; zero flow's in brackets), and CAM-60 labelled by CAM-120's logits warped with H + the model's flow:\n\n| model | flow | AEPE (px) | stage I alone (px) | L1 | SSIM | smooth | CAM-60 by warping, mIoU |\n|---|---|---:|---:|---:|---:|---:|---:|\n");
         for r in flows {
@@ -1022,118 +793,55 @@ fn comparison(results: &[ModelEval]) -> String {
 }
 
 /// One model's figures as a JSON object.
-fn json(r: &ModelEval) -> String {
-    let mut cams = BTreeMap::new();
-    for (name, c) in CAMERAS.iter().zip(&r.cameras) {
-        cams.insert(*name, iou_json(c));
-    }
-    let cams: Vec<String> = cams.iter().map(|(k, v)| format!("\"{k}\": {v}")).collect();
+fn json(r: &ModelEval) -> serde_json::Value {
+    let cameras: serde_json::Map<String, serde_json::Value> = CAMERAS
+        .iter()
+        .zip(&r.cameras)
+        .map(|(name, c)| ((*name).to_owned(), iou_json(c)))
+        .collect();
     let (model_epe, stage_one_epe) = r.epe.means().unzip();
     let ablation = &r.ablation;
-    let warp = if ablation.own.pixels() > 0 {
-        format!(
-            "{{\"homography\": {}, \"model_flow\": {}, \"exact_flow\": {}, \"model\": {}, \"truth_homography\": {}, \"truth_exact_flow\": {}}}",
-            iou_json(&ablation.homography),
-            ablation
-                .model_flow
-                .as_ref()
-                .map_or_else(|| "null".into(), iou_json),
-            iou_json(&ablation.exact_flow),
-            iou_json(&ablation.own),
-            iou_json(&ablation.truth_homography),
-            iou_json(&ablation.truth_exact_flow)
-        )
-    } else {
-        "null".into()
-    };
+    let warp = (ablation.own.pixels() > 0).then(|| {
+        serde_json::json!({
+            "homography": iou_json(&ablation.homography),
+            "model_flow": ablation.model_flow.as_ref().map(iou_json),
+            "exact_flow": iou_json(&ablation.exact_flow),
+            "model": iou_json(&ablation.own),
+            "truth_homography": iou_json(&ablation.truth_homography),
+            "truth_exact_flow": iou_json(&ablation.truth_exact_flow),
+        })
+    });
     let unsupervised_json = |loss: Option<&UnsupervisedLoss>| {
-        loss.and_then(UnsupervisedLoss::means).map_or_else(
-            || "null".into(),
-            |(l1, ssim, smooth)| {
-                format!("{{\"l1\": {l1:.6}, \"ssim\": {ssim:.6}, \"smooth\": {smooth:.6}}}")
-            },
-        )
+        loss.and_then(UnsupervisedLoss::means)
+            .map(|(l1, ssim, smooth)| serde_json::json!({"l1": l1, "ssim": ssim, "smooth": smooth}))
     };
     let unsupervised = &r.unsupervised;
-    let unsupervised = format!(
-        "{{\"homography\": {}, \"model_flow\": {}, \"exact_flow\": {}}}",
-        unsupervised_json(Some(&unsupervised.homography)),
-        unsupervised_json(unsupervised.model_flow.as_ref()),
-        unsupervised_json(Some(&unsupervised.exact_flow))
-    );
-    format!(
-        "{{\"weights\": {}, \"mode\": \"{}\", \"flow\": \"{}\", \"ffm\": {}, \"pairs\": {}, \"classes\": [{}], \"cameras\": {{{}}}, \"params\": {}, \"pair_ms_median\": {:.3}, \"fps\": {:.3}, \"flow_epe\": {}, \"stage_one_epe\": {}, \"flow_pixels\": {}, \"warp_ablation\": {warp}, \"unsupervised\": {unsupervised}}}",
-        json_string(&r.weights.display().to_string()),
-        r.mode,
-        r.flow,
-        r.ffm.as_deref().map_or_else(|| "null".into(), json_string),
-        r.pairs,
-        CLASSES.map(|c| format!("\"{c}\"")).join(", "),
-        cams.join(", "),
-        r.params,
-        r.median_ms,
-        r.fps(),
-        json_num(model_epe),
-        json_num(stage_one_epe),
-        r.epe.pixels
-    )
-}
-
-/// `s` as a JSON string literal.
-fn json_string(s: &str) -> String {
-    let mut out = String::with_capacity(s.len() + 2);
-    out.push('"');
-    for ch in s.chars() {
-        match ch {
-            '"' => out.push_str("\\\""),
-            '\\' => out.push_str("\\\\"),
-            c if u32::from(c) < 0x20 => out.push_str(&format!("\\u{:04x}", u32::from(c))),
-            c => out.push(c),
-        }
-    }
-    out.push('"');
-    out
+    serde_json::json!({
+        "weights": r.weights.display().to_string(),
+        "mode": r.mode,
+        "flow": r.flow,
+        "ffm": r.ffm,
+        "pairs": r.pairs,
+        "classes": class_names(),
+        "cameras": cameras,
+        "params": r.params,
+        "pair_ms_median": r.median_ms,
+        "fps": r.fps(),
+        "flow_epe": model_epe,
+        "stage_one_epe": stage_one_epe,
+        "flow_pixels": r.epe.pixels(),
+        "warp_ablation": warp,
+        "unsupervised": {
+            "homography": unsupervised_json(Some(&unsupervised.homography)),
+            "model_flow": unsupervised_json(unsupervised.model_flow.as_ref()),
+            "exact_flow": unsupervised_json(Some(&unsupervised.exact_flow)),
+        },
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn iou_of_a_known_confusion() {
-        let truth = [0u8, 0, 1, 1, 2, 2];
-        let pred = [0u8, 1, 1, 1, 2, 0];
-        let mut c = Confusion::default();
-        c.add(&truth, &pred, None);
-        let iou = c.iou();
-        // class 0: TP 1, FP 1 (a 2 labelled 0), FN 1 (a 0 labelled 1) → 1/3
-        assert!((iou[0].unwrap() - 1.0 / 3.0).abs() < 1e-12);
-        // class 1: TP 2, FP 1 → 2/3; class 2: TP 1, FN 1 → 1/2; the others absent.
-        assert!((iou[1].unwrap() - 2.0 / 3.0).abs() < 1e-12);
-        assert!((iou[2].unwrap() - 0.5).abs() < 1e-12);
-        assert!(iou[3..].iter().all(Option::is_none));
-        assert!((c.miou().unwrap() - (1.0 / 3.0 + 2.0 / 3.0 + 0.5) / 3.0).abs() < 1e-12);
-        assert!((c.pixel_accuracy().unwrap() - 4.0 / 6.0).abs() < 1e-12);
-        let mut masked = Confusion::default();
-        masked.add(
-            &truth,
-            &pred,
-            Some(&[true, true, false, false, false, false]),
-        );
-        assert_eq!(masked.pixels(), 2);
-        assert_eq!(masked.pixel_accuracy(), Some(0.5));
-    }
-
-    #[test]
-    fn argmax_takes_the_first_of_equal_maxima() {
-        let logits = [0.0f32, 2.0, 2.0, 5.0, -1.0, 0.0, 1.0, 1.0, 1.0];
-        let mut labels = [9u8; 3];
-        argmax_labels(&logits, 3, &mut labels);
-        assert_eq!(labels, [1, 0, 0]);
-        let mut map = [7.0f32; 6];
-        one_hot(&[2, 0], 3, &mut map);
-        assert_eq!(map, [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]);
-    }
 
     #[test]
     fn an_unknown_exact_flow_warps_like_the_homography_and_a_known_one_moves_labels() {
@@ -1174,84 +882,5 @@ mod tests {
         // A flow of +40 px in x samples CAM-120 further right: the labels change.
         let shifted: Vec<f32> = (0..48 * 30).flat_map(|_| [40.0f32, 0.0]).collect();
         assert_ne!(warp(Some(&shifted)), homography);
-    }
-
-    #[test]
-    fn ssim_of_flat_images_is_the_closed_form() {
-        let (w, h) = (5, 4);
-        let a = vec![0.5f32; w * h * 3];
-        let b = vec![0.7f32; w * h * 3];
-        let d = |x: usize, y: usize| dssim_at(&a, &b, (w, h), (x, y), 0) as f32;
-        // An interior pixel: means 0.5 and 0.7, no variance, no covariance.
-        let (c1, c2) = (1e-4f32, 9e-4f32);
-        let ssim = ((2.0 * 0.5 * 0.7 + c1) * c2) / ((0.25 + 0.49 + c1) * c2);
-        assert!((d(1, 1) - (1.0 - ssim) / 2.0).abs() < 1e-5, "{}", d(1, 1));
-        // A corner sees 4 of 9 window pixels (zero padding): means 4/9 of the values, and the
-        // padding's zeros make a variance.
-        let (ma, mb) = (0.5f32 * 4.0 / 9.0, 0.7f32 * 4.0 / 9.0);
-        let (va, vb) = (0.25f32 * 4.0 / 9.0 - ma * ma, 0.49f32 * 4.0 / 9.0 - mb * mb);
-        let cov = 0.35f32 * 4.0 / 9.0 - ma * mb;
-        let corner =
-            ((2.0 * ma * mb + c1) * (2.0 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2));
-        assert!(
-            (d(0, 0) - (1.0 - corner) / 2.0).abs() < 1e-5,
-            "{} vs {}",
-            d(0, 0),
-            (1.0 - corner) / 2.0
-        );
-        let pixels = (0..h).flat_map(|y| (0..w).flat_map(move |x| (0..3).map(move |c| (x, y, c))));
-        assert!(
-            pixels
-                .map(|(x, y, c)| dssim_at(&a, &a, (w, h), (x, y), c))
-                .all(|v| v.abs() < 1e-6)
-        );
-    }
-
-    #[test]
-    fn unsupervised_losses_of_known_flows() {
-        let (w, h) = (4, 3);
-        let img: Vec<f32> = (0..w * h * 3).map(|k| (k % 7) as f32 / 7.0).collect();
-        let mut off = img.clone();
-        off[0] += 0.2; // one channel of pixel 0, 51 levels off
-        let mut inside = vec![true; w * h];
-        inside[w * h - 1] = false;
-        let mut loss = UnsupervisedLoss::default();
-        loss.add(&img, &off, &inside, None, (w, h));
-        let (l1, _, smooth) = loss.means().unwrap();
-        assert!((l1 - 0.2 * 255.0 / (3.0 * 11.0)).abs() < 1e-3, "{l1}");
-        assert_eq!(smooth, 0.0);
-        // A flow constant in space is perfectly smooth; a jump of 20 px (1 in units of 20)
-        // between columns 1 and 2 of a flat image costs 1 per channel on those pairs: the x term
-        // is (3 rows · 2 channels · 1) / (3 · 3 · 2) = 1/3, the y term 0.
-        let flat = vec![0.5f32; w * h * 3];
-        let constant: Vec<f32> = (0..w * h).flat_map(|_| [3.0f32, -1.0]).collect();
-        let mut loss = UnsupervisedLoss::default();
-        loss.add(&flat, &flat, &inside, Some(&constant), (w, h));
-        assert_eq!(loss.means().unwrap(), (0.0, 0.0, 0.0));
-        let jump: Vec<f32> = (0..w * h)
-            .flat_map(|k| {
-                if k % w >= 2 {
-                    [20.0f32, 20.0]
-                } else {
-                    [0.0, 0.0]
-                }
-            })
-            .collect();
-        let mut loss = UnsupervisedLoss::default();
-        loss.add(&flat, &flat, &inside, Some(&jump), (w, h));
-        let smooth = loss.means().unwrap().2;
-        assert!((smooth - 1.0 / 3.0).abs() < 1e-9, "{smooth}");
-    }
-
-    #[test]
-    fn epe_skips_unknown_and_occluded_pixels() {
-        let truth = [3.0f32, 4.0, 1e10, 1e10, 0.0, 1.0, 5.0, 0.0];
-        let estimate = [0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0, 0.0];
-        let mut epe = EndPointError::default();
-        epe.add(&estimate, &truth, &[true, true, true, false]);
-        assert_eq!(epe.pixels, 2);
-        let (model, stage_one) = epe.means().unwrap();
-        assert!((model - (5.0 + 1.0) / 2.0).abs() < 1e-9);
-        assert!((stage_one - (5.0 + 1.0) / 2.0).abs() < 1e-9);
     }
 }
