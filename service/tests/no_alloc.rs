@@ -1,41 +1,13 @@
 //! A forward pass allocates nothing: every buffer is planned by `workspace()` and reused.
 //! Checked with a counting global allocator over the whole process (engine threads included).
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use semshare_proto::PixelFormat;
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{CameraImage, Isa, Rgb8Image};
 use semshare_service::model::LrasppMobileNetV3;
-
-struct CountingAllocator;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-static BYTES: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards every call to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        BYTES.fetch_add(layout.size(), Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        BYTES.fetch_add(new_size, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use semshare_test_support::CountingAllocator;
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -73,16 +45,13 @@ fn forward_and_labels_allocate_nothing_after_planning() {
                 // Warm-up: thread-local state of the pool's workers is created here.
                 pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
                     .unwrap();
-                let (count, bytes) = (
-                    ALLOCATIONS.load(Ordering::SeqCst),
-                    BYTES.load(Ordering::SeqCst),
-                );
+                let before = CountingAllocator::counts();
                 for _ in 0..3 {
                     pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
                         .unwrap();
                 }
-                let count = ALLOCATIONS.load(Ordering::SeqCst) - count;
-                let bytes = BYTES.load(Ordering::SeqCst) - bytes;
+                let counted = CountingAllocator::counts() - before;
+                let (count, bytes) = (counted.allocations, counted.bytes);
                 assert_eq!(
                     (count, bytes),
                     (0, 0),

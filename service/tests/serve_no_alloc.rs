@@ -7,59 +7,18 @@
 mod dual_support;
 mod serve_support;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::path::Path;
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use semshare_proto::{CameraId, InferenceMode, RigName};
 use semshare_service::config::ServeConfig;
 use semshare_service::model::fusion::FfmKind;
 use semshare_service::pipeline::{self, ReloadRequest, Shutdown};
+use semshare_test_support::CountingAllocator;
 use serve_support::*;
 
-struct CountingAllocator;
-
-/// Allocations of at least `LARGE` bytes by daemon threads.
-static LARGE_ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-/// All allocations by daemon threads.
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 /// The smallest label map of the test rig (48×32 B); every image is larger.
 const LARGE: usize = (CAM60.0 * CAM60.1) as usize;
-
-thread_local! {
-    static IS_TEST_THREAD: Cell<bool> = const { Cell::new(false) };
-}
-
-fn count(size: usize) {
-    if !IS_TEST_THREAD.with(Cell::get) {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        if size >= LARGE {
-            LARGE_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-    }
-}
-
-// SAFETY: forwards every call to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count(layout.size());
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count(new_size);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -95,7 +54,8 @@ fn serving_a_loosely_coupled_model_allocates_no_frame_or_label_sized_buffer() {
 /// Serves 5 pairs to warm up, then counts the daemon threads' allocations over 100 more;
 /// `weights` (default: the plain segmentation fixture) must serve maps of `mode`.
 fn serves_without_large_allocations(rig_name: &str, weights: Option<&Path>, mode: InferenceMode) {
-    IS_TEST_THREAD.with(|flag| flag.set(true));
+    CountingAllocator::exclude_this_thread();
+    CountingAllocator::set_large(LARGE);
     let prefix = unique_prefix(rig_name);
     remove_shm(&prefix);
     let weights = weights.map_or_else(fixture_weights, Path::to_path_buf);
@@ -132,16 +92,13 @@ fn serves_without_large_allocations(rig_name: &str, weights: Option<&Path>, mode
     for sequence in 1..=5 {
         serve(sequence, &mut rng);
     }
-    let (large_before, all_before) = (
-        LARGE_ALLOCATIONS.load(Ordering::SeqCst),
-        ALLOCATIONS.load(Ordering::SeqCst),
-    );
+    let before = CountingAllocator::counts();
     let pairs = 100;
     for sequence in 6..6 + pairs {
         serve(sequence, &mut rng);
     }
-    let large = LARGE_ALLOCATIONS.load(Ordering::SeqCst) - large_before;
-    let all = ALLOCATIONS.load(Ordering::SeqCst) - all_before;
+    let counted = CountingAllocator::counts() - before;
+    let (large, all) = (counted.large, counted.allocations);
     eprintln!("daemon threads: {all} allocation(s) in {pairs} pairs, {large} of ≥ {LARGE} B");
 
     shutdown.request();

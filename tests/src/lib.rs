@@ -14,13 +14,7 @@ use std::time::{Duration, Instant};
 
 use semshare_client::proto::CameraId;
 
-/// How long a test waits for something that must happen before it fails (a hang guard).
-pub const PATIENCE: Duration = Duration::from_secs(60);
-
-/// CAM-120's image size in the tests' rig (small: the network runs in a few milliseconds).
-pub const CAM120: (u32, u32) = (64, 48);
-/// CAM-60's image size (distinct from CAM-120's, so swapped cameras are caught).
-pub const CAM60: (u32, u32) = (48, 32);
+pub use semshare_test_support::{CAM60, CAM120, PATIENCE};
 
 /// Byte `index` of `camera`'s image in the frame pair with `sequence`: the content of a pair
 /// depends only on its sequence number, so two runs can compare their labels.
@@ -58,48 +52,7 @@ pub fn print_json(value: &serde_json::Value) {
     let _ = stdout.flush();
 }
 
-/// An iceoryx2 prefix owned by one test: unique to the test and this process; its `/dev/shm`
-/// files are removed when it is made and when it drops.
-#[derive(Debug)]
-pub struct ShmPrefix(String);
-
-impl ShmPrefix {
-    /// The prefix of `test`.
-    pub fn new(test: &str) -> ShmPrefix {
-        let prefix = ShmPrefix(format!("sys_{test}_{}_", std::process::id()));
-        prefix.remove_files();
-        prefix
-    }
-
-    /// The prefix string.
-    pub fn as_str(&self) -> &str {
-        &self.0
-    }
-
-    /// Files in `/dev/shm` that start with the prefix.
-    pub fn files(&self) -> Vec<PathBuf> {
-        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-            return Vec::new();
-        };
-        entries
-            .flatten()
-            .filter(|entry| entry.file_name().to_string_lossy().starts_with(&self.0))
-            .map(|entry| entry.path())
-            .collect()
-    }
-
-    fn remove_files(&self) {
-        for path in self.files() {
-            let _ = std::fs::remove_file(path);
-        }
-    }
-}
-
-impl Drop for ShmPrefix {
-    fn drop(&mut self) {
-        self.remove_files();
-    }
-}
+pub use semshare_test_support::ShmPrefix;
 
 /// `<target>/<profile>` of the running executable: a test lives in `<profile>/deps/`, a binary
 /// of this package (`chaos`) in `<profile>/`; where cargo put this package's helper binaries.

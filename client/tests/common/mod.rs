@@ -11,22 +11,9 @@ use semshare_client::proto::{
     open_event, open_pub_sub_slice,
 };
 
-/// A shared-memory prefix no other test or process uses.
-pub fn isolated_prefix(test: &str) -> String {
-    format!("semshare_client_{test}_{}_", std::process::id())
-}
-
-/// Removes the per-prefix files iceoryx2 leaves once every node of the prefix is gone.
-pub fn remove_leftovers(prefix: &str) {
-    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-        return;
-    };
-    for entry in entries.flatten() {
-        if entry.file_name().to_string_lossy().starts_with(prefix) {
-            let _ = std::fs::remove_file(entry.path());
-        }
-    }
-}
+pub use semshare_test_support::{
+    remove_shm_files as remove_leftovers, unique_prefix as isolated_prefix,
+};
 
 pub fn rig() -> RigName {
     RigName::new("client-test").unwrap()

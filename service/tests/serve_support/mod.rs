@@ -24,30 +24,9 @@ use semshare_proto::{
     status_event_service_name, status_service_name,
 };
 
-/// How long a helper waits for something the daemon must do before failing the test (a hang
-/// guard, not a timing claim).
-pub const PATIENCE: Duration = Duration::from_secs(60);
-
-/// A prefix for the shared-memory files of `test` that no other test or process uses.
-pub fn unique_prefix(test: &str) -> String {
-    format!("sst_{test}_{}_", std::process::id())
-}
-
-/// Removes every `/dev/shm` file of `prefix`.
-pub fn remove_shm(prefix: &str) {
-    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-        return;
-    };
-    for entry in entries.flatten() {
-        if entry.file_name().to_string_lossy().starts_with(prefix) {
-            let _ = std::fs::remove_file(entry.path());
-        }
-    }
-}
-
-/// A small rig: CAM-120 64×48, CAM-60 48×32 (distinct sizes catch swapped cameras).
-pub const CAM120: (u32, u32) = (64, 48);
-pub const CAM60: (u32, u32) = (48, 32);
+pub use semshare_test_support::{
+    CAM60, CAM120, PATIENCE, remove_shm_files as remove_shm, unique_prefix,
+};
 
 pub fn fixture_weights() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lraspp/weights.safetensors")
