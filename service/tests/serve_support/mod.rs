@@ -10,7 +10,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::event_id::EventId;
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -412,9 +412,7 @@ impl Planner {
                 Instant::now() < deadline,
                 "no {camera} labels for sequence {last}"
             );
-            self.listeners[index]
-                .timed_wait(|_| {}, Duration::from_millis(50))
-                .unwrap();
+            nap(&self.listeners[index]);
         }
     }
 
@@ -433,9 +431,7 @@ impl Planner {
                 Instant::now() < deadline,
                 "no {camera} labels for sequence {sequence}"
             );
-            self.listeners[index]
-                .timed_wait(|_| {}, Duration::from_millis(50))
-                .unwrap();
+            nap(&self.listeners[index]);
         }
     }
 }
@@ -488,9 +484,7 @@ impl Monitor {
                 return *sample.payload();
             }
             assert!(Instant::now() < deadline, "no rejection event");
-            self.listener
-                .timed_wait(|_| {}, Duration::from_millis(50))
-                .unwrap();
+            nap(&self.listener);
         }
     }
 
@@ -505,9 +499,17 @@ impl Monitor {
                 }
             }
             assert!(Instant::now() < deadline, "no matching heartbeat");
-            self.listener
-                .timed_wait(|_| {}, Duration::from_millis(50))
-                .unwrap();
+            nap(&self.listener);
         }
+    }
+}
+
+/// Waits up to 50 ms for an event on `listener`. A signal that interrupts the wait (the
+/// `SIGCHLD` of another test's child process, in a test binary that runs daemons in parallel) is
+/// a wakeup like any other: the callers loop until their deadline.
+fn nap(listener: &Listener<ipc::Service>) {
+    match listener.timed_wait(|_| {}, Duration::from_millis(50)) {
+        Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+        Err(err) => panic!("waiting on a listener failed: {err:?}"),
     }
 }
