@@ -46,8 +46,19 @@ def _ms(blocks: dict, name: str) -> str:
     return f"{blocks[name]['ms']:.1f}" if name in blocks else "–"
 
 
+def _peak_shares(row: dict, peak: dict | None) -> str:
+    """semshare's and the faster peer's convolution GFLOP/s as shares of the FMA peak."""
+    if not peak or not row.get("conv_gflop"):
+        return "–"
+    blocks = row["blocks"]
+    shares = [row["conv_gflop"] / (blocks[name]["ms"] / 1e3) / peak["gflops"]
+              for name in ("semshare", row["faster_peer"])]
+    return " / ".join(f"{100 * s:.0f} %" for s in shares)
+
+
 def markdown(result: dict) -> str:
     mach, eng, vers, st = result["machine"], result["engine"], result["versions"], result["settings"]
+    peaks = result.get("fma_peak", {})
     flags = mach["flags"]
     avx2_beside = "semshare_avx2" in eng["variants"]
     bf16 = st["bf16"]
@@ -78,7 +89,7 @@ def markdown(result: dict) -> str:
            + ", ".join(f"{p['gflops']:.1f} GFLOP/s on {t} thread{'s' if t != '1' else ''}"
                        for t, p in peaks.items())
            + "; share of it = the network's convolution FLOPs (2 per multiply-add, counted by torch "
-           "hooks) per second over the peak"] if (peaks := result.get("fma_peak")) else []),
+           "hooks) per second over the peak"] if peaks else []),
         "- others = cores used by other processes during the row's noisiest block; "
         + (f"a block above {st['other_max']:g} was re-run (up to {st['retries']} tries)"
            if st["wait_quiet"] else "**not waited for a quiet machine (--no-wait-quiet)**")
@@ -92,7 +103,6 @@ def markdown(result: dict) -> str:
     head += ["ONNX Runtime ms", "OpenVINO f32 ms"]
     if bf16:
         head.append("OpenVINO bf16 ms")
-    peaks = result.get("fma_peak", {})
     if peaks:
         head.append("share of the FMA peak: semshare / faster peer")
     head.append("semshare / faster peer")
@@ -111,14 +121,8 @@ def markdown(result: dict) -> str:
         cells += [_ms(b, "onnxruntime"), _ms(b, "openvino_f32")]
         if bf16:
             cells.append(_ms(b, "openvino_bf16"))
-        peak = peaks.get(str(row["threads"]))
         if peaks:
-            if peak and row.get("conv_gflop"):
-                share = lambda ms: row["conv_gflop"] / (ms / 1e3) / peak["gflops"]  # noqa: E731
-                cells.append(f"{100 * share(b['semshare']['ms']):.0f} % / "
-                             f"{100 * share(b[row['faster_peer']]['ms']):.0f} %")
-            else:
-                cells.append("–")
+            cells.append(_peak_shares(row, peaks.get(str(row["threads"]))))
         spread = row.get("ratio_rounds", [])
         cells.append(f"{row['ratio_semshare']:.2f} (vs {peer})"
                      + (f"; rounds {min(spread):.2f}–{max(spread):.2f}, median {_median(spread):.2f}"

@@ -14,11 +14,10 @@
 //! bands ([`BandPlan`]) or in channel slices ([`ChannelSlices`]), so that its expanded tensor
 //! stays in cache; all three compute the same bits.
 
-use crate::engine::kernels::Activation;
-use crate::engine::kernels::AlignedBuf;
 use crate::engine::kernels::conv::Conv2dParams;
 use crate::engine::kernels::depthwise::{ChannelSums, DepthwiseParams, input_rows};
 use crate::engine::kernels::gemm::PackedB;
+use crate::engine::kernels::{Activation, AlignedBuf};
 use crate::engine::weights::{WeightLoadError, Weights};
 use crate::engine::{CameraImage, Isa, Shape};
 use rayon::prelude::*;

@@ -597,7 +597,7 @@ fn band(
 
 /// The row kernel for `geo`'s filter shape on `isa`.
 fn row_kernel(isa: Isa, geo: &Geometry) -> RowFn {
-    crate::engine::kernels::simd::by_isa!(isa, |path| path::select(geo))
+    simd::by_isa!(isa, |path| path::select(geo))
 }
 
 /// `f32` buffer aligned for any vector width.
@@ -735,7 +735,7 @@ macro_rules! row_kernels {
     };
 }
 
-crate::engine::kernels::simd::for_each_isa!(row_kernels);
+simd::for_each_isa!(row_kernels);
 
 /// The arguments of a [`RowFn`], as one value.
 type RowArgs<'a> = (

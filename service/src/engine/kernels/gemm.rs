@@ -557,7 +557,7 @@ macro_rules! row_tiles {
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, column_block_width, tile_row_offsets};
+    use super::{PANEL_WIDTH, PackedB, RowBlock, column_block_width, tile_row_offsets};
     use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
 
@@ -606,12 +606,6 @@ mod avx512 {
         });
         let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
         let w = job.window;
-        // Sigmoid never reaches the micro-kernels (`compute_row_block` applies it after the
-        // store); the shared activation of the kernel paths does the rest, `1/6` multiplied.
-        let activation = match job.activation {
-            Activation::Sigmoid => Activation::None,
-            other => other,
-        };
         // SAFETY: all pointers below stay within the regions the contract of
         // `compute_row_block` names: B rows < k inside panels < b.panels, A values of rows
         // < job.rows (partial tiles clamp to the last row), bias/residual/c columns < n
@@ -663,7 +657,7 @@ mod avx512 {
                 let c_row = job.c.add((row0 + r) * job.ldc + col0);
                 for v in 0..NV {
                     let sum = acc[r][v];
-                    let mut x = simd::activate::<simd::Avx512>(sum, activation, false);
+                    let mut x = simd::activate::<simd::Avx512>(sum, job.activation, false);
                     if !job.residual.is_null() {
                         let res = job.residual.add((row0 + r) * job.ld_residual + col0);
                         x = _mm512_add_ps(
@@ -680,7 +674,7 @@ mod avx512 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
+    use super::{PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
     use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
 
@@ -770,12 +764,6 @@ mod avx2 {
         });
         let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
         let w = job.window;
-        // Sigmoid never reaches the micro-kernels (`compute_row_block` applies it after the
-        // store); the shared activation of the kernel paths does the rest, `1/6` multiplied.
-        let activation = match job.activation {
-            Activation::Sigmoid => Activation::None,
-            other => other,
-        };
         // SAFETY: as in the AVX-512 tile; half panels without a valid lane are skipped, partial
         // ones use masked loads and stores.
         unsafe {
@@ -841,7 +829,7 @@ mod avx2 {
                         }
                         let offset = v * PANEL_WIDTH + h * 8;
                         let sum = acc[r][v][h];
-                        let mut x = simd::activate::<simd::Avx2>(sum, activation, false);
+                        let mut x = simd::activate::<simd::Avx2>(sum, job.activation, false);
                         if !job.residual.is_null() {
                             let res = job
                                 .residual
