@@ -70,7 +70,7 @@ pub enum IpcSetupError {
 ///
 /// Its signal handling is off: its `wait` must not consume SIGINT/SIGTERM, which
 /// [`crate::termination_requested`] reads for every client.
-pub(crate) fn create_node(prefix: &str, name: &str) -> Result<Node<ipc::Service>, IpcSetupError> {
+pub fn create_node(prefix: &str, name: &str) -> Result<Node<ipc::Service>, IpcSetupError> {
     let invalid_prefix = || IpcSetupError::InvalidPrefix {
         prefix: prefix.to_owned(),
     };
@@ -85,9 +85,31 @@ pub(crate) fn create_node(prefix: &str, name: &str) -> Result<Node<ipc::Service>
         .map_err(IpcSetupError::Node)
 }
 
+/// Removes what the iceoryx2 nodes under `prefix` whose processes died left behind (their
+/// ports, so a restarted publisher finds its service's one publisher slot free); returns how
+/// many. A node that cannot be cleaned up is skipped (its owner may still be shutting down).
+pub fn remove_dead_nodes(prefix: &str) -> Result<usize, IpcSetupError> {
+    let mut config = Config::default();
+    config.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|_| IpcSetupError::InvalidPrefix {
+            prefix: prefix.to_owned(),
+        })?;
+    let mut removed = 0;
+    // A failed listing leaves nothing to remove; the caller's own ports report real trouble.
+    let _ = Node::<ipc::Service>::list(&config, |state| {
+        if let NodeState::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            removed += 1;
+        }
+        CallbackProgression::Continue
+    });
+    Ok(removed)
+}
+
 /// A WaitSet that leaves SIGINT/SIGTERM to [`crate::termination_requested`] (a signal during a
 /// wait ends it with `WaitSetRunResult::Interrupt`).
-pub(crate) fn create_waitset() -> Result<WaitSet<ipc::Service>, IpcSetupError> {
+pub fn create_waitset() -> Result<WaitSet<ipc::Service>, IpcSetupError> {
     WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
@@ -95,7 +117,7 @@ pub(crate) fn create_waitset() -> Result<WaitSet<ipc::Service>, IpcSetupError> {
 }
 
 /// A subscriber of `factory` (the service `name`) with the contract's buffer size.
-pub(crate) fn subscribe<Payload, UserHeader>(
+pub fn subscribe<Payload, UserHeader>(
     factory: &iceoryx2::service::port_factory::publish_subscribe::PortFactory<
         ipc::Service,
         Payload,

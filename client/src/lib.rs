@@ -28,7 +28,9 @@ mod status;
 mod tap;
 
 pub use control::{ReloadRequestError, request_reload};
-pub use ipc::{DEFAULT_PREFIX, IpcSetupError};
+pub use ipc::{
+    DEFAULT_PREFIX, IpcSetupError, create_node, create_waitset, remove_dead_nodes, subscribe,
+};
 pub use planner::{
     LabelMap, LabelMapWaitError, LabelPair, LabelPairWaitError, PlannerClient,
     PlannerClientCreateError,

@@ -8,9 +8,10 @@ use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use semshare_proto::{
-    HEARTBEAT_SERVICE, REJECTED_FRAME_MAGIC, REJECTED_FRAME_VERSION, REJECTED_FRAMES_SERVICE,
-    RejectedFrameEvent, RigName, STATUS_EVENT, STATUS_HEARTBEAT_MAGIC, STATUS_HEARTBEAT_VERSION,
-    StatusHeartbeat, open_event, open_pub_sub, rejected_frames_service_name,
+    BRIDGE_HEARTBEAT_SERVICE, BridgeDirection, BridgeHeartbeat, HEARTBEAT_SERVICE,
+    REJECTED_FRAME_MAGIC, REJECTED_FRAME_VERSION, REJECTED_FRAMES_SERVICE, RejectedFrameEvent,
+    RigName, STATUS_EVENT, STATUS_HEARTBEAT_MAGIC, STATUS_HEARTBEAT_VERSION, StatusHeartbeat,
+    bridge_status_service_name, open_event, open_pub_sub, rejected_frames_service_name,
     status_event_service_name, status_service_name,
 };
 
@@ -53,6 +54,16 @@ pub enum StatusReceiveError {
         /// The version found.
         version: u32,
     },
+    /// A bridge heartbeat has a wrong magic, version or direction; it was dropped.
+    #[error("a bridge heartbeat has magic {magic:#010x}, version {version}, direction {direction}")]
+    BadBridgeHeartbeat {
+        /// The magic found.
+        magic: u32,
+        /// The version found.
+        version: u32,
+        /// The direction code found.
+        direction: u32,
+    },
     /// A rejection report has a wrong magic or version; it was dropped.
     #[error("a rejected-frame report has magic {magic:#010x} and version {version}")]
     BadRejection {
@@ -63,11 +74,24 @@ pub enum StatusReceiveError {
     },
 }
 
-/// A monitor's connection to `semshare/<rig>/status`, `…/status/rejected` and their event.
+/// A bridge heartbeat service and the client's subscriber of it.
+#[derive(Debug)]
+struct BridgeStatus {
+    service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        ipc::Service,
+        BridgeHeartbeat,
+        (),
+    >,
+    subscriber: Subscriber<ipc::Service, BridgeHeartbeat, ()>,
+}
+
+/// A monitor's connection to `semshare/<rig>/status`, `…/status/rejected` and their event,
+/// and to the heartbeats of the rig's bridges (`semshare/<rig>/bridge/{out,in}/status`).
 /// Heartbeats and reports are small and copied out of shared memory.
 #[derive(Debug)]
 pub struct StatusClient {
     heartbeats: Subscriber<ipc::Service, StatusHeartbeat, ()>,
+    bridges: [BridgeStatus; 2],
     rejections: Subscriber<ipc::Service, RejectedFrameEvent, ()>,
     listener: Listener<ipc::Service>,
     _node: Node<ipc::Service>,
@@ -96,6 +120,19 @@ impl StatusClient {
             &settings,
         )?;
 
+        let bridge = |direction: BridgeDirection| {
+            let name = bridge_status_service_name(rig, direction);
+            let settings = BRIDGE_HEARTBEAT_SERVICE;
+            let service = open_pub_sub::<BridgeHeartbeat, ()>(&node, &name, &settings)
+                .map_err(IpcSetupError::from)?;
+            let subscriber = subscribe(&service, &name, &settings)?;
+            Ok::<_, IpcSetupError>(BridgeStatus {
+                service,
+                subscriber,
+            })
+        };
+        let bridges = [bridge(BridgeDirection::Out)?, bridge(BridgeDirection::In)?];
+
         let name = status_event_service_name(rig);
         let listener = open_event(&node, &name, &STATUS_EVENT)
             .map_err(IpcSetupError::from)?
@@ -107,6 +144,7 @@ impl StatusClient {
             })?;
         Ok(StatusClient {
             heartbeats,
+            bridges,
             rejections,
             listener,
             _node: node,
@@ -136,6 +174,74 @@ impl StatusClient {
             });
         }
         Ok(Some(heartbeat))
+    }
+
+    /// The newest unreceived heartbeat of the rig's bridge of `direction` on this host, without
+    /// waiting (history 1: a new client gets the latest one at once, while the bridge runs).
+    pub fn try_bridge_heartbeat(
+        &self,
+        direction: BridgeDirection,
+    ) -> Result<Option<BridgeHeartbeat>, StatusReceiveError> {
+        let Some(sample) = self
+            .bridge(direction)
+            .subscriber
+            .receive()
+            .map_err(|source| StatusReceiveError::Receive {
+                service: "bridge heartbeat",
+                source,
+            })?
+        else {
+            return Ok(None);
+        };
+        let heartbeat = *sample.payload();
+        if !heartbeat.is_valid() {
+            return Err(StatusReceiveError::BadBridgeHeartbeat {
+                magic: heartbeat.magic,
+                version: heartbeat.version,
+                direction: heartbeat.direction,
+            });
+        }
+        Ok(Some(heartbeat))
+    }
+
+    /// Waits up to `timeout` for a heartbeat of the rig's bridge of `direction` on this host;
+    /// `None` at once when no such bridge runs (its service has no publisher), or when the time
+    /// ran out.
+    pub fn wait_bridge_heartbeat(
+        &self,
+        direction: BridgeDirection,
+        timeout: Duration,
+    ) -> Result<Option<BridgeHeartbeat>, StatusReceiveError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(signal) = termination_requested() {
+                return Err(StatusReceiveError::Interrupted(signal));
+            }
+            if self
+                .bridge(direction)
+                .service
+                .dynamic_config()
+                .number_of_publishers()
+                == 0
+            {
+                return Ok(None);
+            }
+            if let Some(heartbeat) = self.try_bridge_heartbeat(direction)? {
+                return Ok(Some(heartbeat));
+            }
+            if Instant::now() >= deadline {
+                return Ok(None);
+            }
+            // A bridge publishes once a second and notifies no event: poll.
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn bridge(&self, direction: BridgeDirection) -> &BridgeStatus {
+        &self.bridges[match direction {
+            BridgeDirection::Out => 0,
+            BridgeDirection::In => 1,
+        }]
     }
 
     /// The oldest unreceived rejection report (up to 16 are buffered), without waiting.

@@ -13,6 +13,7 @@ compile_error!(
     "the semshare shared-memory contract is little-endian; big-endian targets are unsupported"
 );
 
+mod bridge;
 mod camera;
 mod clock;
 pub mod color;
@@ -23,6 +24,10 @@ mod open;
 mod status;
 mod wait;
 
+pub use bridge::{
+    BRIDGE_HEARTBEAT_MAGIC, BRIDGE_HEARTBEAT_VERSION, BridgeDirection, BridgeHeartbeat,
+    BridgeStream,
+};
 pub use camera::CameraId;
 pub use clock::{monotonic_now_ns, thread_cpu_time_ns};
 pub use frame::{
@@ -35,10 +40,11 @@ pub use labels::{
     LabelMapGeometry, LabelMapHeader, LabelMapValidationError,
 };
 pub use names::{
-    CONTROL_EVENT, DEFAULT_RIG_NAME, EventSettings, FRAMES_EVENT, FRAMES_SERVICE,
-    HEARTBEAT_SERVICE, LABELS_EVENT, LABELS_SERVICE, PubSubSettings, REJECTED_FRAMES_SERVICE,
-    RigName, RigNameError, STATUS_EVENT, WakeEvent, control_service_name,
-    frames_event_service_name, frames_service_name, labels_event_service_name, labels_service_name,
+    BRIDGE_HEARTBEAT_SERVICE, CONTROL_EVENT, DEFAULT_RIG_NAME, EventSettings, FRAMES_EVENT,
+    FRAMES_SERVICE, HEARTBEAT_SERVICE, LABELS_EVENT, LABELS_SERVICE, PubSubSettings,
+    REJECTED_FRAMES_SERVICE, RigName, RigNameError, STATUS_EVENT, WakeEvent,
+    bridge_status_service_name, control_service_name, frames_event_service_name,
+    frames_service_name, labels_event_service_name, labels_service_name,
     rejected_frames_service_name, status_event_service_name, status_service_name,
 };
 pub use open::{ServiceOpenError, open_event, open_pub_sub, open_pub_sub_slice};

@@ -111,6 +111,13 @@ pub fn control_service_name(rig: &RigName) -> String {
     format!("semshare/{rig}/control")
 }
 
+/// `semshare/<rig>/bridge/<direction>/status` (`out`, `in`): publish-subscribe, payload
+/// [`BridgeHeartbeat`](crate::BridgeHeartbeat), no user header; a `semshare-bridge` →
+/// monitors. The bridge puts the same heartbeat on the network under the same name.
+pub fn bridge_status_service_name(rig: &RigName, direction: crate::BridgeDirection) -> String {
+    format!("semshare/{rig}/bridge/{direction}/status")
+}
+
 /// The event ids sent on the event services. Listeners ignore ids they do not know.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(usize)]
@@ -246,6 +253,10 @@ pub const REJECTED_FRAMES_SERVICE: PubSubSettings = PubSubSettings {
     publisher_max_loaned_samples: 1,
 };
 
+/// A bridge's heartbeat service (per direction): as the daemon's status service, one
+/// publisher (the bridge), history 1 so a new monitor gets the latest at once.
+pub const BRIDGE_HEARTBEAT_SERVICE: PubSubSettings = HEARTBEAT_SERVICE;
+
 /// The frames event service: the sensor notifies, the daemon (and a recorder) listen.
 pub const FRAMES_EVENT: EventSettings = EventSettings {
     max_notifiers: 1,
@@ -310,6 +321,8 @@ mod tests {
             status_service_name(&rig),
             rejected_frames_service_name(&rig),
             status_event_service_name(&rig),
+            bridge_status_service_name(&rig, crate::BridgeDirection::Out),
+            bridge_status_service_name(&rig, crate::BridgeDirection::In),
         ];
         for (i, name) in names.iter().enumerate() {
             assert!(iceoryx2::prelude::ServiceName::new(name).is_ok(), "{name}");

@@ -136,3 +136,28 @@ fn type_names_carry_the_version() {
     // The payload of the frames and labels services is `[u8]`, whose element type name is this.
     assert_eq!(type_name_of::<u8>(), "u8");
 }
+
+#[test]
+fn bridge_heartbeat_layout() {
+    use semshare_proto::BridgeHeartbeat;
+    assert_eq!(
+        (size_of::<BridgeHeartbeat>(), align_of::<BridgeHeartbeat>()),
+        (128, 8)
+    );
+    assert_eq!(offset_of!(BridgeHeartbeat, magic), 0);
+    assert_eq!(offset_of!(BridgeHeartbeat, version), 4);
+    assert_eq!(offset_of!(BridgeHeartbeat, bridge_start_timestamp_ns), 8);
+    assert_eq!(offset_of!(BridgeHeartbeat, publish_timestamp_ns), 16);
+    assert_eq!(offset_of!(BridgeHeartbeat, direction), 24);
+    assert_eq!(offset_of!(BridgeHeartbeat, streams), 28);
+    assert_eq!(offset_of!(BridgeHeartbeat, forwarded), 32);
+    assert_eq!(offset_of!(BridgeHeartbeat, dropped), 56);
+    assert_eq!(offset_of!(BridgeHeartbeat, malformed), 80);
+    assert_eq!(offset_of!(BridgeHeartbeat, forwarded_bytes), 104);
+    assert_eq!(offset_of!(BridgeHeartbeat, failed), 112);
+    assert_eq!(offset_of!(BridgeHeartbeat, last_forward_timestamp_ns), 120);
+    assert_eq!(
+        type_name_of::<BridgeHeartbeat>(),
+        "semshare.BridgeHeartbeat.v1"
+    );
+}

@@ -87,6 +87,13 @@ pub fn semshare_bin() -> &'static Path {
     BIN.get_or_init(|| workspace_bin("SEMSHARE_BIN", "semshare"))
 }
 
+/// The `semshare-bridge` binary of this workspace, found like [`semshared_bin`];
+/// `SEMSHARE_BRIDGE_BIN` overrides it.
+pub fn semshare_bridge_bin() -> &'static Path {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| workspace_bin("SEMSHARE_BRIDGE_BIN", "semshare-bridge"))
+}
+
 /// Binary `bin` of this workspace, unless environment variable `override_var` names one.
 ///
 /// The first call runs `cargo test --workspace --no-run` with the running test's profile and
@@ -466,6 +473,8 @@ pub struct ReceivedPair {
     pub cam120: String,
     /// FNV-1a of CAM-60's labels.
     pub cam60: String,
+    /// FNV-1a of both headers' wire bytes.
+    pub headers: String,
 }
 
 /// Waits for the planner to report a pair that `accept` takes.
@@ -478,6 +487,7 @@ pub fn wait_for_pair(
             sequence: value["sequence"].as_u64()?,
             cam120: value["cam120"].as_str()?.to_owned(),
             cam60: value["cam60"].as_str()?.to_owned(),
+            headers: value["headers"].as_str()?.to_owned(),
         };
         accept(&pair).then_some(pair)
     })
@@ -489,4 +499,34 @@ pub fn wait_for_published(sensor: &Process, accept: impl Fn(u64) -> bool) -> u64
         let sequence = value["sequence"].as_u64()?;
         accept(sequence).then_some(sequence)
     })
+}
+
+/// A TCP port on 127.0.0.1 that was free a moment ago (the OS picked it), for a bridge's
+/// `--listen`. Another process could take it before the bridge does; the bridge then fails at
+/// start, naming the endpoint.
+pub fn free_port() -> u16 {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a loopback port is free");
+    listener.local_addr().expect("a bound socket").port()
+}
+
+/// Starts `semshare-bridge <direction>` (`out`, `in`) for `rig` on `prefix` with `network`
+/// (e.g. `--listen tcp/127.0.0.1:PORT`; multicast scouting is off, so tests running at the
+/// same time do not find each other), and waits for its `ready` log line.
+pub fn start_bridge(prefix: &ShmPrefix, rig: &str, direction: &str, network: &[&str]) -> Process {
+    let mut command = Command::new(semshare_bridge_bin());
+    command
+        .arg(direction)
+        .args([
+            "--prefix",
+            prefix.as_str(),
+            "--rig",
+            rig,
+            "--no-multicast-scouting",
+        ])
+        .args(network)
+        .env("RUST_LOG", "info,zenoh=warn")
+        .env("NO_COLOR", "1");
+    let bridge = Process::spawn(&format!("bridge {direction}"), command);
+    bridge.wait_for_log(&format!("bridge {direction} ready"));
+    bridge
 }

@@ -7,8 +7,9 @@
 //! `--hold-from SEQ`: keep the first pair with a sequence of at least SEQ borrowed forever
 //! (after printing it and `holding`), so a test can kill the process while it holds samples.
 //! Lines: `{"event":"ready"}`,
-//! `{"event":"pair","sequence":S,"cam120":H,"cam60":H,"mode":M,"model_id":I}` (H: FNV-1a of the
-//! labels as a hex string), `{"event":"holding","sequence":S}`,
+//! `{"event":"pair","sequence":S,"cam120":H,"cam60":H,"headers":H,"mode":M,"model_id":I}` (H:
+//! FNV-1a as a hex string: of each camera's labels; of both headers' wire bytes, CAM-120's
+//! first), `{"event":"holding","sequence":S}`,
 //! `{"event":"error","message":M}` (receiving goes on).
 
 use std::time::Duration;
@@ -44,6 +45,10 @@ fn main() -> Result<()> {
                     "sequence": pair.sequence(),
                     "cam120": format!("{:016x}", fnv1a(pair.cam120.labels())),
                     "cam60": format!("{:016x}", fnv1a(pair.cam60.labels())),
+                    "headers": format!("{:016x}", fnv1a(&[
+                        pair.cam120.header().to_bytes(),
+                        pair.cam60.header().to_bytes(),
+                    ].concat())),
                     "mode": pair.cam120.header().mode,
                     "model_id": format!("{:016x}", pair.cam120.header().model_id),
                 }));

@@ -215,8 +215,18 @@ enum Command {
         #[arg(long, value_parser = parse_wait, default_value = "block")]
         wait: WaitStrategy,
     },
-    /// The daemon's latest heartbeat: mode, uptime, the sensor's state and every counter.
-    /// Fails when no daemon serves the rig on the prefix.
+    /// Label maps (and frame pairs) to and from other hosts over Zenoh: runs the
+    /// `semshare-bridge` binary with these arguments (`semshare bridge out --help`,
+    /// `semshare bridge in --help`). It is a binary of its own so that this one and the daemon
+    /// do not link Zenoh.
+    Bridge {
+        /// `out …` or `in …`: everything after `bridge` is passed on.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
+    /// The daemon's latest heartbeat: mode, uptime, the sensor's state and every counter, and
+    /// the heartbeats of the rig's bridges on this prefix. Fails when no daemon serves the rig
+    /// on the prefix.
     Status {
         #[command(flatten)]
         common: Common,
@@ -352,6 +362,24 @@ fn parse_seconds(text: &str) -> Result<f64, String> {
     }
 }
 
+/// Replaces this process by `semshare-bridge args…`: the one beside this executable (as cargo
+/// and the release archive place them), else the one on `PATH`. Returns only on failure.
+fn bridge(args: &[std::ffi::OsString]) -> anyhow::Result<Ended> {
+    use std::os::unix::process::CommandExt;
+    const BRIDGE: &str = "semshare-bridge";
+    let beside = std::env::current_exe()
+        .ok()
+        .and_then(|exe| Some(exe.parent()?.join(BRIDGE)))
+        .filter(|path| path.is_file());
+    let program = beside.unwrap_or_else(|| PathBuf::from(BRIDGE));
+    let error = std::process::Command::new(&program).args(args).exec();
+    Err(anyhow::anyhow!(
+        "cannot run {}: {error} (it is built with `cargo build --release -p semshare-bridge`, \
+         and found beside this executable or on PATH)",
+        program.display()
+    ))
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -459,6 +487,7 @@ fn main() -> ExitCode {
         Command::Reload { common, timeout } => {
             reload::run(&common, std::time::Duration::from_secs_f64(timeout))
         }
+        Command::Bridge { args } => bridge(&args),
         Command::Status { common, timeout } => {
             status::run(&common, std::time::Duration::from_secs_f64(timeout))
         }

@@ -1,0 +1,314 @@
+//! `semshare-bridge in`: samples from the network, checked and published into this host's
+//! shared memory as if the daemon (label maps) or a sensor (frame pairs) were here, so that
+//! `PlannerClient`, `semshare watch` or the daemon use them unchanged.
+//!
+//! Zenoh delivers samples on its own threads; each callback only parks the sample in its
+//! stream's slot (one per stream: a newer sample replaces one not yet published, latest wins)
+//! and wakes the publishing thread, which holds every iceoryx2 port (they are not `Send`).
+
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+use semshare_client::{IpcSetupError, create_node, remove_dead_nodes, termination_requested};
+use semshare_proto::{
+    BridgeDirection, BridgeStream, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, LABELS_EVENT,
+    LABELS_SERVICE, LabelMapHeader, PubSubSettings, RigName, WakeEvent, frames_event_service_name,
+    labels_event_service_name, open_event, open_pub_sub_slice,
+};
+use zenoh::Wait;
+use zenoh::bytes::Encoding;
+use zenoh::sample::Sample;
+
+use crate::heartbeat::Heartbeat;
+use crate::wire::{self, Decoded};
+
+/// The longest the publishing thread sleeps without looking at the signal flag.
+const SIGNAL_POLL: Duration = Duration::from_millis(100);
+
+/// How many malformed samples per stream are logged one by one; after that every 100th.
+const LOGGED_MALFORMED: u64 = 10;
+
+/// The samples received and not yet published, one slot per stream.
+#[derive(Default)]
+struct Slots {
+    waiting: Mutex<SlotState>,
+    arrived: Condvar,
+}
+
+#[derive(Default)]
+struct SlotState {
+    samples: [Option<Sample>; 3],
+    /// Samples replaced in their slot before they were published.
+    replaced: [u64; 3],
+}
+
+impl Slots {
+    fn put(&self, stream: BridgeStream, sample: Sample) {
+        let mut state = self.waiting.lock().unwrap_or_else(PoisonError::into_inner);
+        if state.samples[stream.index()].replace(sample).is_some() {
+            state.replaced[stream.index()] += 1;
+        }
+        drop(state);
+        self.arrived.notify_one();
+    }
+
+    /// Waits up to `timeout` for a sample, then takes every waiting one.
+    fn take(&self, timeout: Duration) -> ([Option<Sample>; 3], [u64; 3]) {
+        let state = self.waiting.lock().unwrap_or_else(PoisonError::into_inner);
+        let (mut state, _) = self
+            .arrived
+            .wait_timeout_while(state, timeout, |state| {
+                state.samples.iter().all(Option::is_none)
+            })
+            .unwrap_or_else(PoisonError::into_inner);
+        (std::mem::take(&mut state.samples), state.replaced)
+    }
+}
+
+/// A stream's iceoryx2 side: its publisher and the event it notifies after each send.
+enum Sink {
+    Labels(Publisher<ipc::Service, [u8], LabelMapHeader>),
+    Frames(Publisher<ipc::Service, [u8], FramePairHeader>),
+}
+
+struct Stream {
+    stream: BridgeStream,
+    sink: Sink,
+    notifier: Notifier<ipc::Service>,
+    encoding: Encoding,
+}
+
+fn publisher_error(name: &str, source: impl Into<IpcSetupError>) -> anyhow::Error {
+    anyhow::Error::new(source.into()).context(format!(
+        "cannot publish on {name:?}: the service has one publisher, so is a daemon, a sensor or \
+         another `semshare-bridge in` already publishing it on this prefix?"
+    ))
+}
+
+fn open_stream(node: &Node<ipc::Service>, rig: &RigName, stream: BridgeStream) -> Result<Stream> {
+    let name = wire::key(rig, stream);
+    // Sizes come from the network: the data segment grows to the largest sample seen.
+    let publisher = |settings: &PubSubSettings| {
+        (
+            settings.publisher_max_loaned_samples,
+            AllocationStrategy::PowerOfTwo,
+        )
+    };
+    let (sink, event_name, event_id, event_settings) = match stream {
+        BridgeStream::Labels(camera) => {
+            let factory = open_pub_sub_slice::<u8, LabelMapHeader>(node, &name, &LABELS_SERVICE)
+                .map_err(IpcSetupError::from)?;
+            let (loaned, strategy) = publisher(&LABELS_SERVICE);
+            let port = factory
+                .publisher_builder()
+                .initial_max_slice_len(1)
+                .allocation_strategy(strategy)
+                .max_loaned_samples(loaned)
+                .create()
+                .map_err(|source| {
+                    publisher_error(
+                        &name,
+                        IpcSetupError::Publisher {
+                            service: name.clone(),
+                            source,
+                        },
+                    )
+                })?;
+            (
+                Sink::Labels(port),
+                labels_event_service_name(rig, camera),
+                WakeEvent::LabelMapPublished,
+                LABELS_EVENT,
+            )
+        }
+        BridgeStream::Frames => {
+            let factory = open_pub_sub_slice::<u8, FramePairHeader>(node, &name, &FRAMES_SERVICE)
+                .map_err(IpcSetupError::from)?;
+            let (loaned, strategy) = publisher(&FRAMES_SERVICE);
+            let port = factory
+                .publisher_builder()
+                .initial_max_slice_len(1)
+                .allocation_strategy(strategy)
+                .max_loaned_samples(loaned)
+                .create()
+                .map_err(|source| {
+                    publisher_error(
+                        &name,
+                        IpcSetupError::Publisher {
+                            service: name.clone(),
+                            source,
+                        },
+                    )
+                })?;
+            (
+                Sink::Frames(port),
+                frames_event_service_name(rig),
+                WakeEvent::FramePairPublished,
+                FRAMES_EVENT,
+            )
+        }
+    };
+    let notifier = open_event(node, &event_name, &event_settings)
+        .map_err(IpcSetupError::from)?
+        .notifier_builder()
+        .default_event_id(EventId::new(event_id.id()))
+        .create()
+        .map_err(|source| {
+            publisher_error(
+                &event_name,
+                IpcSetupError::Notifier {
+                    service: event_name.clone(),
+                    source,
+                },
+            )
+        })?;
+    Ok(Stream {
+        stream,
+        sink,
+        notifier,
+        encoding: Encoding::APPLICATION_OCTET_STREAM.with_schema(wire::schema(stream)),
+    })
+}
+
+/// Whether a sample with `encoding` may be one of `stream`: its own encoding, or none in
+/// particular (Zenoh's default `zenoh/bytes`, or `application/octet-stream` without a schema),
+/// so clients that do not set one are heard. The bytes are validated either way.
+fn encoding_fits(stream: &Stream, encoding: &Encoding) -> bool {
+    *encoding == stream.encoding
+        || *encoding == Encoding::ZENOH_BYTES
+        || *encoding == Encoding::APPLICATION_OCTET_STREAM
+}
+
+/// Why a sample was not published.
+#[derive(Debug)]
+enum Refusal {
+    Malformed(String),
+    Failed(String),
+}
+
+/// Checks `sample` and publishes it in shared memory; the bytes published.
+fn publish(stream: &Stream, sample: &Sample) -> Result<usize, Refusal> {
+    if !encoding_fits(stream, sample.encoding()) {
+        return Err(Refusal::Malformed(
+            wire::WireError::WrongSchema {
+                stream: stream.stream,
+                found: sample.encoding().to_string(),
+                expected: wire::schema(stream.stream),
+            }
+            .to_string(),
+        ));
+    }
+    let bytes = sample.payload().to_bytes();
+    let decoded = wire::decode(stream.stream, &bytes)
+        .map_err(|error| Refusal::Malformed(error.to_string()))?;
+    let failed = |what: &str, error: &dyn std::fmt::Debug| {
+        Refusal::Failed(format!("{} {what} failed: {error:?}", stream.stream))
+    };
+    match (&stream.sink, decoded) {
+        (Sink::Labels(publisher), Decoded::LabelMap { header, labels }) => {
+            let mut sample = publisher
+                .loan_slice_uninit(labels.len())
+                .map_err(|e| failed("loan", &e))?;
+            *sample.user_header_mut() = header;
+            sample
+                .write_from_slice(labels)
+                .send()
+                .map_err(|e| failed("send", &e))?;
+        }
+        (
+            Sink::Frames(publisher),
+            Decoded::FramePair {
+                header, payload, ..
+            },
+        ) => {
+            let mut sample = publisher
+                .loan_slice_uninit(payload.len())
+                .map_err(|e| failed("loan", &e))?;
+            *sample.user_header_mut() = header;
+            sample
+                .write_from_slice(payload)
+                .send()
+                .map_err(|e| failed("send", &e))?;
+        }
+        _ => unreachable!("decode returns the stream's kind"),
+    }
+    stream.notifier.notify().map_err(|e| failed("notify", &e))?;
+    Ok(bytes.len())
+}
+
+/// Runs `in` for `streams` of `rig` under `prefix` until SIGINT or SIGTERM.
+pub fn run(
+    prefix: &str,
+    rig: &RigName,
+    streams: &[BridgeStream],
+    session: &zenoh::Session,
+) -> Result<()> {
+    let removed = remove_dead_nodes(prefix)?;
+    if removed > 0 {
+        tracing::info!(removed, "removed the resources of dead iceoryx2 nodes");
+    }
+    let node = create_node(prefix, "semshare-bridge-in")?;
+    let mut heartbeat = Heartbeat::new(&node, session, rig, BridgeDirection::In, streams)?;
+    let mut opened = Vec::with_capacity(streams.len());
+    for &stream in streams {
+        opened.push(
+            open_stream(&node, rig, stream).with_context(|| format!("publishing the {stream}"))?,
+        );
+    }
+
+    let slots = Arc::new(Slots::default());
+    let mut subscribers = Vec::with_capacity(streams.len());
+    for &stream in streams {
+        let key = wire::key(rig, stream);
+        let slots = Arc::clone(&slots);
+        let subscriber = session
+            .declare_subscriber(key.clone())
+            .callback(move |sample| slots.put(stream, sample))
+            .wait()
+            .map_err(|error| anyhow::anyhow!("subscribing to {key:?} failed: {error}"))?;
+        subscribers.push(subscriber);
+    }
+    let keys: Vec<String> = streams.iter().map(|&s| wire::key(rig, s)).collect();
+    tracing::info!(prefix, rig = %rig, keys = ?keys, zid = %session.zid(), "bridge in ready");
+
+    while termination_requested().is_none() {
+        let timeout = heartbeat
+            .due_in()
+            .clamp(Duration::from_millis(1), SIGNAL_POLL);
+        let (mut samples, replaced) = slots.take(timeout);
+        heartbeat.counters.dropped = replaced;
+        for stream in &opened {
+            let index = stream.stream.index();
+            let Some(sample) = samples[index].take() else {
+                continue;
+            };
+            match publish(stream, &sample) {
+                Ok(bytes) => heartbeat.forwarded(stream.stream, bytes),
+                Err(Refusal::Malformed(reason)) => {
+                    let count = &mut heartbeat.counters.malformed[index];
+                    *count += 1;
+                    if *count <= LOGGED_MALFORMED || *count % 100 == 0 {
+                        tracing::warn!(
+                            key = %sample.key_expr(),
+                            malformed = *count,
+                            "dropped a malformed sample: {reason}"
+                        );
+                    }
+                }
+                Err(Refusal::Failed(reason)) => {
+                    heartbeat.counters.failed += 1;
+                    tracing::warn!("{reason}");
+                }
+            }
+        }
+        heartbeat.tick();
+    }
+    drop(subscribers);
+    heartbeat.log_progress();
+    tracing::info!("bridge in stopped");
+    Ok(())
+}
