@@ -16,7 +16,7 @@ use iceoryx2::prelude::*;
 use semshare_client::{IpcSetupError, create_node, remove_dead_nodes, termination_requested};
 use semshare_proto::{
     BridgeDirection, BridgeStream, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, LABELS_EVENT,
-    LABELS_SERVICE, LabelMapHeader, PubSubSettings, RigName, WakeEvent, frames_event_service_name,
+    LABELS_SERVICE, LabelMapHeader, RigName, WakeEvent, frames_event_service_name,
     labels_event_service_name, open_event, open_pub_sub_slice,
 };
 use zenoh::Wait;
@@ -75,6 +75,7 @@ enum Sink {
     Frames(Publisher<ipc::Service, [u8], FramePairHeader>),
 }
 
+/// One stream published into shared memory, and the encoding its samples carry.
 struct Stream {
     stream: BridgeStream,
     sink: Sink,
@@ -92,17 +93,12 @@ fn publisher_error(name: &str, source: impl Into<IpcSetupError>) -> anyhow::Erro
 fn open_stream(node: &Node<ipc::Service>, rig: &RigName, stream: BridgeStream) -> Result<Stream> {
     let name = wire::key(rig, stream);
     // Sizes come from the network: the data segment grows to the largest sample seen.
-    let publisher = |settings: &PubSubSettings| {
-        (
-            settings.publisher_max_loaned_samples,
-            AllocationStrategy::PowerOfTwo,
-        )
-    };
+    let strategy = AllocationStrategy::PowerOfTwo;
     let (sink, event_name, event_id, event_settings) = match stream {
         BridgeStream::Labels(camera) => {
             let factory = open_pub_sub_slice::<u8, LabelMapHeader>(node, &name, &LABELS_SERVICE)
                 .map_err(IpcSetupError::from)?;
-            let (loaned, strategy) = publisher(&LABELS_SERVICE);
+            let loaned = LABELS_SERVICE.publisher_max_loaned_samples;
             let port = factory
                 .publisher_builder()
                 .initial_max_slice_len(1)
@@ -128,7 +124,7 @@ fn open_stream(node: &Node<ipc::Service>, rig: &RigName, stream: BridgeStream) -
         BridgeStream::Frames => {
             let factory = open_pub_sub_slice::<u8, FramePairHeader>(node, &name, &FRAMES_SERVICE)
                 .map_err(IpcSetupError::from)?;
-            let (loaned, strategy) = publisher(&FRAMES_SERVICE);
+            let loaned = FRAMES_SERVICE.publisher_max_loaned_samples;
             let port = factory
                 .publisher_builder()
                 .initial_max_slice_len(1)

@@ -6,6 +6,7 @@
 use std::time::Duration;
 
 use anyhow::{Context, Result};
+use iceoryx2::port::ReceiveError;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -27,12 +28,14 @@ use crate::wire;
 /// without notifying is still forwarded, this much later.
 const POLL_FALLBACK: Duration = Duration::from_millis(50);
 
-/// A stream's iceoryx2 side: the subscriber, its event listener, and the last sequence seen.
+/// A stream's subscriber in shared memory.
 enum Source {
     Labels(Subscriber<ipc::Service, [u8], LabelMapHeader>),
     Frames(Subscriber<ipc::Service, [u8], FramePairHeader>),
 }
 
+/// One forwarded stream: where it is taken from, where it is put, the last sequence seen
+/// (its listener is kept apart: the WaitSet borrows it for the whole run).
 struct Stream {
     stream: BridgeStream,
     source: Source,
@@ -126,36 +129,38 @@ fn count_gap(heartbeat: &mut Heartbeat, stream: &mut Stream, sequence: u64) {
     stream.last_sequence = Some(sequence);
 }
 
+/// The newest sample of `subscriber` in wire form into `buffer` (header bytes from `header`,
+/// then the payload); its sequence, or `None` when none is waiting.
+fn take<Header: core::fmt::Debug + ZeroCopySend>(
+    subscriber: &Subscriber<ipc::Service, [u8], Header>,
+    buffer: &mut Vec<u8>,
+    header: impl Fn(&Header) -> (u64, Vec<u8>),
+) -> Result<Option<u64>, ReceiveError> {
+    Ok(subscriber.receive()?.map(|sample| {
+        let (sequence, bytes) = header(sample.user_header());
+        wire::encode_into(buffer, &bytes, sample.payload());
+        sequence
+    }))
+}
+
 /// Takes the newest sample of `stream`, if one is waiting, and puts it on the network.
 fn forward(stream: &mut Stream, heartbeat: &mut Heartbeat, buffer: &mut Vec<u8>) {
     let index = stream.stream.index();
-    let sequence = match &stream.source {
-        Source::Labels(subscriber) => match subscriber.receive() {
-            Ok(Some(sample)) => {
-                let header = *sample.user_header();
-                wire::encode_into(buffer, &header.to_bytes(), sample.payload());
-                Some(header.sequence)
-            }
-            Ok(None) => None,
-            Err(error) => {
-                heartbeat.counters.failed += 1;
-                tracing::warn!(stream = %stream.stream, ?error, "receiving failed");
-                None
-            }
-        },
-        Source::Frames(subscriber) => match subscriber.receive() {
-            Ok(Some(sample)) => {
-                let header = *sample.user_header();
-                wire::encode_into(buffer, &header.to_bytes(), sample.payload());
-                Some(header.sequence)
-            }
-            Ok(None) => None,
-            Err(error) => {
-                heartbeat.counters.failed += 1;
-                tracing::warn!(stream = %stream.stream, ?error, "receiving failed");
-                None
-            }
-        },
+    let taken = match &stream.source {
+        Source::Labels(subscriber) => take(subscriber, buffer, |h: &LabelMapHeader| {
+            (h.sequence, h.to_bytes().to_vec())
+        }),
+        Source::Frames(subscriber) => take(subscriber, buffer, |h: &FramePairHeader| {
+            (h.sequence, h.to_bytes().to_vec())
+        }),
+    };
+    let sequence = match taken {
+        Ok(sequence) => sequence,
+        Err(error) => {
+            heartbeat.counters.failed += 1;
+            tracing::warn!(stream = %stream.stream, ?error, "receiving failed");
+            None
+        }
     };
     let Some(sequence) = sequence else {
         return;
