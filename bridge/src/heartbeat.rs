@@ -6,12 +6,31 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
-use semshare_client::IpcSetupError;
+use semshare_client::{IpcSetupError, create_node, remove_dead_nodes};
 use semshare_proto::{
     BRIDGE_HEARTBEAT_SERVICE, BridgeDirection, BridgeHeartbeat, BridgeStream,
     HEARTBEAT_INTERVAL_NS, RigName, bridge_status_service_name, monotonic_now_ns, open_pub_sub,
 };
 use zenoh::Wait;
+
+/// A bridge's start on this host: the resources of dead nodes under `prefix` removed (a
+/// bridge killed before it left its ports behind: the one publisher slot of each service it
+/// publishes), its node (`semshare-bridge-<direction>`), and its heartbeat.
+pub(crate) fn start(
+    prefix: &str,
+    session: &zenoh::Session,
+    rig: &RigName,
+    direction: BridgeDirection,
+    streams: &[BridgeStream],
+) -> anyhow::Result<(Node<ipc::Service>, Heartbeat)> {
+    let removed = remove_dead_nodes(prefix)?;
+    if removed > 0 {
+        tracing::info!(removed, "removed the resources of dead iceoryx2 nodes");
+    }
+    let node = create_node(prefix, &format!("semshare-bridge-{direction}"))?;
+    let heartbeat = Heartbeat::new(&node, session, rig, direction, streams)?;
+    Ok((node, heartbeat))
+}
 
 /// How often the log gets a progress line.
 const PROGRESS_INTERVAL: Duration = Duration::from_secs(10);

@@ -13,17 +13,17 @@ use anyhow::{Context, Result};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
-use semshare_client::{IpcSetupError, create_node, remove_dead_nodes, termination_requested};
+use semshare_client::{IpcSetupError, termination_requested};
 use semshare_proto::{
     BridgeDirection, BridgeStream, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, LABELS_EVENT,
-    LABELS_SERVICE, LabelMapHeader, RigName, WakeEvent, frames_event_service_name,
+    LABELS_SERVICE, LabelMapHeader, PubSubSettings, RigName, WakeEvent, frames_event_service_name,
     labels_event_service_name, open_event, open_pub_sub_slice,
 };
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
 use zenoh::sample::Sample;
 
-use crate::heartbeat::Heartbeat;
+use crate::heartbeat::start;
 use crate::wire::{self, Decoded};
 
 /// The longest the publishing thread sleeps without looking at the signal flag.
@@ -90,63 +90,46 @@ fn publisher_error(name: &str, source: impl Into<IpcSetupError>) -> anyhow::Erro
     ))
 }
 
+/// The publisher of the slice service `name` with user header `Header`. Sizes come from the
+/// network: the data segment grows to the largest sample seen (`PowerOfTwo`).
+fn publisher<Header: core::fmt::Debug + ZeroCopySend>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    settings: &PubSubSettings,
+) -> Result<Publisher<ipc::Service, [u8], Header>> {
+    open_pub_sub_slice::<u8, Header>(node, name, settings)
+        .map_err(IpcSetupError::from)?
+        .publisher_builder()
+        .initial_max_slice_len(1)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .max_loaned_samples(settings.publisher_max_loaned_samples)
+        .create()
+        .map_err(|source| {
+            publisher_error(
+                name,
+                IpcSetupError::Publisher {
+                    service: name.to_owned(),
+                    source,
+                },
+            )
+        })
+}
+
 fn open_stream(node: &Node<ipc::Service>, rig: &RigName, stream: BridgeStream) -> Result<Stream> {
     let name = wire::key(rig, stream);
-    // Sizes come from the network: the data segment grows to the largest sample seen.
-    let strategy = AllocationStrategy::PowerOfTwo;
     let (sink, event_name, event_id, event_settings) = match stream {
-        BridgeStream::Labels(camera) => {
-            let factory = open_pub_sub_slice::<u8, LabelMapHeader>(node, &name, &LABELS_SERVICE)
-                .map_err(IpcSetupError::from)?;
-            let loaned = LABELS_SERVICE.publisher_max_loaned_samples;
-            let port = factory
-                .publisher_builder()
-                .initial_max_slice_len(1)
-                .allocation_strategy(strategy)
-                .max_loaned_samples(loaned)
-                .create()
-                .map_err(|source| {
-                    publisher_error(
-                        &name,
-                        IpcSetupError::Publisher {
-                            service: name.clone(),
-                            source,
-                        },
-                    )
-                })?;
-            (
-                Sink::Labels(port),
-                labels_event_service_name(rig, camera),
-                WakeEvent::LabelMapPublished,
-                LABELS_EVENT,
-            )
-        }
-        BridgeStream::Frames => {
-            let factory = open_pub_sub_slice::<u8, FramePairHeader>(node, &name, &FRAMES_SERVICE)
-                .map_err(IpcSetupError::from)?;
-            let loaned = FRAMES_SERVICE.publisher_max_loaned_samples;
-            let port = factory
-                .publisher_builder()
-                .initial_max_slice_len(1)
-                .allocation_strategy(strategy)
-                .max_loaned_samples(loaned)
-                .create()
-                .map_err(|source| {
-                    publisher_error(
-                        &name,
-                        IpcSetupError::Publisher {
-                            service: name.clone(),
-                            source,
-                        },
-                    )
-                })?;
-            (
-                Sink::Frames(port),
-                frames_event_service_name(rig),
-                WakeEvent::FramePairPublished,
-                FRAMES_EVENT,
-            )
-        }
+        BridgeStream::Labels(camera) => (
+            Sink::Labels(publisher(node, &name, &LABELS_SERVICE)?),
+            labels_event_service_name(rig, camera),
+            WakeEvent::LabelMapPublished,
+            LABELS_EVENT,
+        ),
+        BridgeStream::Frames => (
+            Sink::Frames(publisher(node, &name, &FRAMES_SERVICE)?),
+            frames_event_service_name(rig),
+            WakeEvent::FramePairPublished,
+            FRAMES_EVENT,
+        ),
     };
     let notifier = open_event(node, &event_name, &event_settings)
         .map_err(IpcSetupError::from)?
@@ -243,12 +226,7 @@ pub fn run(
     streams: &[BridgeStream],
     session: &zenoh::Session,
 ) -> Result<()> {
-    let removed = remove_dead_nodes(prefix)?;
-    if removed > 0 {
-        tracing::info!(removed, "removed the resources of dead iceoryx2 nodes");
-    }
-    let node = create_node(prefix, "semshare-bridge-in")?;
-    let mut heartbeat = Heartbeat::new(&node, session, rig, BridgeDirection::In, streams)?;
+    let (node, mut heartbeat) = start(prefix, session, rig, BridgeDirection::In, streams)?;
     let mut opened = Vec::with_capacity(streams.len());
     for &stream in streams {
         opened.push(

@@ -10,9 +10,7 @@ use iceoryx2::port::ReceiveError;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use semshare_client::{
-    IpcSetupError, create_node, create_waitset, remove_dead_nodes, subscribe, termination_requested,
-};
+use semshare_client::{IpcSetupError, create_waitset, subscribe, termination_requested};
 use semshare_proto::{
     BridgeDirection, BridgeStream, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, LABELS_EVENT,
     LABELS_SERVICE, LabelMapHeader, RigName, frames_event_service_name, labels_event_service_name,
@@ -21,7 +19,7 @@ use semshare_proto::{
 use zenoh::Wait;
 use zenoh::qos::{CongestionControl, Priority};
 
-use crate::heartbeat::Heartbeat;
+use crate::heartbeat::{Heartbeat, start};
 use crate::wire;
 
 /// The longest the bridge sleeps without looking at its subscribers: a publisher that sends
@@ -190,12 +188,7 @@ pub fn run(
     streams: &[BridgeStream],
     session: &zenoh::Session,
 ) -> Result<()> {
-    let removed = remove_dead_nodes(prefix)?;
-    if removed > 0 {
-        tracing::info!(removed, "removed the resources of dead iceoryx2 nodes");
-    }
-    let node = create_node(prefix, "semshare-bridge-out")?;
-    let mut heartbeat = Heartbeat::new(&node, session, rig, BridgeDirection::Out, streams)?;
+    let (node, mut heartbeat) = start(prefix, session, rig, BridgeDirection::Out, streams)?;
     let mut opened = Vec::with_capacity(streams.len());
     let mut listeners = Vec::with_capacity(streams.len());
     for &stream in streams {

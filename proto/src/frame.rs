@@ -6,6 +6,8 @@ use core::ops::Range;
 
 use iceoryx2::prelude::ZeroCopySend;
 
+pub use semshare_image::PixelFormat;
+
 use crate::camera::CameraId;
 use crate::status::RejectReason;
 use crate::{read_u32, read_u64, write_u32, write_u64};
@@ -17,80 +19,9 @@ pub const FRAME_PAIR_VERSION: u32 = 1;
 /// No image may be wider or taller than this many pixels, whatever the rig says.
 pub const MAX_IMAGE_DIMENSION: u32 = 8192;
 
-/// How a camera image's bytes encode its pixels. The codes are V4L2 FourCCs (four ASCII bytes
-/// read as a little-endian `u32`), so a V4L2 driver can pass its format through.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum PixelFormat {
-    /// `RGB3` (`0x3342_4752`): interleaved 8-bit R, G, B; `height` rows of `row_stride` bytes,
-    /// pixel `(x, y)` channel `c` at `y·row_stride + 3·x + c`.
-    Rgb8 = u32::from_le_bytes(*b"RGB3"),
-    /// `BGR3` (`0x3352_4742`): as [`PixelFormat::Rgb8`] with the channels in B, G, R order.
-    Bgr8 = u32::from_le_bytes(*b"BGR3"),
-    /// `NV12` (`0x3231_564E`): 8-bit Y plane of `height` rows of `row_stride` bytes, followed
-    /// directly by the interleaved U, V plane of `height/2` rows of the same stride (one U, V pair
-    /// per 2×2 pixels). Width and height are even.
-    Nv12 = u32::from_le_bytes(*b"NV12"),
-}
-
-impl PixelFormat {
-    /// Every format, in code order of [`PixelFormatSet`] bits.
-    pub const ALL: [PixelFormat; 3] = [PixelFormat::Rgb8, PixelFormat::Bgr8, PixelFormat::Nv12];
-
-    /// The wire code (a FourCC).
-    pub const fn code(self) -> u32 {
-        self as u32
-    }
-
-    /// The format with wire code `code`, if any.
-    pub const fn from_code(code: u32) -> Option<PixelFormat> {
-        match code {
-            c if c == PixelFormat::Rgb8 as u32 => Some(PixelFormat::Rgb8),
-            c if c == PixelFormat::Bgr8 as u32 => Some(PixelFormat::Bgr8),
-            c if c == PixelFormat::Nv12 as u32 => Some(PixelFormat::Nv12),
-            _ => None,
-        }
-    }
-
-    /// The FourCC as text (`RGB3`, `BGR3`, `NV12`).
-    pub const fn name(self) -> &'static str {
-        match self {
-            PixelFormat::Rgb8 => "RGB3",
-            PixelFormat::Bgr8 => "BGR3",
-            PixelFormat::Nv12 => "NV12",
-        }
-    }
-
-    /// The fewest bytes a row of `width` pixels needs (the smallest valid row stride).
-    pub const fn min_row_stride(self, width: u32) -> u64 {
-        match self {
-            PixelFormat::Rgb8 | PixelFormat::Bgr8 => 3 * width as u64,
-            PixelFormat::Nv12 => width as u64,
-        }
-    }
-
-    /// Rows of `row_stride` bytes an image of `height` pixel rows occupies (NV12 adds `height/2`
-    /// chroma rows).
-    pub const fn stored_rows(self, height: u32) -> u64 {
-        match self {
-            PixelFormat::Rgb8 | PixelFormat::Bgr8 => height as u64,
-            PixelFormat::Nv12 => height as u64 + height as u64 / 2,
-        }
-    }
-
-    const fn bit(self) -> u32 {
-        match self {
-            PixelFormat::Rgb8 => 1 << 0,
-            PixelFormat::Bgr8 => 1 << 1,
-            PixelFormat::Nv12 => 1 << 2,
-        }
-    }
-}
-
-impl core::fmt::Display for PixelFormat {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.write_str(self.name())
-    }
+/// The bit of `format` in a [`PixelFormatSet`].
+const fn bit(format: PixelFormat) -> u32 {
+    1 << format.index()
 }
 
 /// A set of pixel formats (the formats a daemon accepts).
@@ -103,17 +34,17 @@ impl PixelFormatSet {
 
     /// The set holding only `format`.
     pub const fn only(format: PixelFormat) -> PixelFormatSet {
-        PixelFormatSet(format.bit())
+        PixelFormatSet(bit(format))
     }
 
     /// This set with `format` added.
     pub const fn with(self, format: PixelFormat) -> PixelFormatSet {
-        PixelFormatSet(self.0 | format.bit())
+        PixelFormatSet(self.0 | bit(format))
     }
 
     /// Whether `format` is in the set.
     pub const fn contains(self, format: PixelFormat) -> bool {
-        self.0 & format.bit() != 0
+        self.0 & bit(format) != 0
     }
 }
 

@@ -16,7 +16,6 @@ compile_error!(
 mod bridge;
 mod camera;
 mod clock;
-pub mod color;
 mod frame;
 mod labels;
 mod names;
@@ -48,6 +47,8 @@ pub use names::{
     rejected_frames_service_name, status_event_service_name, status_service_name,
 };
 pub use open::{ServiceOpenError, open_event, open_pub_sub, open_pub_sub_slice};
+/// The colour matrix of NV12 images (`semshare-image`, one definition with the engine).
+pub use semshare_image::color;
 pub use status::{
     HEARTBEAT_INTERVAL_NS, NO_CAMERA, REJECT_REASON_SLOTS, REJECTED_FRAME_MAGIC,
     REJECTED_FRAME_VERSION, RejectReason, RejectedFrameEvent, STATUS_HEARTBEAT_MAGIC,

@@ -473,7 +473,8 @@ pub struct ReceivedPair {
     pub cam120: String,
     /// FNV-1a of CAM-60's labels.
     pub cam60: String,
-    /// FNV-1a of both headers' wire bytes.
+    /// FNV-1a of both headers' wire bytes (timestamps included: equal only for the same maps,
+    /// e.g. on both sides of a bridge).
     pub headers: String,
 }
 

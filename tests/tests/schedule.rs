@@ -52,8 +52,11 @@ fn every_schedule_serves_the_same_labels() {
             "too few pairs served by both shared and {schedule}: {common:?}"
         );
         for sequence in common {
+            // The labels, not the headers: their timestamps differ from run to run.
+            let (a, b) = (&shared[&sequence], &labels[&sequence]);
             assert_eq!(
-                shared[&sequence], labels[&sequence],
+                (&a.cam120, &a.cam60),
+                (&b.cam120, &b.cam60),
                 "{schedule}: pair {sequence}"
             );
         }

@@ -1,7 +1,7 @@
 //! Borrowed camera images, the engine's input.
 
-use semshare_proto::PixelFormat;
-use semshare_proto::color::ycbcr_to_rgb;
+use semshare_image::PixelFormat;
+use semshare_image::color::ycbcr_to_rgb;
 
 /// An interleaved 8-bit RGB image borrowed in place (e.g. a view into a shared-memory sample):
 /// pixel `(x, y)` channel `c` is at `data[y * row_stride + 3 * x + c]`.
@@ -67,7 +67,7 @@ impl<'a> Rgb8Image<'a> {
         height: usize,
         row_stride: usize,
     ) -> Result<Rgb8Image<'a>, ImageViewError> {
-        check_fits(data.len(), width, height, row_stride, 3, height)?;
+        check_fits(data.len(), PixelFormat::Rgb8, width, height, row_stride)?;
         Ok(Rgb8Image {
             data,
             width,
@@ -112,25 +112,37 @@ impl<'a> Rgb8Image<'a> {
     }
 }
 
-/// Checks that `stored_rows` rows of `bytes_per_pixel · width` bytes, `row_stride` apart, fit
-/// in `len` bytes.
+/// Checks that an image of `format`, `width × height` pixels with rows `row_stride` bytes
+/// apart, fits in `len` bytes: [`PixelFormat::stored_rows`] rows, the last of them only as
+/// long as its pixels ([`PixelFormat::min_row_stride`]), so a tightly packed buffer fits.
 fn check_fits(
     len: usize,
+    format: PixelFormat,
     width: usize,
     height: usize,
     row_stride: usize,
-    bytes_per_pixel: usize,
-    stored_rows: usize,
 ) -> Result<(), ImageViewError> {
     if width == 0 || height == 0 {
         return Err(ImageViewError::Empty { width, height });
     }
-    let min = width
-        .checked_mul(bytes_per_pixel)
-        .ok_or(ImageViewError::Empty { width, height })?;
+    if format.needs_even_dimensions() && !(width.is_multiple_of(2) && height.is_multiple_of(2)) {
+        return Err(ImageViewError::OddNv12Dimensions { width, height });
+    }
+    let too_short = || ImageViewError::BufferTooShort {
+        width,
+        height,
+        row_stride,
+        needed: usize::MAX,
+        len,
+    };
+    let (Ok(columns), Ok(rows)) = (u32::try_from(width), u32::try_from(height)) else {
+        return Err(too_short());
+    };
+    let min = usize::try_from(format.min_row_stride(columns)).map_err(|_| too_short())?;
     if row_stride < min {
         return Err(ImageViewError::StrideTooSmall { row_stride, min });
     }
+    let stored_rows = usize::try_from(format.stored_rows(rows)).map_err(|_| too_short())?;
     let needed = (stored_rows - 1)
         .checked_mul(row_stride)
         .and_then(|v| v.checked_add(min));
@@ -148,16 +160,9 @@ fn check_fits(
 
 /// A camera image in any [`PixelFormat`], borrowed in place (e.g. a view into a shared-memory
 /// sample) and checked to fit its bytes; the engine converts its pixels as it reads them, never
-/// into a copy.
-///
-/// - [`PixelFormat::Rgb8`] / [`PixelFormat::Bgr8`]: `height` rows of `3 · width` bytes,
-///   `row_stride` apart; pixel `(x, y)` at `y · row_stride + 3 · x`, in R, G, B / B, G, R order.
-/// - [`PixelFormat::Nv12`]: the Y plane of `height` rows (`Y(x, y)` at `y · row_stride + x`),
-///   then, directly after it, the interleaved Cb, Cr plane of `height / 2` rows of the same
-///   stride (`Cb` of pixel `(x, y)` at `(height + y/2) · row_stride + 2·(x/2)`, `Cr` right after
-///   it); width and height even. The colour matrix is [`semshare_proto::color`]'s: BT.601 limited
-///   range, one chroma sample per 2×2 block, co-sited with the block's top-left pixel (read
-///   nearest, not interpolated).
+/// into a copy. The bytes are laid out as [`PixelFormat`] defines (rows, planes, stride); NV12's
+/// colours are [`semshare_image::color`]'s: BT.601 limited range, one chroma sample per 2×2
+/// block, co-sited with the block's top-left pixel (read nearest, not interpolated).
 #[derive(Clone, Copy, Debug)]
 pub struct CameraImage<'a> {
     format: PixelFormat,
@@ -177,27 +182,7 @@ impl<'a> CameraImage<'a> {
         height: usize,
         row_stride: usize,
     ) -> Result<CameraImage<'a>, ImageViewError> {
-        match format {
-            PixelFormat::Rgb8 | PixelFormat::Bgr8 => {
-                check_fits(data.len(), width, height, row_stride, 3, height)?;
-            }
-            PixelFormat::Nv12 => {
-                if width == 0 || height == 0 {
-                    return Err(ImageViewError::Empty { width, height });
-                }
-                if !width.is_multiple_of(2) || !height.is_multiple_of(2) {
-                    return Err(ImageViewError::OddNv12Dimensions { width, height });
-                }
-                check_fits(
-                    data.len(),
-                    width,
-                    height,
-                    row_stride,
-                    1,
-                    height + height / 2,
-                )?;
-            }
-        }
+        check_fits(data.len(), format, width, height, row_stride)?;
         Ok(CameraImage {
             format,
             data,
@@ -215,10 +200,10 @@ impl<'a> CameraImage<'a> {
         width: usize,
         height: usize,
     ) -> Result<CameraImage<'a>, ImageViewError> {
-        let row_stride = match format {
-            PixelFormat::Rgb8 | PixelFormat::Bgr8 => width.saturating_mul(3),
-            PixelFormat::Nv12 => width,
-        };
+        let row_stride = u32::try_from(width)
+            .ok()
+            .and_then(|width| usize::try_from(format.min_row_stride(width)).ok())
+            .unwrap_or(usize::MAX);
         CameraImage::new(format, data, width, height, row_stride)
     }
 
@@ -248,7 +233,7 @@ impl<'a> CameraImage<'a> {
     }
 
     /// R, G, B of pixel `(x, y)` in `[0, 255]`: the bytes for RGB8 and BGR8, the colour matrix of
-    /// [`semshare_proto::color::ycbcr_to_rgb`] for NV12. The plain per-pixel definition the
+    /// [`semshare_image::color::ycbcr_to_rgb`] for NV12. The plain per-pixel definition the
     /// engine's converting loaders are tested against.
     ///
     /// # Panics
@@ -320,9 +305,13 @@ mod tests {
             Rgb8Image::packed(&data, 0, 2),
             Err(ImageViewError::Empty { .. })
         ));
+        // Too wide for any buffer: no size arithmetic overflows on the way.
         assert!(matches!(
             Rgb8Image::new(&data, usize::MAX, 1, usize::MAX),
-            Err(ImageViewError::Empty { .. })
+            Err(ImageViewError::BufferTooShort {
+                needed: usize::MAX,
+                ..
+            })
         ));
     }
 

@@ -9,5 +9,5 @@ pub mod weights;
 
 pub use input::{CameraImage, ImageViewError, Rgb8Image};
 pub use isa::{Isa, IsaLevel};
-pub use semshare_proto::PixelFormat;
+pub use semshare_image::PixelFormat;
 pub use tensor::{Shape, Tensor};

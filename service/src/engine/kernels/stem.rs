@@ -11,8 +11,8 @@ use super::conv::{Conv2dParams, Conv2dWeights};
 use super::gemm::{RowBlock, TapWindow, compute_row_block, rows_per_task};
 use crate::engine::{CameraImage, Isa, Shape};
 use rayon::prelude::*;
-use semshare_proto::PixelFormat;
-use semshare_proto::color::ycbcr_to_rgb;
+use semshare_image::PixelFormat;
+use semshare_image::color::ycbcr_to_rgb;
 
 /// Per input channel affine normalisation applied while reading bytes:
 /// `x = byte · scale[c] + shift[c]` (ImageNet: `scale = 1/(255·std)`, `shift = −mean/std`).

@@ -1,9 +1,9 @@
-//! `bridge-bench`: what `semshare-bridge out` → Zenoh over TCP loopback → `semshare-bridge in`
+//! `bridge-latency`: what `semshare-bridge out` → Zenoh over TCP loopback → `semshare-bridge in`
 //! adds to a label map's latency, and the bytes per second it sustains.
 //!
 //! ```text
-//! cargo build --release -p semshare-bridge
-//! target/release/bridge-bench [--size 960x604] [--rate 30] [--seconds 20] [--flood-seconds 5]
+//! cargo build --release -p semshare-bridge -p semshare-benches --bin semshare-bridge --bin bridge-latency
+//! target/release/bridge-latency [--size 960x604] [--rate 30] [--seconds 20] [--flood-seconds 5]
 //! ```
 //! This process publishes label maps of both cameras as a daemon would (two prefixes stand for
 //! two hosts; the `semshare-bridge` beside this binary runs `out` on the first and `in` on the
@@ -135,7 +135,7 @@ struct Labels {
 
 impl Labels {
     fn new(prefix: &str, rig: &RigName, size: (u32, u32)) -> Result<Labels> {
-        let node = create_node(prefix, "bridge-bench")?;
+        let node = create_node(prefix, "bridge-latency")?;
         let len = size.0 as usize * size.1 as usize;
         let mut ports = Vec::new();
         for camera in CameraId::ALL {
