@@ -408,47 +408,50 @@ mod x86 {
 /// The kernel paths, the one table of them: expands `$m!(module, SimdType, [attributes])` once
 /// per path this target can have — `avx512` ([`Avx512`], AVX-512F/BW/DQ/VL + FMA), `avx2`
 /// ([`Avx2`], AVX2 + FMA) and `portable` ([`Portable`], no attribute) — so that a kernel
-/// compiled per path is written once and a new path (NEON) is added here. [`by_isa!`] picks
-/// the module of an [`Isa`](crate::engine::Isa) token's path.
+/// compiled per path is written once and a new path (NEON) is added here and in [`by_isa!`],
+/// which picks the item of an [`Isa`](crate::engine::Isa) token's path. Tokens after the
+/// callback (`for_each_isa!(path::to::m, extra…)`) are passed on to each call after the attributes.
 macro_rules! for_each_isa {
-    ($m:ident) => {
+    ($($m:ident)::+ $(, $($extra:tt)*)?) => {
         #[cfg(target_arch = "x86_64")]
-        $m!(
+        $($m)::+!(
             avx512,
             $crate::engine::kernels::simd::Avx512,
             [target_feature(
                 enable = "avx512f,avx512bw,avx512dq,avx512vl,fma"
             )]
+            $(, $($extra)*)?
         );
         #[cfg(target_arch = "x86_64")]
-        $m!(
+        $($m)::+!(
             avx2,
             $crate::engine::kernels::simd::Avx2,
             [target_feature(enable = "avx2,fma")]
+            $(, $($extra)*)?
         );
-        $m!(portable, $crate::engine::kernels::simd::Portable, []);
+        $($m)::+!(portable, $crate::engine::kernels::simd::Portable, [] $(, $($extra)*)?);
     };
 }
 pub(crate) use for_each_isa;
 
-/// `by_isa!(isa, |m| expr)`: `expr` with `m` naming the module that [`for_each_isa!`] made for
-/// the path of the [`Isa`](crate::engine::Isa) token `isa` (`avx512`, `avx2` or `portable`,
-/// in the caller's module).
+/// `by_isa!(isa, |m| expr)`: `expr` with `m` naming the item that [`for_each_isa!`] made for
+/// the path of the [`Isa`](crate::engine::Isa) token `isa` (`avx512`, `avx2` or `portable`: a
+/// module or a function in scope at the call).
 macro_rules! by_isa {
     ($isa:expr, |$m:ident| $e:expr) => {
         match $isa.level() {
             #[cfg(target_arch = "x86_64")]
             $crate::engine::isa::IsaLevel::Avx512 => {
-                use self::avx512 as $m;
+                use avx512 as $m;
                 $e
             }
             #[cfg(target_arch = "x86_64")]
             $crate::engine::isa::IsaLevel::Avx2Fma => {
-                use self::avx2 as $m;
+                use avx2 as $m;
                 $e
             }
             _ => {
-                use self::portable as $m;
+                use portable as $m;
                 $e
             }
         }
@@ -456,42 +459,37 @@ macro_rules! by_isa {
 }
 pub(crate) use by_isa;
 
+/// One path's wrapper of [`dispatch_fn!`]: `unsafe fn $path(args…)` running `$body::<$simd>`
+/// with the path's target features enabled.
+macro_rules! dispatch_wrapper {
+    ($path:ident, $simd:ty, [$($attr:meta)?], $body:ident, ($($p:ident: $t:ty),*)) => {
+        $(#[$attr])?
+        unsafe fn $path($($p: $t),*) {
+            // SAFETY: the caller holds an `Isa` token of this path: its target features, which
+            // this function enables, are available (the portable path needs none).
+            unsafe { $body::<$simd>($($p),*) }
+        }
+    };
+}
+pub(crate) use dispatch_wrapper;
+
 /// Defines `fn $name(isa: Isa, args...)` that runs the generic `unsafe fn $body::<S: Simd>(args...)`
 /// (an `#[inline(always)]` body whose only contract is that `S` is supported) inside a
-/// `#[target_feature]` wrapper for the token's ISA, so LLVM vectorises it for that ISA.
+/// `#[target_feature]` wrapper for the token's ISA, so LLVM vectorises it for that ISA. The
+/// paths are [`for_each_isa!`]'s.
 macro_rules! dispatch_fn {
     ($(#[$meta:meta])* $vis:vis fn $name:ident = $body:ident($($p:ident: $t:ty),* $(,)?);) => {
         $(#[$meta])*
         $vis fn $name(isa: $crate::engine::isa::Isa, $($p: $t),*) {
-            use $crate::engine::kernels::simd;
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
-            unsafe fn avx512($($p: $t),*) {
-                // SAFETY: AVX-512F/BW/DQ/VL and FMA are enabled for this function.
-                unsafe { $body::<simd::Avx512>($($p),*) }
-            }
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,fma")]
-            unsafe fn avx2($($p: $t),*) {
-                // SAFETY: AVX2 and FMA are enabled for this function.
-                unsafe { $body::<simd::Avx2>($($p),*) }
-            }
-            match isa.level() {
-                #[cfg(target_arch = "x86_64")]
-                $crate::engine::isa::IsaLevel::Avx512 => {
-                    // SAFETY: the `Isa` token proves AVX-512F/BW/DQ/VL and FMA are available.
-                    unsafe { avx512($($p),*) }
-                }
-                #[cfg(target_arch = "x86_64")]
-                $crate::engine::isa::IsaLevel::Avx2Fma => {
-                    // SAFETY: the `Isa` token proves AVX2 and FMA are available.
-                    unsafe { avx2($($p),*) }
-                }
-                _ => {
-                    // SAFETY: the portable vector type runs on any CPU.
-                    unsafe { $body::<simd::Portable>($($p),*) }
-                }
-            }
+            $crate::engine::kernels::simd::for_each_isa!(
+                $crate::engine::kernels::simd::dispatch_wrapper,
+                $body,
+                ($($p: $t),*)
+            );
+            $crate::engine::kernels::simd::by_isa!(isa, |path| {
+                // SAFETY: `isa` is the token of `path`'s kernel path.
+                unsafe { path($($p),*) }
+            })
         }
     };
 }
