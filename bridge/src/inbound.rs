@@ -69,7 +69,7 @@ impl Slots {
     }
 }
 
-/// A stream's iceoryx2 side: its publisher and the event it notifies after each send.
+/// A stream's publisher in shared memory.
 enum Sink {
     Labels(Publisher<ipc::Service, [u8], LabelMapHeader>),
     Frames(Publisher<ipc::Service, [u8], FramePairHeader>),

@@ -5,19 +5,9 @@
 pub fn allowed_cpus() -> std::io::Result<Vec<usize>> {
     #[cfg(target_os = "linux")]
     {
-        // SAFETY: a zeroed `cpu_set_t` is an empty set; pid 0 is the calling thread and the
-        // size is the set's own.
-        let set = unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            set
-        };
-        let max = 8 * std::mem::size_of::<libc::cpu_set_t>();
-        // SAFETY: `CPU_ISSET` reads bit `cpu` of the set, below its size.
-        Ok((0..max)
-            .filter(|&cpu| unsafe { libc::CPU_ISSET(cpu, &set) })
+        let set = rustix::thread::sched_getaffinity(None)?;
+        Ok((0..rustix::thread::CpuSet::MAX_CPU)
+            .filter(|&cpu| set.is_set(cpu))
             .collect())
     }
     #[cfg(not(target_os = "linux"))]
@@ -36,25 +26,18 @@ pub fn pin_current_thread(cpus: &[usize]) -> std::io::Result<()> {
     }
     #[cfg(target_os = "linux")]
     {
-        let max = 8 * std::mem::size_of::<libc::cpu_set_t>();
+        let max = rustix::thread::CpuSet::MAX_CPU;
         if let Some(&cpu) = cpus.iter().find(|&&cpu| cpu >= max) {
             return Err(std::io::Error::new(
                 std::io::ErrorKind::InvalidInput,
                 format!("CPU {cpu} is beyond the {max} a CPU set holds"),
             ));
         }
-        // SAFETY: a zeroed `cpu_set_t` is an empty set; every bit set is below its size
-        // (checked above); pid 0 is the calling thread.
-        unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            for &cpu in cpus {
-                libc::CPU_SET(cpu, &mut set);
-            }
-            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
+        let mut set = rustix::thread::CpuSet::new();
+        for &cpu in cpus {
+            set.set(cpu);
         }
-        Ok(())
+        Ok(rustix::thread::sched_setaffinity(None, &set)?)
     }
     #[cfg(not(target_os = "linux"))]
     {

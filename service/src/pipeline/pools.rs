@@ -108,23 +108,10 @@ pub fn lower_priority(steps: i32) -> std::io::Result<()> {
     }
     #[cfg(target_os = "linux")]
     {
-        // SAFETY: `gettid` has no preconditions.
-        let tid = unsafe { libc::gettid() } as libc::id_t;
-        // `getpriority` returns -1 both for an error and for nice -1: errno tells them apart.
-        // SAFETY: `__errno_location` points at this thread's errno; the calls take plain values.
-        let current = unsafe {
-            *libc::__errno_location() = 0;
-            let current = libc::getpriority(libc::PRIO_PROCESS, tid);
-            if current == -1 && *libc::__errno_location() != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            current
-        };
-        let target = (current + steps).min(19);
-        // SAFETY: a plain system call on this thread's own id.
-        if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, target) } != 0 {
-            return Err(std::io::Error::last_os_error());
-        }
+        // On Linux `PRIO_PROCESS` with a thread id is that thread's nice value.
+        let tid = Some(rustix::thread::gettid());
+        let current = rustix::process::getpriority_process(tid)?;
+        rustix::process::setpriority_process(tid, (current + steps).min(19))?;
         Ok(())
     }
     #[cfg(not(target_os = "linux"))]
@@ -140,13 +127,7 @@ pub fn lower_priority(steps: i32) -> std::io::Result<()> {
 pub fn thread_nice() -> Option<i32> {
     #[cfg(target_os = "linux")]
     {
-        // SAFETY: as in `lower_priority`.
-        unsafe {
-            let tid = libc::gettid() as libc::id_t;
-            *libc::__errno_location() = 0;
-            let nice = libc::getpriority(libc::PRIO_PROCESS, tid);
-            (nice != -1 || *libc::__errno_location() == 0).then_some(nice)
-        }
+        rustix::process::getpriority_process(Some(rustix::thread::gettid())).ok()
     }
     #[cfg(not(target_os = "linux"))]
     {
@@ -247,5 +228,26 @@ mod tests {
             a.join().unwrap()
         });
         assert!(stolen, "stage A's work never ran on a second worker");
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn lowering_a_threads_priority_leaves_the_others_alone() {
+        let before = thread_nice().expect("the nice value is readable");
+        let lowered = std::thread::spawn(move || {
+            let start = thread_nice().expect("readable in the thread");
+            lower_priority(2).expect("lowering one's own priority is always allowed");
+            (start, thread_nice().expect("readable after"))
+        })
+        .join()
+        .unwrap();
+        assert_eq!(lowered.1, (lowered.0 + 2).min(19), "{lowered:?}");
+        assert_eq!(
+            thread_nice(),
+            Some(before),
+            "the calling thread kept its nice value"
+        );
+        lower_priority(0).unwrap();
+        assert_eq!(thread_nice(), Some(before));
     }
 }
