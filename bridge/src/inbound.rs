@@ -165,57 +165,58 @@ fn encoding_fits(stream: &Stream, encoding: &Encoding) -> bool {
 /// Why a sample was not published.
 #[derive(Debug)]
 enum Refusal {
-    Malformed(String),
+    /// It failed validation: counted as malformed.
+    Malformed(wire::WireError),
+    /// Shared memory refused it (a loan, a send, a notify): counted as failed.
     Failed(String),
+}
+
+/// Loans a sample of `data`'s length from `publisher`, writes `header` and `data`, sends it.
+fn send<Header: core::fmt::Debug + Default + ZeroCopySend>(
+    publisher: &Publisher<ipc::Service, [u8], Header>,
+    header: Header,
+    data: &[u8],
+) -> Result<(), String> {
+    let mut sample = publisher
+        .loan_slice_uninit(data.len())
+        .map_err(|e| format!("loan failed: {e:?}"))?;
+    *sample.user_header_mut() = header;
+    sample
+        .write_from_slice(data)
+        .send()
+        .map_err(|e| format!("send failed: {e:?}"))?;
+    Ok(())
 }
 
 /// Checks `sample` and publishes it in shared memory; the bytes published.
 fn publish(stream: &Stream, sample: &Sample) -> Result<usize, Refusal> {
     if !encoding_fits(stream, sample.encoding()) {
-        return Err(Refusal::Malformed(
-            wire::WireError::WrongSchema {
-                stream: stream.stream,
-                found: sample.encoding().to_string(),
-                expected: wire::schema(stream.stream),
-            }
-            .to_string(),
-        ));
+        return Err(Refusal::Malformed(wire::WireError::WrongSchema {
+            stream: stream.stream,
+            found: sample.encoding().to_string(),
+            expected: wire::schema(stream.stream),
+        }));
     }
     let bytes = sample.payload().to_bytes();
-    let decoded = wire::decode(stream.stream, &bytes)
-        .map_err(|error| Refusal::Malformed(error.to_string()))?;
-    let failed = |what: &str, error: &dyn std::fmt::Debug| {
-        Refusal::Failed(format!("{} {what} failed: {error:?}", stream.stream))
-    };
-    match (&stream.sink, decoded) {
-        (Sink::Labels(publisher), Decoded::LabelMap { header, labels }) => {
-            let mut sample = publisher
-                .loan_slice_uninit(labels.len())
-                .map_err(|e| failed("loan", &e))?;
-            *sample.user_header_mut() = header;
-            sample
-                .write_from_slice(labels)
-                .send()
-                .map_err(|e| failed("send", &e))?;
+    let sent = match (&stream.sink, wire::decode(stream.stream, &bytes)) {
+        (_, Err(error)) => return Err(Refusal::Malformed(error)),
+        (Sink::Labels(publisher), Ok(Decoded::LabelMap { header, labels })) => {
+            send(publisher, header, labels)
         }
         (
             Sink::Frames(publisher),
-            Decoded::FramePair {
+            Ok(Decoded::FramePair {
                 header, payload, ..
-            },
-        ) => {
-            let mut sample = publisher
-                .loan_slice_uninit(payload.len())
-                .map_err(|e| failed("loan", &e))?;
-            *sample.user_header_mut() = header;
-            sample
-                .write_from_slice(payload)
-                .send()
-                .map_err(|e| failed("send", &e))?;
-        }
+            }),
+        ) => send(publisher, header, payload),
         _ => unreachable!("decode returns the stream's kind"),
-    }
-    stream.notifier.notify().map_err(|e| failed("notify", &e))?;
+    };
+    let failed = |reason: String| Refusal::Failed(format!("{}: {reason}", stream.stream));
+    sent.map_err(failed)?;
+    stream
+        .notifier
+        .notify()
+        .map_err(|e| failed(format!("notify failed: {e:?}")))?;
     Ok(bytes.len())
 }
 
@@ -262,14 +263,14 @@ pub fn run(
             };
             match publish(stream, &sample) {
                 Ok(bytes) => heartbeat.forwarded(stream.stream, bytes),
-                Err(Refusal::Malformed(reason)) => {
+                Err(Refusal::Malformed(error)) => {
                     let count = &mut heartbeat.counters.malformed[index];
                     *count += 1;
                     if *count <= LOGGED_MALFORMED || *count % 100 == 0 {
                         tracing::warn!(
                             key = %sample.key_expr(),
                             malformed = *count,
-                            "dropped a malformed sample: {reason}"
+                            "dropped a malformed sample: {error}"
                         );
                     }
                 }

@@ -127,53 +127,49 @@ fn count_gap(heartbeat: &mut Heartbeat, stream: &mut Stream, sequence: u64) {
     stream.last_sequence = Some(sequence);
 }
 
-/// The newest sample of `subscriber` in wire form into `buffer` (header bytes from `header`,
-/// then the payload); its sequence, or `None` when none is waiting.
-fn take<Header: core::fmt::Debug + ZeroCopySend>(
+/// The newest sample of `subscriber`, if one is waiting: its sequence and wire form (the
+/// header's bytes from `header`, then the payload).
+fn take<Header: core::fmt::Debug + ZeroCopySend, const N: usize>(
     subscriber: &Subscriber<ipc::Service, [u8], Header>,
-    buffer: &mut Vec<u8>,
-    header: impl Fn(&Header) -> (u64, Vec<u8>),
-) -> Result<Option<u64>, ReceiveError> {
+    header: impl Fn(&Header) -> (u64, [u8; N]),
+) -> Result<Option<(u64, Vec<u8>)>, ReceiveError> {
     Ok(subscriber.receive()?.map(|sample| {
         let (sequence, bytes) = header(sample.user_header());
-        wire::encode_into(buffer, &bytes, sample.payload());
-        sequence
+        (sequence, wire::encode(&bytes, sample.payload()))
     }))
 }
 
 /// Takes the newest sample of `stream`, if one is waiting, and puts it on the network.
-fn forward(stream: &mut Stream, heartbeat: &mut Heartbeat, buffer: &mut Vec<u8>) {
+fn forward(stream: &mut Stream, heartbeat: &mut Heartbeat) {
     let index = stream.stream.index();
     let taken = match &stream.source {
-        Source::Labels(subscriber) => take(subscriber, buffer, |h: &LabelMapHeader| {
-            (h.sequence, h.to_bytes().to_vec())
-        }),
-        Source::Frames(subscriber) => take(subscriber, buffer, |h: &FramePairHeader| {
-            (h.sequence, h.to_bytes().to_vec())
-        }),
+        Source::Labels(subscriber) => {
+            take(subscriber, |h: &LabelMapHeader| (h.sequence, h.to_bytes()))
+        }
+        Source::Frames(subscriber) => {
+            take(subscriber, |h: &FramePairHeader| (h.sequence, h.to_bytes()))
+        }
     };
-    let sequence = match taken {
-        Ok(sequence) => sequence,
+    let (sequence, bytes) = match taken {
+        Ok(Some(taken)) => taken,
+        Ok(None) => return,
         Err(error) => {
             heartbeat.counters.failed += 1;
             tracing::warn!(stream = %stream.stream, ?error, "receiving failed");
-            None
+            return;
         }
-    };
-    let Some(sequence) = sequence else {
-        return;
     };
     // What leaves the host is checked as what arrives is: a malformed sample in shared memory
     // (a misbehaving publisher) is not spread to other hosts.
-    if let Err(error) = wire::decode(stream.stream, buffer) {
+    if let Err(error) = wire::decode(stream.stream, &bytes) {
         heartbeat.counters.malformed[index] += 1;
         tracing::warn!(%error, "not forwarded");
         return;
     }
     count_gap(heartbeat, stream, sequence);
-    let bytes = buffer.len();
-    match stream.network.put(std::mem::take(buffer)).wait() {
-        Ok(()) => heartbeat.forwarded(stream.stream, bytes),
+    let len = bytes.len();
+    match stream.network.put(bytes).wait() {
+        Ok(()) => heartbeat.forwarded(stream.stream, len),
         Err(error) => {
             heartbeat.counters.failed += 1;
             tracing::warn!(stream = %stream.stream, sequence, %error, "put failed");
@@ -209,7 +205,6 @@ pub fn run(
     let keys: Vec<String> = opened.iter().map(|s| wire::key(rig, s.stream)).collect();
     tracing::info!(prefix, rig = %rig, keys = ?keys, zid = %session.zid(), "bridge out ready");
 
-    let mut buffer = Vec::new();
     while termination_requested().is_none() {
         let timeout = heartbeat
             .due_in()
@@ -229,7 +224,7 @@ pub fn run(
             std::thread::sleep(POLL_FALLBACK);
         }
         for stream in &mut opened {
-            forward(stream, &mut heartbeat, &mut buffer);
+            forward(stream, &mut heartbeat);
         }
         heartbeat.tick();
     }

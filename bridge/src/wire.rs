@@ -37,12 +37,13 @@ pub const fn header_len(stream: BridgeStream) -> usize {
     }
 }
 
-/// `header` followed by `data` into `buffer` (cleared first): the wire form of a sample.
-pub fn encode_into(buffer: &mut Vec<u8>, header: &[u8], data: &[u8]) {
-    buffer.clear();
-    buffer.reserve(header.len() + data.len());
-    buffer.extend_from_slice(header);
-    buffer.extend_from_slice(data);
+/// `header` followed by `data`: the wire form of a sample, in one allocation of its size (the
+/// network takes it: it is not reused).
+pub fn encode(header: &[u8], data: &[u8]) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(header.len() + data.len());
+    bytes.extend_from_slice(header);
+    bytes.extend_from_slice(data);
+    bytes
 }
 
 /// A sample that passed [`decode`].
@@ -209,9 +210,7 @@ mod tests {
     }
 
     fn label_sample(header: &LabelMapHeader, labels: &[u8]) -> Vec<u8> {
-        let mut bytes = Vec::new();
-        encode_into(&mut bytes, &header.to_bytes(), labels);
-        bytes
+        encode(&header.to_bytes(), labels)
     }
 
     #[test]
@@ -289,8 +288,7 @@ mod tests {
     fn frame_pairs_are_validated_as_the_daemon_does() {
         let header = FramePairHeader::new(7, 0, [frame(0, 4, 2), frame(64, 2, 2)]);
         let payload = vec![9u8; 64 + 12];
-        let mut bytes = Vec::new();
-        encode_into(&mut bytes, &header.to_bytes(), &payload);
+        let mut bytes = encode(&header.to_bytes(), &payload);
         match decode(BridgeStream::Frames, &bytes).unwrap() {
             Decoded::FramePair {
                 header: decoded,
@@ -314,7 +312,7 @@ mod tests {
         ));
         // Overlapping images.
         let overlapping = FramePairHeader::new(8, 0, [frame(0, 4, 2), frame(8, 2, 2)]);
-        encode_into(&mut bytes, &overlapping.to_bytes(), &payload);
+        bytes = encode(&overlapping.to_bytes(), &payload);
         assert!(matches!(
             decode(BridgeStream::Frames, &bytes),
             Err(WireError::FramePair {
@@ -324,10 +322,10 @@ mod tests {
         ));
         // Zero-sized and oversized images are refused before any size arithmetic.
         let empty = FramePairHeader::new(9, 0, [frame(0, 0, 2), frame(64, 2, 2)]);
-        encode_into(&mut bytes, &empty.to_bytes(), &payload);
+        bytes = encode(&empty.to_bytes(), &payload);
         assert!(decode(BridgeStream::Frames, &bytes).is_err());
         let huge = FramePairHeader::new(9, 0, [frame(0, 9000, 2), frame(64, 2, 2)]);
-        encode_into(&mut bytes, &huge.to_bytes(), &payload);
+        bytes = encode(&huge.to_bytes(), &payload);
         assert!(decode(BridgeStream::Frames, &bytes).is_err());
     }
 
