@@ -2,7 +2,9 @@
 //! the flow end-point error, the unsupervised losses of the paper's Table III, and the warp of
 //! one camera's logits into the other's view that the warping ablation (Table V) labels by.
 //! The command (`src/bin/semshared/eval.rs`) runs the models over an export and writes the
-//! tables; everything here is checked on small known cases below.
+//! tables; everything here is checked on small known cases below. [`Bootstrap`] puts a 95 %
+//! interval beside an mIoU and beside the difference of two models' mIoU, by resampling the
+//! pairs of the split.
 
 use semshare_proto::CLASSES;
 
@@ -63,6 +65,190 @@ impl Confusion {
     pub fn pixels(&self) -> u64 {
         self.counts.iter().flatten().sum()
     }
+
+    /// Adds `other`'s counts: the confusion of the pixels of both.
+    pub fn merge(&mut self, other: &Confusion) {
+        for (row, other_row) in self.counts.iter_mut().zip(&other.counts) {
+            for (count, &other_count) in row.iter_mut().zip(other_row) {
+                *count += other_count;
+            }
+        }
+    }
+}
+
+impl std::ops::AddAssign<&Confusion> for Confusion {
+    fn add_assign(&mut self, other: &Confusion) {
+        self.merge(other);
+    }
+}
+
+/// A deterministic bootstrap over the pairs of a split: `resamples` times, `n` pair indices
+/// drawn uniformly with replacement from `0..n` (a splitmix64 stream from `seed`; the same seed
+/// and `n` give the same resamples, so two models resampled by one `Bootstrap` see the same
+/// pairs), the figure computed on each resample, and the 2.5 % and 97.5 % order statistics of
+/// those figures (the percentile method, see [`percentile_95`]).
+///
+/// The interval is an approximate 95 % confidence interval for the figure the same weights
+/// would score on the population of scenes the split was drawn from: it says how much the
+/// figure depends on which pairs happened to be in the split. It is *not* an interval over
+/// training runs (the weights are fixed; another training seed moves the figure too, and that
+/// is not in it), and it assumes the pairs are independent draws (pairs that share a scene or
+/// a sequence are not, and then it is too narrow). With a handful of pairs it is rough: there
+/// are few distinct resamples. An mIoU is not a mean over pairs (the
+/// confusion is summed over the pixels of all pairs first), so a resample's figure is the
+/// mIoU of the sum of its pairs' confusions, not an average of per-pair mIoUs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Bootstrap {
+    resamples: usize,
+    seed: u64,
+}
+
+impl Default for Bootstrap {
+    fn default() -> Bootstrap {
+        Bootstrap::new(Bootstrap::RESAMPLES, Bootstrap::SEED)
+    }
+}
+
+impl Bootstrap {
+    /// The default number of resamples.
+    pub const RESAMPLES: usize = 1000;
+    /// The default seed (any fixed value: the intervals of a run are reproducible).
+    pub const SEED: u64 = 0x0017_0004;
+
+    /// `resamples` resamples (0: none, every interval is `None`) from `seed`.
+    pub fn new(resamples: usize, seed: u64) -> Bootstrap {
+        Bootstrap { resamples, seed }
+    }
+
+    /// The number of resamples.
+    pub fn resamples(&self) -> usize {
+        self.resamples
+    }
+
+    /// The seed.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// The resamples of `n` pairs: [`Bootstrap::resamples`] index sets of `n` indices each,
+    /// drawn with replacement from `0..n` (none when `n` is 0).
+    pub fn indices(&self, n: usize) -> Resamples {
+        Resamples {
+            rng: SplitMix64(self.seed),
+            n,
+            left: if n == 0 { 0 } else { self.resamples },
+        }
+    }
+
+    /// The 95 % interval `(lo, hi)` of the mIoU of the summed confusion of `pairs` (one
+    /// confusion per pair of the split, one camera), resampling the pairs. A resample whose
+    /// pairs have no pixels (no mIoU) is left out; `None` where no resample has an mIoU (no
+    /// pixels at all) or there are no resamples.
+    pub fn miou_ci95(&self, pairs: &[Confusion]) -> Option<(f64, f64)> {
+        let values = self
+            .indices(pairs.len())
+            .filter_map(|indices| resampled_sum(pairs, &indices).miou())
+            .collect();
+        percentile_95(values)
+    }
+
+    /// The paired 95 % interval `(lo, hi)` of `miou(model) − miou(reference)`, both summed
+    /// over the same pairs (`model[k]` and `reference[k]` the two models' confusions on pair
+    /// `k`): each resample draws one set of pairs and takes the difference of the two models'
+    /// mIoU on it, so what the pairs share (an easy scene is easy for both) cancels, and the
+    /// interval is narrower than one made from the two models' intervals. A resample where
+    /// either mIoU is undefined is left out; `None` where none is left.
+    ///
+    /// # Panics
+    /// If the two do not have as many pairs.
+    pub fn miou_difference_ci95(
+        &self,
+        model: &[Confusion],
+        reference: &[Confusion],
+    ) -> Option<(f64, f64)> {
+        assert_eq!(
+            model.len(),
+            reference.len(),
+            "a paired bootstrap needs both models on the same pairs"
+        );
+        let values = self
+            .indices(model.len())
+            .filter_map(|indices| {
+                let a = resampled_sum(model, &indices).miou()?;
+                let b = resampled_sum(reference, &indices).miou()?;
+                Some(a - b)
+            })
+            .collect();
+        percentile_95(values)
+    }
+}
+
+/// The resamples of [`Bootstrap::indices`]: each one `n` indices in `0..n`.
+#[derive(Clone, Debug)]
+pub struct Resamples {
+    rng: SplitMix64,
+    n: usize,
+    left: usize,
+}
+
+impl Iterator for Resamples {
+    type Item = Vec<usize>;
+
+    fn next(&mut self) -> Option<Vec<usize>> {
+        if self.left == 0 {
+            return None;
+        }
+        self.left -= 1;
+        Some((0..self.n).map(|_| self.rng.below(self.n)).collect())
+    }
+
+    fn size_hint(&self) -> (usize, Option<usize>) {
+        (self.left, Some(self.left))
+    }
+}
+
+impl ExactSizeIterator for Resamples {}
+
+/// Vigna's splitmix64: a 64-bit state, one multiply-xorshift mix per draw.
+#[derive(Clone, Debug)]
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `0..n` (`n > 0`) by Lemire's multiply-shift: the high word of `x · n`; its
+    /// bias, under `n / 2⁶⁴`, is nothing for the split sizes here.
+    fn below(&mut self, n: usize) -> usize {
+        ((u128::from(self.next_u64()) * n as u128) >> 64) as usize
+    }
+}
+
+/// The sum of the confusions of the pairs `indices` (an index drawn twice counts twice).
+fn resampled_sum(pairs: &[Confusion], indices: &[usize]) -> Confusion {
+    let mut sum = Confusion::default();
+    for &k in indices {
+        sum.merge(&pairs[k]);
+    }
+    sum
+}
+
+/// The percentile interval of `values` (one figure per resample): sorted ascending as
+/// `v[0] ≤ … ≤ v[m−1]`, with `k = ⌊0.025 · m⌋`, `(v[k], v[m−1−k])`, the same number of values
+/// cut from each end (for 1000 resamples `v[25]` and `v[974]`, 950 values from one to the other,
+/// both included; under 40 values `k = 0`, the smallest and the largest). `None` if empty.
+pub fn percentile_95(mut values: Vec<f64>) -> Option<(f64, f64)> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let k = values.len() * 25 / 1000;
+    Some((values[k], values[values.len() - 1 - k]))
 }
 
 /// Sums of the end-point error over the pixels with a known, visible ground truth.
@@ -353,6 +539,203 @@ mod tests {
         loss.add(&flat, &flat, &inside, Some(&jump), (w, h));
         let smooth = loss.means().unwrap().2;
         assert!((smooth - 1.0 / 3.0).abs() < 1e-9, "{smooth}");
+    }
+
+    /// A pair of `pixels` pixels over classes `0..4`: labels from `seed`, a fraction `error`
+    /// of them predicted as another class.
+    fn synthetic_pair(seed: u64, pixels: usize, error: f64) -> (Vec<u8>, Vec<u8>) {
+        let mut rng = SplitMix64(seed);
+        let truth: Vec<u8> = (0..pixels).map(|_| rng.below(4) as u8).collect();
+        let prediction = truth
+            .iter()
+            .map(|&t| {
+                let uniform = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+                let wrong = uniform < error;
+                if wrong {
+                    (t + 1 + rng.below(3) as u8) % 4
+                } else {
+                    t
+                }
+            })
+            .collect();
+        (truth, prediction)
+    }
+
+    fn confusion(truth: &[u8], prediction: &[u8]) -> Confusion {
+        let mut c = Confusion::default();
+        c.add(truth, prediction, None);
+        c
+    }
+
+    /// 30 pairs whose error rates run from 5 % to 45 %.
+    fn varied_pairs() -> Vec<(Vec<u8>, Vec<u8>)> {
+        (0..30)
+            .map(|k| synthetic_pair(100 + k, 200, 0.05 + 0.4 * (k as f64 / 29.0)))
+            .collect()
+    }
+
+    fn total(pairs: &[Confusion]) -> Confusion {
+        let mut sum = Confusion::default();
+        for c in pairs {
+            sum += c;
+        }
+        sum
+    }
+
+    #[test]
+    fn merge_sums_the_counts_of_both() {
+        let (truth, pred) = synthetic_pair(1, 50, 0.3);
+        let mut both = Confusion::default();
+        both.add(&truth[..20], &pred[..20], None);
+        both.merge(&confusion(&truth[20..], &pred[20..]));
+        assert_eq!(both, confusion(&truth, &pred));
+    }
+
+    #[test]
+    fn the_resampler_draws_every_index_in_range_uniformly() {
+        let n = 37;
+        let bootstrap = Bootstrap::new(2000, 9);
+        let resamples: Vec<Vec<usize>> = bootstrap.indices(n).collect();
+        assert_eq!(resamples.len(), 2000);
+        assert!(resamples.iter().all(|r| r.len() == n));
+        let all: Vec<usize> = resamples.into_iter().flatten().collect();
+        assert!(all.iter().all(|&k| k < n));
+        // 74 000 draws of a uniform index in 0..37: mean 18, standard error 10.7 / √74 000 ≈ 0.04.
+        let mean = all.iter().sum::<usize>() as f64 / all.len() as f64;
+        assert!((mean - (n - 1) as f64 / 2.0).abs() < 0.2, "{mean}");
+        // Every index is drawn, none far from 1/37 of the time (2000 ± 44).
+        let mut hits = [0usize; 37];
+        for &k in &all {
+            hits[k] += 1;
+        }
+        assert!(hits.iter().all(|&h| (1800..2200).contains(&h)), "{hits:?}");
+        // One pair: always index 0; no pairs or no resamples: nothing.
+        assert!(Bootstrap::new(5, 9).indices(1).all(|r| r == [0]));
+        assert_eq!(bootstrap.indices(0).count(), 0);
+        assert_eq!(Bootstrap::new(0, 9).indices(5).count(), 0);
+    }
+
+    #[test]
+    fn the_percentile_interval_cuts_as_many_values_from_each_end() {
+        // 1000 values 0..999 shuffled: v[25] and v[974].
+        let mut values: Vec<f64> = (0..1000).map(|k| ((k * 379) % 1000) as f64).collect();
+        values.reverse();
+        assert_eq!(percentile_95(values), Some((25.0, 974.0)));
+        assert_eq!(percentile_95(vec![3.0, 1.0, 2.0]), Some((1.0, 3.0)));
+        assert_eq!(
+            percentile_95((0..80).map(f64::from).collect()),
+            Some((2.0, 77.0))
+        );
+        assert_eq!(percentile_95(Vec::new()), None);
+    }
+
+    #[test]
+    fn identical_pairs_collapse_the_interval_to_the_point_estimate() {
+        let (truth, pred) = synthetic_pair(7, 300, 0.2);
+        let pairs = vec![confusion(&truth, &pred); 12];
+        let point = total(&pairs).miou().unwrap();
+        assert_eq!(Bootstrap::default().miou_ci95(&pairs), Some((point, point)));
+    }
+
+    #[test]
+    fn varied_pairs_give_an_interval_around_the_estimate_with_width() {
+        let pairs: Vec<Confusion> = varied_pairs()
+            .iter()
+            .map(|(t, p)| confusion(t, p))
+            .collect();
+        let point = total(&pairs).miou().unwrap();
+        let (lo, hi) = Bootstrap::default().miou_ci95(&pairs).unwrap();
+        assert!(lo < point && point < hi, "{lo} {point} {hi}");
+        // Per-pair accuracy runs from 95 % to 55 %: the mIoU of a resample moves by points,
+        // but not by tens of them.
+        assert!(hi - lo > 0.01 && hi - lo < 0.2, "{lo} {hi}");
+    }
+
+    #[test]
+    fn a_model_against_itself_differs_by_exactly_zero() {
+        let pairs: Vec<Confusion> = varied_pairs()
+            .iter()
+            .map(|(t, p)| confusion(t, p))
+            .collect();
+        let bootstrap = Bootstrap::default();
+        assert_eq!(
+            bootstrap.miou_difference_ci95(&pairs, &pairs),
+            Some((0.0, 0.0))
+        );
+        // Unpaired, the same figures would spread: the pairing is what cancels them.
+        let (lo, hi) = bootstrap.miou_ci95(&pairs).unwrap();
+        assert!(hi > lo);
+    }
+
+    #[test]
+    fn a_model_better_on_every_pair_differs_by_more_than_zero_throughout() {
+        let pairs = varied_pairs();
+        let reference: Vec<Confusion> = pairs.iter().map(|(t, p)| confusion(t, p)).collect();
+        // The same predictions with every other wrong pixel put right: on any set of pairs a
+        // class gains true positives over the same union and none loses.
+        let better: Vec<Confusion> = pairs
+            .iter()
+            .map(|(truth, pred)| {
+                let mut fixed = pred.clone();
+                let wrong = (0..truth.len()).filter(|&k| truth[k] != pred[k]);
+                for k in wrong.step_by(2) {
+                    fixed[k] = truth[k];
+                }
+                confusion(truth, &fixed)
+            })
+            .collect();
+        let bootstrap = Bootstrap::default();
+        let (lo, hi) = bootstrap.miou_difference_ci95(&better, &reference).unwrap();
+        let delta = total(&better).miou().unwrap() - total(&reference).miou().unwrap();
+        assert!(0.0 < lo && lo <= delta && delta <= hi, "{lo} {delta} {hi}");
+        // Paired, what the two share cancels: the difference varies less than either mIoU.
+        let (b_lo, b_hi) = bootstrap.miou_ci95(&reference).unwrap();
+        assert!(hi - lo < b_hi - b_lo, "{lo} {hi} against {b_lo} {b_hi}");
+        // The other way round, entirely below zero.
+        let (lo2, hi2) = bootstrap.miou_difference_ci95(&reference, &better).unwrap();
+        assert!(hi2 < 0.0);
+        assert!((lo2 + hi).abs() < 1e-12 && (hi2 + lo).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_interval() {
+        let pairs: Vec<Confusion> = varied_pairs()
+            .iter()
+            .map(|(t, p)| confusion(t, p))
+            .collect();
+        let a = Bootstrap::new(500, 42).miou_ci95(&pairs);
+        assert_eq!(a, Bootstrap::new(500, 42).miou_ci95(&pairs));
+        assert_eq!(
+            Bootstrap::new(500, 42).indices(30).collect::<Vec<_>>(),
+            Bootstrap::new(500, 42).indices(30).collect::<Vec<_>>()
+        );
+        assert_ne!(
+            Bootstrap::new(500, 42).indices(30).collect::<Vec<_>>(),
+            Bootstrap::new(500, 43).indices(30).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn no_pixels_or_no_resamples_give_no_interval() {
+        let empty = vec![Confusion::default(); 5];
+        assert_eq!(Bootstrap::default().miou_ci95(&empty), None);
+        assert_eq!(Bootstrap::default().miou_ci95(&[]), None);
+        assert_eq!(
+            Bootstrap::default().miou_difference_ci95(&empty, &empty),
+            None
+        );
+        let (truth, pred) = synthetic_pair(3, 100, 0.1);
+        let one = [confusion(&truth, &pred)];
+        assert_eq!(Bootstrap::new(0, 1).miou_ci95(&one), None);
+        // A split where only some pairs have pixels (a 120-OL region that most pairs lack):
+        // the resamples that drew none of them are left out, the others give the interval.
+        let mut sparse = vec![Confusion::default(); 4];
+        sparse[2] = one[0].clone();
+        let point = one[0].miou().unwrap();
+        assert_eq!(
+            Bootstrap::default().miou_ci95(&sparse),
+            Some((point, point))
+        );
     }
 
     #[test]

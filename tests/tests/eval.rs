@@ -224,18 +224,68 @@ fn eval_of_several_models_sets_them_side_by_side() {
         );
         assert!((a - b).abs() < 1e-3, "{camera}: {a} vs {b}");
     }
-    // The summary row of the second model: its CAM-60 mIoU and its difference to the first.
-    let miou60 = |m: &serde_json::Value| 100.0 * m["cameras"]["60"]["miou"].as_f64().unwrap();
+    // The summary row of the second model: per camera its mIoU and its difference to the
+    // first, each with the 95 % bootstrap interval of the JSON in brackets.
     let row = md
         .lines()
         .find(|l| l.starts_with("| loosely_bottleneck | loosely | none |"))
         .unwrap_or_else(|| panic!("no summary row for the loosely model in\n{md}"));
     let cells: Vec<&str> = row.split('|').map(str::trim).collect();
-    assert_eq!(cells[5], format!("{:.1}", miou60(second)), "{row}");
-    let delta: f64 = cells[6].parse().unwrap();
+    // "52.6 [50.1, 55.0]" → (52.6, (50.1, 55.0)).
+    let split = |cell: &str| -> (f64, (f64, f64)) {
+        let (value, interval) = cell
+            .split_once(" [")
+            .unwrap_or_else(|| panic!("no interval in {cell:?} of {row}"));
+        let (lo, hi) = interval.trim_end_matches(']').split_once(", ").unwrap();
+        let parse = |v: &str| v.parse::<f64>().unwrap();
+        (parse(value), (parse(lo), parse(hi)))
+    };
+    let pct = |v: &serde_json::Value| 100.0 * v.as_f64().unwrap();
+    for (k, camera) in ["60", "120", "120-OL"].into_iter().enumerate() {
+        let (miou, interval) = split(cells[5 + 2 * k]);
+        let theirs = &second["cameras"][camera];
+        assert_eq!(
+            format!("{miou:.1}"),
+            format!("{:.1}", pct(&theirs["miou"])),
+            "{row}"
+        );
+        // What the row prints of a JSON fraction: percent to one decimal.
+        let rounded = |v: &serde_json::Value| format!("{:.1}", pct(v)).parse::<f64>().unwrap();
+        let ci = &theirs["miou_ci95"];
+        assert_eq!(
+            interval,
+            (rounded(&ci[0]), rounded(&ci[1])),
+            "{camera}: {row}"
+        );
+        assert!(interval.0 <= interval.1, "{row}");
+        let (delta, interval) = split(cells[6 + 2 * k]);
+        let expected = pct(&theirs["miou"]) - pct(&first["cameras"][camera]["miou"]);
+        assert!((delta - expected).abs() < 0.051, "{camera}: {row}");
+        let theirs = &second["delta_vs_first"][camera];
+        assert!((pct(&theirs["delta"]) - expected).abs() < 1e-9);
+        let ci = &theirs["ci95"];
+        assert_eq!(
+            interval,
+            (rounded(&ci[0]), rounded(&ci[1])),
+            "{camera}: {row}"
+        );
+        // The reference against itself: exactly 0.
+        assert_eq!(
+            first["delta_vs_first"][camera]["ci95"],
+            serde_json::json!([0.0, 0.0])
+        );
+    }
+    // The reference's own row has its mIoU intervals but no interval on its Δ of 0.
+    let reference = md
+        .lines()
+        .find(|l| l.starts_with("| baseline | baseline | none |"))
+        .unwrap_or_else(|| panic!("no summary row for the baseline in\n{md}"));
+    let cells: Vec<&str> = reference.split('|').map(str::trim).collect();
+    assert!(cells[5].contains(" ["), "{reference}");
+    assert_eq!([cells[6], cells[8], cells[10]], ["+0.0"; 3], "{reference}");
     assert!(
-        (delta - (miou60(second) - miou60(first))).abs() < 0.051,
-        "{row}"
+        md.contains("95 % bootstrap interval over the 2 pairs (1000 resamples"),
+        "{md}"
     );
     assert!(md.contains("## 2 models, `baseline` the reference"), "{md}");
     let _ = std::fs::remove_dir_all(&dir);

@@ -27,6 +27,12 @@
 //! - With several `--weights`, each model's tables and then all of them side by side, the first
 //!   one the reference of the differences: Table II per class and camera, a summary row per model
 //!   (mode, flow, FFM types: Tables II and VI) and the flow networks' errors (Table III).
+//! - Beside each camera's mIoU in Table II and the summary, and beside each difference to the
+//!   first model, a 95 % bootstrap interval over the pairs of the split (`--bootstrap N`
+//!   resamples, default 1000; [`Bootstrap`]): `52.6 [50.1, 55.0]`, `+4.1 [+2.9, +5.3]`. The
+//!   differences' intervals are paired (both models on the same resampled pairs). They measure
+//!   how much a figure depends on which pairs are in the split, not how it varies over training
+//!   runs.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -38,7 +44,8 @@ use semshare_service::engine::tensor::Shape;
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{Isa, Rgb8Image};
 use semshare_service::eval::{
-    Confusion, EndPointError, UNKNOWN_FLOW, UnsupervisedLoss, class_names, one_hot, warp_labels,
+    Bootstrap, Confusion, EndPointError, UNKNOWN_FLOW, UnsupervisedLoss, class_names, one_hot,
+    warp_labels,
 };
 use semshare_service::flo::read_flo;
 use semshare_service::image::{RgbImage, read_gray_png, read_rgb_png};
@@ -74,6 +81,11 @@ pub struct EvalArgs {
     /// Also write the markdown table to this file.
     #[arg(long)]
     markdown: Option<PathBuf>,
+    /// Resamples of the pairs for the 95 % bootstrap intervals beside each mIoU and each
+    /// difference to the first model (0: no intervals).
+    #[arg(long, default_value_t = Bootstrap::RESAMPLES as u32,
+          value_parser = clap::value_parser!(u32).range(0..=100_000))]
+    bootstrap: u32,
 }
 
 /// The unsupervised losses of stage I, of the model's flow (models with a flow network) and of
@@ -280,6 +292,67 @@ fn fmt_pct(v: Option<f64>) -> String {
     v.map_or_else(|| "—".into(), |v| format!("{:.1}", 100.0 * v))
 }
 
+/// An mIoU in percent with its 95 % interval in brackets, `52.6 [50.1, 55.0]` (the interval
+/// left out where there is none).
+fn fmt_miou(v: Option<f64>, ci95: Option<(f64, f64)>) -> String {
+    match (v, ci95) {
+        (Some(_), Some((lo, hi))) => {
+            format!("{} [{:.1}, {:.1}]", fmt_pct(v), 100.0 * lo, 100.0 * hi)
+        }
+        _ => fmt_pct(v),
+    }
+}
+
+/// A difference of mIoU in points with its 95 % interval, `+4.1 [+2.9, +5.3]`.
+fn fmt_delta(delta: Option<f64>, ci95: Option<(f64, f64)>) -> String {
+    match (delta, ci95) {
+        (None, _) => "—".into(),
+        (Some(d), None) => format!("{:+.1}", 100.0 * d),
+        (Some(d), Some((lo, hi))) => {
+            format!("{:+.1} [{:+.1}, {:+.1}]", 100.0 * d, 100.0 * lo, 100.0 * hi)
+        }
+    }
+}
+
+/// The bootstrap intervals of every model: each camera's mIoU and, with several models, its
+/// paired difference to the first model's (the first one's to itself: `[0, 0]`).
+fn set_intervals(results: &mut [ModelEval], bootstrap: &Bootstrap) {
+    for r in results.iter_mut() {
+        r.miou_ci95 = std::array::from_fn(|c| bootstrap.miou_ci95(&r.per_pair[c]));
+    }
+    if results.len() < 2 {
+        return;
+    }
+    let deltas: Vec<[Option<(f64, f64)>; 3]> = results
+        .iter()
+        .map(|r| {
+            std::array::from_fn(|c| {
+                bootstrap.miou_difference_ci95(&r.per_pair[c], &results[0].per_pair[c])
+            })
+        })
+        .collect();
+    for (r, delta) in results.iter_mut().zip(deltas) {
+        r.delta_ci95 = delta;
+    }
+}
+
+/// What the brackets are, written once under the tables that have them (empty without
+/// intervals).
+fn bootstrap_note(bootstrap: &Bootstrap, pairs: usize, compared: bool) -> String {
+    if bootstrap.resamples() == 0 {
+        return String::new();
+    }
+    format!(
+        "Brackets: 95 % bootstrap interval over the {pairs} pairs ({} resamples of the pairs with replacement, percentile method): how much a figure depends on which pairs are in the split, not its spread over training runs.{}\n",
+        bootstrap.resamples(),
+        if compared {
+            " Δ intervals paired (both models on the same resampled pairs)."
+        } else {
+            ""
+        }
+    )
+}
+
 /// Parameters of a weights file: every tensor but batch-norm statistics.
 fn parameters(file: &WeightFile) -> u64 {
     file.keys()
@@ -307,6 +380,13 @@ struct ModelEval {
     pairs: usize,
     /// CAM-60, CAM-120, 120-OL.
     cameras: [Confusion; 3],
+    /// The same per pair (in the order of the split), for the bootstrap: `cameras` is their sum.
+    per_pair: [Vec<Confusion>; 3],
+    /// The 95 % bootstrap interval of each camera's mIoU (`None`: no mIoU, or `--bootstrap 0`).
+    miou_ci95: [Option<(f64, f64)>; 3],
+    /// The paired 95 % bootstrap interval of each camera's mIoU minus the first model's (set
+    /// when several models are compared).
+    delta_ci95: [Option<(f64, f64)>; 3],
     epe: EndPointError,
     ablation: WarpAblation,
     unsupervised: UnsupervisedRows,
@@ -326,6 +406,11 @@ impl ModelEval {
 
     fn miou(&self, camera: usize) -> Option<f64> {
         self.cameras[camera].miou()
+    }
+
+    /// This model's mIoU minus `first`'s on `camera`.
+    fn delta(&self, first: &ModelEval, camera: usize) -> Option<f64> {
+        Some(self.miou(camera)? - first.miou(camera)?)
     }
 
     fn fps(&self) -> f64 {
@@ -358,12 +443,16 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         }
         results.push(evaluate(weights, &args.data, &stems, &rig, isa, &pool)?);
     }
+    let bootstrap = Bootstrap::new(args.bootstrap as usize, Bootstrap::SEED);
+    set_intervals(&mut results, &bootstrap);
+    let note = bootstrap_note(&bootstrap, stems.len(), results.len() > 1);
     let mut md = String::new();
     for r in &results {
-        md.push_str(&markdown(r, &args.data, args.threads));
+        let note = (results.len() == 1).then_some(note.as_str());
+        md.push_str(&markdown(r, &args.data, args.threads, note));
     }
     if results.len() > 1 {
-        md.push_str(&comparison(&results));
+        md.push_str(&comparison(&results, &note));
     }
     print!("{md}");
     if let Some(path) = &args.markdown {
@@ -371,10 +460,17 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     }
     if let Some(path) = &args.json {
         let json = match &results[..] {
-            [one] => json(one),
+            [one] => json(one, &bootstrap),
             many => serde_json::json!({
                 "pairs": stems.len(),
-                "models": many.iter().map(json).collect::<Vec<_>>(),
+                "models": many
+                    .iter()
+                    .map(|r| {
+                        let mut model = json(r, &bootstrap);
+                        model["delta_vs_first"] = delta_json(r, &many[0]);
+                        model
+                    })
+                    .collect::<Vec<_>>(),
             }),
         };
         let text = serde_json::to_string_pretty(&json).expect("a JSON value serialises");
@@ -426,6 +522,8 @@ fn evaluate(
         Confusion::default(),
         Confusion::default(),
     ];
+    let mut per_pair: [Vec<Confusion>; 3] =
+        std::array::from_fn(|_| Vec::with_capacity(stems.len()));
     let mut epe = EndPointError::default();
     let mut ablation = WarpAblation {
         model_flow: with_flow.then(Confusion::default),
@@ -483,10 +581,19 @@ fn evaluate(
             Ok(())
         })?;
         times_ms.push(start.elapsed().as_secs_f64() * 1e3);
-        conf[0].add(&sample.labels60, &pred60, None);
-        conf[1].add(&sample.labels120, &pred120, None);
+        let mut pair = [
+            Confusion::default(),
+            Confusion::default(),
+            Confusion::default(),
+        ];
+        pair[0].add(&sample.labels60, &pred60, None);
+        pair[1].add(&sample.labels120, &pred120, None);
         if let Some(overlap) = &sample.overlap120 {
-            conf[2].add(&sample.labels120, &pred120, Some(overlap));
+            pair[2].add(&sample.labels120, &pred120, Some(overlap));
+        }
+        for ((total, pairs), pair) in conf.iter_mut().zip(&mut per_pair).zip(pair) {
+            *total += &pair;
+            pairs.push(pair);
         }
         if let (Some(exact), EvalWorkspace::Dual(dw)) = (&sample.flow, &*ws)
             && let Some(field) = dw.flow()
@@ -608,6 +715,9 @@ fn evaluate(
         params,
         pairs: stems.len(),
         cameras: conf,
+        per_pair,
+        miou_ci95: [None; 3],
+        delta_ci95: [None; 3],
         epe,
         ablation,
         unsupervised,
@@ -633,7 +743,7 @@ fn table_ii(results: &[ModelEval], named: bool) -> String {
     md.push_str(&"---:|".repeat(CLASSES.len() + 4));
     md.push('\n');
     for r in results {
-        for (name, c) in CAMERAS.iter().zip(&r.cameras) {
+        for (camera, (name, c)) in CAMERAS.iter().zip(&r.cameras).enumerate() {
             if c.pixels() == 0 {
                 continue;
             }
@@ -646,7 +756,7 @@ fn table_ii(results: &[ModelEval], named: bool) -> String {
             }
             md.push_str(&format!(
                 " {} | {} | {:.2}M | {:.1} |\n",
-                fmt_pct(c.miou()),
+                fmt_miou(c.miou(), r.miou_ci95[camera]),
                 fmt_pct(c.pixel_accuracy()),
                 r.params as f64 / 1e6,
                 r.fps()
@@ -656,8 +766,9 @@ fn table_ii(results: &[ModelEval], named: bool) -> String {
     md
 }
 
-/// One model's tables: Table II's rows (per camera), the flow error, the warping ablation.
-fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
+/// One model's tables: Table II's rows (per camera), the flow error, the warping ablation;
+/// `note` (what the brackets are) under Table II.
+fn markdown(r: &ModelEval, data: &Path, threads: u16, note: Option<&str>) -> String {
     let mut md = String::new();
     md.push_str(&format!(
         "`{}`: {}; {} pairs of `{}`\n\n",
@@ -667,6 +778,9 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
         data.display()
     ));
     md.push_str(&table_ii(std::slice::from_ref(r), false));
+    if let Some(note) = note.filter(|note| !note.is_empty()) {
+        md.push_str(&format!("\n{note}"));
+    }
     md.push_str(&format!(
         "\nPair time: median {:.1} ms on {threads} engine thread(s), all stages in sequence.\n",
         r.median_ms
@@ -730,8 +844,9 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16) -> String {
 
 /// Several models side by side, the first one the reference: the paper's Table II (per class,
 /// camera by camera), a summary with the differences to the first model (Tables II and VI: the
-/// modes and the FFM types) and the flow error of the models with a flow network (Table III).
-fn comparison(results: &[ModelEval]) -> String {
+/// modes and the FFM types; `note`, what the brackets are, under it) and the flow error of the
+/// models with a flow network (Table III).
+fn comparison(results: &[ModelEval], note: &str) -> String {
     let first = &results[0];
     let mut md = format!(
         "## {} models, `{}` the reference\n\n",
@@ -739,28 +854,35 @@ fn comparison(results: &[ModelEval]) -> String {
         first.name()
     );
     md.push_str(&table_ii(results, true));
-    let delta = |r: &ModelEval, camera: usize| match (r.miou(camera), first.miou(camera)) {
-        (Some(a), Some(b)) => format!("{:+.1}", 100.0 * (a - b)),
-        _ => "—".into(),
-    };
     md.push_str(&format!(
-        "\n| model | mode | flow | FFM 60 / 120 | CAM-60 mIoU | Δ vs `{0}` | 120-OL mIoU | Δ vs `{0}` | params | FPS |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|\n",
+        "\n| model | mode | flow | FFM 60 / 120 | CAM-60 mIoU | Δ vs `{0}` | CAM-120 mIoU | Δ vs `{0}` | 120-OL mIoU | Δ vs `{0}` | params | FPS |\n|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         first.name()
     ));
-    for r in results {
+    for (k, r) in results.iter().enumerate() {
         md.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {:.2}M | {:.1} |\n",
+            "| {} | {} | {} | {} |",
             r.name(),
             r.mode,
             r.flow,
             r.ffm.as_deref().unwrap_or("—"),
-            fmt_pct(r.miou(0)),
-            delta(r, 0),
-            fmt_pct(r.miou(2)),
-            delta(r, 2),
+        ));
+        for camera in 0..CAMERAS.len() {
+            // The reference's difference to itself is 0 by definition: no interval.
+            let delta_ci95 = if k == 0 { None } else { r.delta_ci95[camera] };
+            md.push_str(&format!(
+                " {} | {} |",
+                fmt_miou(r.miou(camera), r.miou_ci95[camera]),
+                fmt_delta(r.delta(first, camera), delta_ci95),
+            ));
+        }
+        md.push_str(&format!(
+            " {:.2}M | {:.1} |\n",
             r.params as f64 / 1e6,
             r.fps()
         ));
+    }
+    if !note.is_empty() {
+        md.push_str(&format!("\n{note}"));
     }
     let flows: Vec<&ModelEval> = results.iter().filter(|r| r.epe.pixels() > 0).collect();
     if !flows.is_empty() {
@@ -792,12 +914,39 @@ fn comparison(results: &[ModelEval]) -> String {
     md
 }
 
+/// An interval as a JSON pair `[lo, hi]` (`null` without one).
+fn ci95_json(ci95: Option<(f64, f64)>) -> serde_json::Value {
+    serde_json::json!(ci95.map(|(lo, hi)| [lo, hi]))
+}
+
+/// `r`'s mIoU minus `first`'s per camera, with its paired 95 % interval:
+/// `{camera: {delta, ci95}}`.
+fn delta_json(r: &ModelEval, first: &ModelEval) -> serde_json::Value {
+    let cameras: serde_json::Map<String, serde_json::Value> = CAMERAS
+        .iter()
+        .enumerate()
+        .map(|(c, name)| {
+            let delta = serde_json::json!({
+                "delta": r.delta(first, c),
+                "ci95": ci95_json(r.delta_ci95[c]),
+            });
+            ((*name).to_owned(), delta)
+        })
+        .collect();
+    serde_json::Value::Object(cameras)
+}
+
 /// One model's figures as a JSON object.
-fn json(r: &ModelEval) -> serde_json::Value {
+fn json(r: &ModelEval, bootstrap: &Bootstrap) -> serde_json::Value {
     let cameras: serde_json::Map<String, serde_json::Value> = CAMERAS
         .iter()
         .zip(&r.cameras)
-        .map(|(name, c)| ((*name).to_owned(), iou_json(c)))
+        .zip(r.miou_ci95)
+        .map(|((name, c), ci95)| {
+            let mut camera = iou_json(c);
+            camera["miou_ci95"] = ci95_json(ci95);
+            ((*name).to_owned(), camera)
+        })
         .collect();
     let (model_epe, stage_one_epe) = r.epe.means().unzip();
     let ablation = &r.ablation;
@@ -822,6 +971,7 @@ fn json(r: &ModelEval) -> serde_json::Value {
         "flow": r.flow,
         "ffm": r.ffm,
         "pairs": r.pairs,
+        "bootstrap": {"resamples": bootstrap.resamples(), "seed": bootstrap.seed()},
         "classes": class_names(),
         "cameras": cameras,
         "params": r.params,
@@ -842,6 +992,34 @@ fn json(r: &ModelEval) -> serde_json::Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_miou_and_a_difference_carry_their_interval_in_brackets() {
+        assert_eq!(
+            fmt_miou(Some(0.526), Some((0.501, 0.55))),
+            "52.6 [50.1, 55.0]"
+        );
+        assert_eq!(fmt_miou(Some(0.526), None), "52.6");
+        assert_eq!(fmt_miou(None, Some((0.1, 0.2))), "—");
+        assert_eq!(
+            fmt_delta(Some(0.041), Some((0.029, 0.053))),
+            "+4.1 [+2.9, +5.3]"
+        );
+        assert_eq!(
+            fmt_delta(Some(-0.021), Some((-0.04, 0.003))),
+            "-2.1 [-4.0, +0.3]"
+        );
+        assert_eq!(fmt_delta(Some(0.0), None), "+0.0");
+        assert_eq!(fmt_delta(None, Some((0.0, 0.0))), "—");
+        let note = bootstrap_note(&Bootstrap::default(), 30, true);
+        assert!(
+            note.contains("95 % bootstrap interval over the 30 pairs (1000 resamples")
+                && note.contains("Δ intervals paired"),
+            "{note}"
+        );
+        assert!(!bootstrap_note(&Bootstrap::default(), 30, false).contains("Δ"));
+        assert_eq!(bootstrap_note(&Bootstrap::new(0, 1), 30, true), "");
+    }
 
     #[test]
     fn an_unknown_exact_flow_warps_like_the_homography_and_a_known_one_moves_labels() {
