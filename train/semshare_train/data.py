@@ -12,7 +12,12 @@ are resampled at the nearest source pixel centre (labels and the 1e10 marker sta
 
 Augmentation: colour jitter always (the two cameras get independent jitter in `SegDataset`, the
 same jitter in `PairDataset` so the photometric flow loss still compares like with like);
-horizontal flips only in `SegDataset`. Flipping a pair would mirror the rig (CAM-60 would sit to
+horizontal flips only in `SegDataset`. `SegDataset` can also train on crops (`crop`): a window of
+the full image at a random scale (`scales`: 1.0 = the export's pixels, 0.5 = the image halved),
+centred with probability `rare_crop` on a random pixel of a rare class the image holds (person,
+barrier, cycle; each present class equally likely), so that the network sees the daemon's object
+sizes at a training cost of its crop size and sees the small classes far more often than their
+share of the pixels. Flipping a pair would mirror the rig (CAM-60 would sit to
 CAM-120's left, the Euler angles and principal points would mirror), so the pair no longer
 matches the one rig `H` the daemon uses; pairs are never flipped.
 """
@@ -32,6 +37,7 @@ from torch.utils.data import Dataset
 from .fixtures import IMAGENET_MEAN, IMAGENET_STD
 
 CLASSES = ("background", "road", "person", "car", "barrier", "cycle")
+RARE_CLASSES = (2, 4, 5)  # person, barrier, cycle: under 3 % of the pixels together
 IGNORE_INDEX = 255
 UNKNOWN_FLOW = 1e9  # Middlebury: a component above 1e9 is unknown (the export writes 1e10)
 FLO_MAGIC = 202021.25
@@ -100,6 +106,45 @@ def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (rgb.shape[1], rgb.shape[0]) == size:
         return rgb
     return np.array(Image.fromarray(rgb).resize(size, Image.BILINEAR))
+
+
+def crop_box(lab: np.ndarray, crop: tuple[int, int], scale: float, rng: np.random.Generator,
+             rare_crop: float) -> tuple[float, float, float, float]:
+    """The source window (x0, y0, x1, y1) in pixel-edge coordinates of `lab` (H, W) that becomes a
+    `crop` (w, h) image at `scale` (crop pixels per source pixel). A scale too small for the image
+    to fill the crop is raised until it does. With probability `rare_crop`, and if the image holds
+    one, the window is centred (as far as the image allows) on a random pixel of a random rare
+    class present; otherwise it is placed uniformly."""
+    h, w = lab.shape[:2]
+    scale = max(scale, crop[0] / w, crop[1] / h)
+    rw, rh = crop[0] / scale, crop[1] / scale
+    centre = None
+    if rare_crop > 0 and rng.random() < rare_crop:
+        present = [c for c in RARE_CLASSES if (lab == c).any()]
+        if present:
+            ys, xs = np.nonzero(lab == present[rng.integers(len(present))])
+            k = rng.integers(len(ys))
+            centre = (xs[k] + 0.5, ys[k] + 0.5)
+    if centre is None:
+        x0, y0 = rng.uniform(0, w - rw), rng.uniform(0, h - rh)
+    else:
+        x0 = min(max(centre[0] - rw / 2, 0.0), w - rw)
+        y0 = min(max(centre[1] - rh / 2, 0.0), h - rh)
+    return x0, y0, x0 + rw, y0 + rh
+
+
+def crop_nearest(a: np.ndarray, box: tuple[float, float, float, float], size: tuple[int, int]) -> np.ndarray:
+    """The window `box` (pixel edges) of an (H, W, ...) array resampled to size (w, h) at the
+    nearest source pixel centre."""
+    x0, y0, x1, y1 = box
+    xs = np.clip(np.floor(x0 + (np.arange(size[0]) + 0.5) * (x1 - x0) / size[0]), 0, a.shape[1] - 1).astype(np.int64)
+    ys = np.clip(np.floor(y0 + (np.arange(size[1]) + 0.5) * (y1 - y0) / size[1]), 0, a.shape[0] - 1).astype(np.int64)
+    return a[ys][:, xs]
+
+
+def crop_rgb(rgb: np.ndarray, box: tuple[float, float, float, float], size: tuple[int, int]) -> np.ndarray:
+    """The window `box` of an RGB image, bilinear (antialiased when it shrinks), to size (w, h)."""
+    return np.array(Image.fromarray(rgb).resize(size, Image.BILINEAR, box=box))
 
 
 def colour_jitter(rgbs: list[np.ndarray], rng: np.random.Generator, strength: float) -> list[np.ndarray]:
@@ -180,13 +225,23 @@ class SegDataset(Dataset):
 
     def __init__(self, export: SimExport, part: str, val_fraction: float = 0.1,
                  size: tuple[int, int] | None = None, augment: bool = False, jitter: float = 0.2,
-                 seed: int = 0) -> None:
+                 seed: int = 0, crop: tuple[int, int] | None = None,
+                 scales: tuple[float, float] = (1.0, 1.0), rare_crop: float = 0.0) -> None:
+        if crop is not None and size is not None:
+            raise ValueError("SegDataset: a crop is cut from the export's full image; give crop or size, not both")
+        if not 0 < scales[0] <= scales[1]:
+            raise ValueError(f"SegDataset: scales {scales}: need 0 < min <= max")
+        if not 0 <= rare_crop <= 1:
+            raise ValueError(f"SegDataset: rare_crop {rare_crop}: a probability in [0, 1]")
         self.export = export
         self.items = [(s.stem, cam) for s in export.split(part, val_fraction) for cam in ("120", "60")]
         self.size = size
         self.augment = augment
         self.jitter = jitter
         self.seed = seed
+        self.crop = crop
+        self.scales = scales
+        self.rare_crop = rare_crop
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -196,10 +251,14 @@ class SegDataset(Dataset):
         stem, cam = self.items[index]
         rgb = read_png(self.export.path(stem, f"{cam}.png"))[..., :3]
         lab = read_png(self.export.path(stem, f"{cam}_labels.png"))
-        size = self.size or (rgb.shape[1], rgb.shape[0])
-        rgb, lab = resize_rgb(rgb, size), resize_nearest(lab, size)
+        rng = np.random.default_rng((self.seed, self.epoch, index))
+        if self.crop is not None:
+            box = crop_box(lab, self.crop, rng.uniform(*self.scales), rng, self.rare_crop)
+            rgb, lab = crop_rgb(rgb, box, self.crop), crop_nearest(lab, box, self.crop)
+        else:
+            size = self.size or (rgb.shape[1], rgb.shape[0])
+            rgb, lab = resize_rgb(rgb, size), resize_nearest(lab, size)
         if self.augment:
-            rng = np.random.default_rng((self.seed, self.epoch, index))
             if rng.random() < 0.5:
                 rgb, lab = rgb[:, ::-1], lab[:, ::-1]
             rgb = colour_jitter([rgb], rng, self.jitter)[0]

@@ -64,13 +64,19 @@ STAGE_DEFAULTS = {  # paper: seg lr 0.015 (batch 16), FFM lr 0.001 (batch 4), fi
     "tight": {"lr": 0.0005, "batch": 4, "epochs": 10},  # paper: as the loosely PWC-Net
 }
 ADAM_STAGES = ("flow", "tight")  # Adam, the learning rate halved at 1/3, 2/3, 5/6
-FLOW_ONLY = ("pwc", "flow_loss", "flow_data", "crop")
-RESUMABLE_CHANGES = ("bn_recal", "val_limit", "ckpt_every")  # options a resumed run may change
-COMPAT_DEFAULTS = {  # what configs written before `tight` and `--flow-run` meant
+FLOW_ONLY = ("pwc", "flow_loss", "flow_data")
+SEG_ONLY = ("scales", "rare_crop", "init_weights")  # the crop itself (--crop) is seg's or flow's
+RESUMABLE_CHANGES = ("bn_recal", "val_limit", "val_every", "ckpt_every")  # options a resumed run may change
+COMPAT_DEFAULTS = {  # what configs written before `tight`, `--flow-run` and the crops meant
     ("ffm", "mode"): "loosely", ("finetune", "mode"): "loosely",
     ("ffm", "flow_scale"): 0.4, ("finetune", "flow_scale"): 0.4,
     **{(stage, "class_weights"): "none" for stage in ("seg", "ffm", "finetune")},
+    **{(stage, "ohem"): 0.0 for stage in ("seg", "ffm", "finetune")},
+    ("seg", "rare_crop"): 0.0,
+    **{(stage, "amp"): False for stage in STAGE_DEFAULTS},
 }
+OHEM_MIN_KEPT = 4096  # OHEM keeps at least this many pixels of a batch (all of them if fewer)
+PROBE_STEPS = 12  # --minutes: the steps timed (after the first two) to size the run
 
 
 # --------------------------------------------------------------------------- metrics
@@ -312,11 +318,20 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
         return model.to(device), train_set, val_sets
     if args.stage == "seg":
         model = build_model().train()
+        if args.init and args.init_weights:
+            raise SystemExit("seg: --init (a run) or --init-weights (a safetensors file), not both")
         if args.init:
             sd, _ = load_init(Path(args.init))
             model.load_state_dict(sd, strict=True)
+        if args.init_weights:
+            model.load_state_dict(load_seg_weights(Path(args.init_weights)), strict=True)
+        crop = data.parse_size(args.crop)
+        if crop and size120:
+            raise SystemExit("seg: --crop cuts windows of the export's full images; give --crop or --size, not both")
+        scales = parse_scales(args.scales)
         train_set = data.SegDataset(export, "train", args.val_fraction, size120, augment=True,
-                                    jitter=args.jitter, seed=args.seed)
+                                    jitter=args.jitter, seed=args.seed, crop=crop, scales=scales,
+                                    rare_crop=args.rare_crop)
         val_set = data.SegDataset(export, "val", args.val_fraction, size120)
         return model.to(device), train_set, val_set
     if args.stage == "tight":
@@ -389,6 +404,31 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
     return model.to(device), train_set, val_set
 
 
+def load_seg_weights(path: Path) -> dict[str, Tensor]:
+    """The segmentation network of a safetensors file (`export --seg-out`: torchvision's names; or a
+    dual file, `export --dual-out`: its `seg.` tensors), as f32."""
+    from safetensors.torch import load_file
+    try:
+        sd = load_file(str(path))
+    except Exception as err:  # a missing file, or not safetensors
+        raise SystemExit(f"--init-weights {path}: {err}")
+    if any(k.startswith("seg.") for k in sd):
+        sd = {k[len("seg."):]: v for k, v in sd.items() if k.startswith("seg.")}
+    return {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+
+
+def parse_scales(text: str | None) -> tuple[float, float]:
+    if not text:
+        return (1.0, 1.0)
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise SystemExit(f"--scales {text!r}: expected MIN,MAX, e.g. 0.5,1.25")
+    if not 0 < lo <= hi:
+        raise SystemExit(f"--scales {text!r}: need 0 < MIN <= MAX")
+    return lo, hi
+
+
 def pwc_from_flow_run(run: Path) -> tuple[dict[str, Tensor], str]:
     """A flow run's PWC-Net for the loosely coupled dual model: (its state dict, its configuration
     name). The flow stage trains in ptlflow's convention (BGR input) and the dual model feeds the
@@ -440,16 +480,49 @@ def class_weights(export: data.SimExport, val_fraction: float, kind: str | None)
     never occurs at 1 / ln 1.02 ≈ 50; None for `none`."""
     if kind in (None, "none"):
         return None
+    if kind not in ("enet", "sqrt"):
+        raise SystemExit(f"--class-weights {kind!r}: none, enet or sqrt")
     counts = np.zeros(NUM_CLASSES, np.int64)
     for sample in export.split("train", val_fraction):
         for cam in ("120", "60"):
             lab = data.read_png(export.path(sample.stem, f"{cam}_labels.png"))
             counts += np.bincount(lab[lab != data.IGNORE_INDEX].ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES]
     freq = counts / max(counts.sum(), 1)
-    weights = 1.0 / np.log(1.02 + freq)
-    print("class weights (enet): " + ", ".join(f"{c} {w:.2f} ({f:.2%})" for c, w, f in zip(data.CLASSES, weights, freq)),
+    if kind == "enet":
+        weights = 1.0 / np.log(1.02 + freq)
+    else:
+        weights = sqrt_weights(freq)
+    print(f"class weights ({kind}): " + ", ".join(f"{c} {w:.2f} ({f:.2%})" for c, w, f in zip(data.CLASSES, weights, freq)),
           flush=True)
     return torch.tensor(weights, dtype=torch.float32)
+
+
+def sqrt_weights(freq: np.ndarray, cap: float = 5.0) -> np.ndarray:
+    """1 / sqrt(p_c), scaled so that the average weight of a pixel is 1 (sum_c p_c w_c = 1), then
+    clipped to [1 / cap, cap]: milder than ENet's (whose rare classes weigh ~20x the background,
+    which over-predicted them); a class that never occurs gets the cap."""
+    freq = np.asarray(freq, np.float64)
+    w = np.where(freq > 0, 1.0 / np.sqrt(np.maximum(freq, 1e-12)), 0.0)
+    norm = float((freq * w).sum())
+    w = np.where(freq > 0, w / max(norm, 1e-12), cap)
+    return np.clip(w, 1.0 / cap, cap)
+
+
+def segmentation_loss(logits: Tensor, target: Tensor, args) -> Tensor:
+    """Cross-entropy over the labelled pixels (class weights `--class-weights`); with `--ohem F`,
+    the mean over the hardest fraction F of them only (online hard example mining: the pixels the
+    network already gets right stop dominating the gradient; at least OHEM_MIN_KEPT pixels)."""
+    if logits.shape[-2:] != target.shape[-2:]:
+        logits = up(logits, target)
+    if not args.ohem:
+        return F.cross_entropy(logits, target, weight=args.ce_weights, ignore_index=data.IGNORE_INDEX)
+    per_pixel = F.cross_entropy(logits, target, weight=args.ce_weights, ignore_index=data.IGNORE_INDEX,
+                                reduction="none").flatten()
+    per_pixel = per_pixel[target.flatten() != data.IGNORE_INDEX]
+    if per_pixel.numel() == 0:
+        return logits.sum() * 0.0
+    keep = min(per_pixel.numel(), max(int(per_pixel.numel() * args.ohem), OHEM_MIN_KEPT))
+    return per_pixel.topk(keep, sorted=False).values.mean()
 
 
 def loss_for(model, maps, batch, args, phase: str) -> Tensor:
@@ -459,12 +532,10 @@ def loss_for(model, maps, batch, args, phase: str) -> Tensor:
         return tight_loss(tight_forward(model, maps, batch, frozen_seg=True, frozen_flow=False), batch)
     if args.stage == "seg":
         x, y = batch
-        return F.cross_entropy(model(x)["out"], y, weight=args.ce_weights, ignore_index=data.IGNORE_INDEX)
+        return segmentation_loss(model(x)["out"], y, args)
     out = dual_forward(model, maps, batch, frozen_seg=args.stage == "ffm", detach60=phase == "ffm120")
-    loss60 = F.cross_entropy(up(out["logits60"], batch["lab60"]), batch["lab60"], weight=args.ce_weights,
-                             ignore_index=data.IGNORE_INDEX)
-    loss120 = F.cross_entropy(up(out["logits120"], batch["lab120"]), batch["lab120"], weight=args.ce_weights,
-                              ignore_index=data.IGNORE_INDEX)
+    loss60 = segmentation_loss(out["logits60"], batch["lab60"], args)
+    loss120 = segmentation_loss(out["logits120"], batch["lab120"], args)
     if phase == "ffm60":
         return loss60
     if phase == "ffm120":
@@ -574,6 +645,39 @@ def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
     return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 100_003 + epoch)).tolist()
 
 
+class Probe:
+    """`--minutes`: times PROBE_STEPS training steps (the intervals between consecutive steps of one
+    epoch, after the first two steps of the run: not the validations, not a loader's start) and
+    then gives the number of steps that fit the budget at that rate."""
+
+    def __init__(self, minutes: float, device) -> None:
+        self.minutes = minutes
+        self.device = device
+        self.last: float | None = None
+        self.timed = 0
+        self.seconds = 0.0
+        self.steps_seen = 0
+
+    def epoch_start(self) -> None:
+        self.last = None
+
+    def step_done(self, step: int) -> int | None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        now = time.time()
+        self.steps_seen += 1
+        if self.last is not None and self.steps_seen > 2:
+            self.seconds += now - self.last
+            self.timed += 1
+        self.last = now
+        if self.timed < PROBE_STEPS:
+            return None
+        per_step = self.seconds / self.timed
+        fit = max(step + 1, int(self.minutes * 60 / per_step))
+        print(f"\n--minutes {self.minutes:g}: {per_step:.3f} s/step → {fit} steps", flush=True)
+        return fit
+
+
 def run(args) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -597,9 +701,10 @@ def run(args) -> int:
     else:
         optimizer = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
     step, history = 0, []
+    probed = not args.minutes  # --minutes: the step count is set after timing PROBE_STEPS steps
     if last.exists():
         ckpt = torch.load(last, map_location=device, weights_only=False)
-        keys = (set(ckpt["config"]) | set(config)) - {"steps", *RESUMABLE_CHANGES}
+        keys = (set(ckpt["config"]) | set(config)) - {"steps", "probed", *RESUMABLE_CHANGES}
         # a key an older version did not write is None (or, for `mode`, what it always was)
         old = {k: ckpt["config"].get(k, COMPAT_DEFAULTS.get((args.stage, k))) for k in keys}
         new = {k: config.get(k) for k in keys}
@@ -609,12 +714,18 @@ def run(args) -> int:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, history = ckpt["step"], ckpt["history"]
+        if args.minutes:  # the run's length was set by its probe, not by this command's options
+            steps = config["steps"] = ckpt["config"]["steps"]
+            probed = ckpt["config"].get("probed", False)
         print(f"resumed {last} at step {step}/{steps}", flush=True)
     else:
         (run_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     n_val = sum(len(v) for v in val_set.values()) if isinstance(val_set, dict) else len(val_set)
     print(f"stage {args.stage}: {len(train_set)} train / {n_val} val items, batch {args.batch}, "
-          f"{steps_per_epoch} steps/epoch, {steps} steps, device {device}, {args.threads} thread(s)", flush=True)
+          f"{steps_per_epoch} steps/epoch, {steps} steps{' (until the probe)' if not probed else ''}, "
+          f"device {device}{' (mixed precision)' if args.amp else ''}, {args.threads} thread(s)", flush=True)
+    scaler = torch.amp.GradScaler("cuda", enabled=args.amp)
+    probe = None if probed else Probe(args.minutes, device)
 
     def checkpoint(reason: str) -> None:
         save_checkpoint(last, {"config": config, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
@@ -627,6 +738,8 @@ def run(args) -> int:
     while step < steps:
         epoch, offset = divmod(step, steps_per_epoch)
         train_set.epoch = epoch
+        if probe is not None:
+            probe.epoch_start()
         order = epoch_order(len(train_set), args.seed, epoch)[offset * args.batch:steps_per_epoch * args.batch]
         loader = DataLoader(Subset(train_set, order), batch_size=args.batch, shuffle=False,
                             num_workers=args.workers, drop_last=True)
@@ -642,13 +755,18 @@ def run(args) -> int:
                 batch = [t.to(device) for t in batch]
             else:
                 batch = {k: v.to(device) for k, v in batch.items()}
-            loss = loss_for(model, maps, batch, args, phase)
+            with torch.autocast(device.type, dtype=torch.float16, enabled=args.amp):
+                loss = loss_for(model, maps, batch, args, phase)
             if not torch.isfinite(loss):
                 raise SystemExit(f"loss is {loss.item()} at step {step}")
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
             step += 1
+            if probe is not None and (fit := probe.step_done(step)) is not None:
+                steps = progress.total = config["steps"] = fit
+                config["probed"], probe = True, None
             progress.update(step, loss.item(), lr)
             if step % args.log_every == 0:
                 log_json(run_dir, {"step": step, "loss": loss.item(), "lr": lr, "phase": phase, "time": time.time()})
@@ -662,6 +780,9 @@ def run(args) -> int:
             if step >= steps or step % steps_per_epoch == 0:
                 break
         progress.newline()
+        if step < steps and (epoch + 1) % args.val_every:
+            checkpoint("periodic")  # validated (and the statistics recomputed) every --val-every epochs
+            continue
         recalibrate_bn(model, train_set, maps, args, device, epoch)
         reports = evaluate(model, maps, val_set, args, device)
         record = {"step": step, "epoch": step / steps_per_epoch, "val": reports}
@@ -708,13 +829,32 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--flow-loss", choices=("sup", "unsup", "semantic"), default="sup",
                    help="flow: multi-scale EPE, then (--init) the unsupervised, then the semantic loss")
     p.add_argument("--flow-data", default="sim,datasim", help="flow: sim (the export's pairs) and/or datasim")
-    p.add_argument("--crop", default="448x256", help="flow: training crop WxH (multiples of 64)")
-    p.add_argument("--class-weights", choices=("none", "enet"), default="none",
+    p.add_argument("--crop", help="flow: training crop WxH (multiples of 64; default 448x256); seg: train on "
+                                  "windows of the export's full images, resampled to WxH (see --scales, --rare-crop)")
+    p.add_argument("--scales", help="seg with --crop: crop pixels per export pixel, drawn uniformly from MIN,MAX "
+                                    "(e.g. 0.5,1.25 on a 960x604 export: from the whole image halved to the "
+                                    "daemon's object sizes and a little beyond; default 1,1)")
+    p.add_argument("--rare-crop", type=float, default=0.0,
+                   help="seg with --crop: probability that a crop is centred on a pixel of a rare class "
+                        "(person, barrier, cycle) present in the image")
+    p.add_argument("--class-weights", choices=("none", "enet", "sqrt"), default="none",
                    help="seg / ffm / finetune: cross-entropy class weights from the training labels' frequencies "
-                        "(enet: 1 / ln(1.02 + p)); the rare classes (barrier, cycle: under 1 %% of the pixels)")
+                        "(enet: 1 / ln(1.02 + p); sqrt: 1 / sqrt(p), normalised to a mean pixel weight of 1 and "
+                        "clipped to [0.2, 5]); the rare classes (barrier, cycle: under 1 %% of the pixels)")
+    p.add_argument("--ohem", type=float, default=0.0,
+                   help="seg / ffm / finetune: average the cross-entropy over the hardest fraction F of the "
+                        "labelled pixels of each batch only (0: all pixels)")
+    p.add_argument("--init-weights", help="seg: start from the segmentation network of a safetensors file "
+                                          "(export --seg-out, or a dual file's seg. tensors), e.g. a shipped model")
+    p.add_argument("--minutes", type=float,
+                   help="train for about this many minutes: the step count is set by timing the first steps "
+                        "(overrides --epochs / --steps; validation adds to it)")
+    p.add_argument("--no-amp", action="store_true", help="cuda: train in f32 (default: mixed precision, f16 autocast)")
     p.add_argument("--bn-recal", type=int, default=16,
                    help="seg / finetune: recompute the batch-norm statistics over this many training batches "
                         "before each validation and checkpoint at an epoch's end (0: off)")
+    p.add_argument("--val-every", type=int, default=1,
+                   help="validate (after the batch-norm recalibration) every N epochs and at the end")
     p.add_argument("--ckpt-every", type=int, default=50, help="checkpoint every N steps")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
@@ -723,6 +863,26 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     args = p.parse_args(argv)
     defaults = STAGE_DEFAULTS[args.stage]
+    if args.stage == "flow" and not args.crop:
+        args.crop = "448x256"
+    if args.stage not in ("seg", "flow") and args.crop:
+        p.error(f"--crop is for the seg and flow stages, not {args.stage}")
+    if args.stage != "seg" and any(getattr(args, key) for key in SEG_ONLY):
+        p.error("--scales, --rare-crop and --init-weights are for the seg stage")
+    if args.stage == "seg" and (args.scales or args.rare_crop) and not args.crop:
+        p.error("--scales and --rare-crop need --crop")
+    if not 0 <= args.rare_crop <= 1:
+        p.error(f"--rare-crop {args.rare_crop}: a probability in [0, 1]")
+    if args.val_every < 1:
+        p.error(f"--val-every {args.val_every}: at least 1")
+    if not 0 <= args.ohem <= 1:
+        p.error(f"--ohem {args.ohem}: a fraction in [0, 1]")
+    if args.minutes is not None and not args.minutes > 0:
+        p.error(f"--minutes {args.minutes}: must be positive")
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        p.error(f"--device {args.device}: this PyTorch sees no CUDA device")
+    args.amp = args.device.startswith("cuda") and not args.no_amp
+    del args.no_amp
     args.lr = args.lr if args.lr is not None else defaults["lr"]
     args.batch = args.batch or defaults["batch"]
     args.epochs = args.epochs or defaults["epochs"]
@@ -743,6 +903,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     else:
         for key in FLOW_ONLY:
             setattr(args, key, None)
+    if args.stage in ("flow", "tight"):
+        args.ohem = None
     return args
 
 

@@ -159,6 +159,63 @@ class IouTest(unittest.TestCase):
         self.assertEqual(rep["miou"], 100.0)
 
 
+class RecipeTest(unittest.TestCase):
+    """The class-balancing parts of the recipe: crops around rare classes, the sqrt weights, OHEM."""
+
+    def test_full_window_crop_is_the_image(self):
+        lab = np.arange(12 * 20).reshape(12, 20)
+        np.testing.assert_array_equal(data.crop_nearest(lab, (0, 0, 20, 12), (20, 12)), lab)
+        # a window of half the size at scale 1 is the sub-array
+        np.testing.assert_array_equal(data.crop_nearest(lab, (4, 2, 14, 8), (10, 6)), lab[2:8, 4:14])
+
+    def test_rare_crops_hold_the_rare_class_and_stay_inside(self):
+        lab = np.zeros((60, 100), np.uint8)
+        lab[50:53, 90:93] = 5  # a cycle in a corner
+        rng = np.random.default_rng(0)
+        for _ in range(50):
+            box = data.crop_box(lab, (20, 12), 1.0, rng, rare_crop=1.0)
+            x0, y0, x1, y1 = box
+            self.assertTrue(0 <= x0 and x1 <= 100 and 0 <= y0 and y1 <= 60, box)
+            self.assertAlmostEqual(x1 - x0, 20)
+            self.assertIn(5, data.crop_nearest(lab, box, (20, 12)))
+        # without the rare class, or with rare_crop 0, the window is placed uniformly
+        hits = sum(5 in data.crop_nearest(lab, data.crop_box(lab, (20, 12), 1.0, rng, 0.0), (20, 12))
+                   for _ in range(200))
+        self.assertLess(hits, 40)
+
+    def test_a_scale_too_small_to_fill_the_crop_is_raised(self):
+        lab = np.zeros((60, 100), np.uint8)
+        box = data.crop_box(lab, (50, 30), 0.1, np.random.default_rng(1), 0.0)
+        self.assertEqual(box, (0.0, 0.0, 100.0, 60.0))
+
+    def test_sqrt_weights_average_one_per_pixel_and_are_capped(self):
+        freq = np.array([0.6, 0.3, 0.02, 0.07, 0.006, 0.004])
+        w = train.sqrt_weights(freq, cap=5.0)
+        self.assertTrue((w <= 5.0).all() and (w >= 0.2).all())
+        self.assertLess(w[0], w[1])
+        self.assertLess(w[1], w[3])
+        unclipped = train.sqrt_weights(freq, cap=1e9)
+        self.assertAlmostEqual(float((freq * unclipped).sum()), 1.0, places=9)
+        np.testing.assert_allclose(unclipped[2] / unclipped[0], np.sqrt(0.6 / 0.02))
+        self.assertEqual(train.sqrt_weights(np.array([0.5, 0.5, 0.0]), cap=5.0)[2], 5.0)
+
+    def test_ohem_is_the_mean_of_the_hardest_pixels(self):
+        gen = torch.Generator().manual_seed(0)
+        logits = torch.randn(2, 6, 80, 64, generator=gen)
+        target = torch.randint(0, 6, (2, 80, 64), generator=gen)
+        target[0, :5] = data.IGNORE_INDEX
+        args = type("A", (), {"ohem": 0.0, "ce_weights": None})()
+        plain = train.segmentation_loss(logits, target, args)
+        torch.testing.assert_close(plain, torch.nn.functional.cross_entropy(logits, target, ignore_index=255))
+        args.ohem = 0.5
+        per = torch.nn.functional.cross_entropy(logits, target, ignore_index=255, reduction="none")
+        per = per[target != 255]
+        k = max(int(per.numel() * 0.5), train.OHEM_MIN_KEPT)
+        torch.testing.assert_close(train.segmentation_loss(logits, target, args),
+                                   per.sort(descending=True).values[:k].mean())
+        self.assertGreater(train.segmentation_loss(logits, target, args), plain)
+
+
 @unittest.skipUnless(HAVE_SEMSHARE, f"needs the semshare binary ({SEMSHARE}; set $SEMSHARE)")
 class ExportedDataTest(unittest.TestCase):
     @classmethod
@@ -197,6 +254,20 @@ class ExportedDataTest(unittest.TestCase):
             # the exact flow explains CAM-60 better than the homography alone (parallax)
             self.assertLess(errs["gt"], errs["none"] + 1e-9, errs)
             self.assertLess(errs["gt"], 0.08, errs)
+
+    def test_seg_crops_have_the_crop_size_and_labels_of_the_image(self):
+        ex = data.SimExport(self.root)
+        ds = data.SegDataset(ex, "all", augment=True, crop=(64, 40), scales=(0.5, 1.0), rare_crop=0.5)
+        for i in range(len(ds)):
+            x, y = ds[i]
+            self.assertEqual(tuple(x.shape), (3, 40, 64))
+            self.assertEqual(tuple(y.shape), (40, 64))
+            self.assertTrue(set(y.unique().tolist()) <= set(range(len(data.CLASSES))) | {data.IGNORE_INDEX})
+        x0, y0 = ds[0]
+        ds.epoch = 0
+        x1, y1 = ds[0]  # the same seed, epoch and index: the same crop
+        torch.testing.assert_close(x0, x1)
+        self.assertTrue(torch.equal(y0, y1))
 
     def test_resize_keeps_the_homography_consistent(self):
         ex = data.SimExport(self.root)
