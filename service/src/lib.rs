@@ -10,6 +10,7 @@
 //! - [`ipc`]: the daemon's iceoryx2 node, ports and IPC thread (the only iceoryx2 code).
 //! - [`pipeline`]: `semshared serve`: startup, branch threads, join stage, shutdown.
 
+pub mod borrow;
 pub mod config;
 pub mod cpus;
 pub mod engine;

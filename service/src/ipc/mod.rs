@@ -11,8 +11,6 @@ mod serve;
 mod shm;
 mod waker;
 
-use std::mem::MaybeUninit;
-
 use iceoryx2::node::NodeView;
 use iceoryx2::port::event_id::EventId;
 use iceoryx2::port::listener::Listener;
@@ -21,7 +19,7 @@ use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use iceoryx2::sample_mut_uninit::SampleMutUninit;
+use iceoryx2::sample_mut::SampleMut;
 use semshare_proto::{
     CONTROL_EVENT, CameraId, FRAMES_EVENT, FRAMES_SERVICE, FramePairHeader, HEARTBEAT_SERVICE,
     LABELS_EVENT, LABELS_SERVICE, LabelMapHeader, REJECTED_FRAMES_SERVICE, RejectedFrameEvent,
@@ -41,8 +39,8 @@ use crate::config::ServeConfig;
 pub type Ipc = ipc::Service;
 /// A frame pair sample as received from the sensor.
 pub type FrameSample = Sample<Ipc, [u8], FramePairHeader>;
-/// A loaned, not yet written label-map sample.
-pub type LabelLoan = SampleMutUninit<Ipc, [MaybeUninit<u8>], LabelMapHeader>;
+/// A loaned label-map sample (zero-filled, then written by the pipeline).
+pub type LabelLoan = SampleMut<Ipc, [u8], LabelMapHeader>;
 
 /// Creating the node or a service or port failed.
 #[derive(Debug, thiserror::Error)]

@@ -13,10 +13,11 @@ use semshare_proto::{
 };
 
 use super::{DaemonNode, FrameSample, Ipc, LabelLoan, PairWakeups};
+use crate::borrow::{Lease, LentFrame, LentLabels};
 use crate::config::ServeConfig;
 use crate::handoff::{
-    BranchJob, BranchReport, FrameBytes, ImagePlacement, JoinInput, LabelBuffer, ModelReloader,
-    ModelStages, PAIRS_IN_FLIGHT, PairDone, PipelineAlarm, ReloadOutcome, ReloadRequest, Shutdown,
+    BranchJob, BranchReport, ImagePlacement, JoinInput, ModelReloader, ModelStages,
+    PAIRS_IN_FLIGHT, PairDone, PipelineAlarm, ReloadOutcome, ReloadRequest, Shutdown,
 };
 use crate::metrics::{DropCause, Metrics};
 
@@ -60,13 +61,17 @@ pub struct ServeContext<'a> {
 }
 
 /// A pair in the pipeline: the IPC thread keeps its frame sample (and, while the branches write
-/// them, its label loans) here until the join stage reports it done.
+/// them, its label loans) here, lent to the pipeline, until the join stage reports it done.
 struct InFlight {
-    sample: FrameSample,
+    frame: LentFrame<FrameSample>,
     pair: ValidatedFramePair,
     receive_ns: u64,
-    labels: Option<[LabelLoan; 2]>,
+    labels: Option<[LentLabels<LabelLoan>; 2]>,
 }
+
+/// Leases for every sample that can be lent at once (a frame and two label maps per pair in
+/// flight), reused from pair to pair.
+const LEASES: usize = 3 * PAIRS_IN_FLIGHT;
 
 impl std::fmt::Debug for ServeContext<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -90,6 +95,8 @@ struct Daemon<'a> {
     stages: ModelStages,
     reload: Option<Reload>,
     slots: [Option<InFlight>; PAIRS_IN_FLIGHT],
+    /// Leases not lent now (a `Vec` of capacity [`LEASES`]: pushing one back never allocates).
+    leases: Vec<Lease>,
     /// Slots forwarded to the branches that wait for label loans (each publisher loans one
     /// sample at a time, so only one pair holds loans).
     awaiting_labels: VecDeque<usize>,
@@ -168,6 +175,7 @@ pub fn serve(ctx: ServeContext<'_>, stages: ModelStages) -> Result<(), ServingEr
         stages,
         reload: None,
         slots: Default::default(),
+        leases: (0..LEASES).map(|_| Lease::new()).collect(),
         awaiting_labels: VecDeque::with_capacity(PAIRS_IN_FLIGHT),
         labels_holder: None,
         last_valid_sequence: None,
@@ -441,13 +449,12 @@ impl Daemon<'_> {
     }
 
     /// After a fatal error, while a branch may still read a frame or write a label sample:
-    /// the in-flight samples are leaked rather than handed back to iceoryx2 under a reader.
-    /// The process exits next and the sensor's node cleanup reclaims them.
+    /// the lenders give back the samples no handle points into and leak the others rather
+    /// than hand them back to iceoryx2 under a reader. The process exits next and the
+    /// sensor's node cleanup reclaims them.
     fn abandon_in_flight(&mut self) {
         for slot in &mut self.slots {
-            if let Some(in_flight) = slot.take() {
-                std::mem::forget(in_flight);
-            }
+            drop(slot.take());
         }
     }
 
@@ -511,8 +518,8 @@ impl Daemon<'_> {
             self.ctx.metrics.set_sensor_silent(false);
             tracing::info!("sensor back: frame pairs arrive again");
         }
-        let payload = sample.payload();
-        let pair = match header.validate(payload.len(), &self.ctx.config.rig_limits()) {
+        let payload_len = sample.payload().len();
+        let pair = match header.validate(payload_len, &self.ctx.config.rig_limits()) {
             Ok(pair) => pair,
             Err(error) => {
                 let reason = error.reason();
@@ -546,21 +553,18 @@ impl Daemon<'_> {
         }
         self.last_valid_sequence = Some(pair.sequence());
 
-        // SAFETY: the sample is stored in `self.slots[slot]` below and stays there, unmodified,
-        // until the join stage's `PairDone` for `slot` arrives, after both branches (the only
-        // holders of the handle) finished with it.
-        let frame = unsafe { FrameBytes::new(payload) };
+        let (lent, frame) = LentFrame::new(sample, self.lease());
         let images = CameraId::ALL.map(|camera| ImagePlacement::from(pair.image(camera)));
-        let forwards = [images.clone(), images];
-        // Stored before the branches get the handle: on a fatal error the sample is abandoned
-        // with the slot, never released under a reader.
+        let forwards = [(images.clone(), frame.clone()), (images, frame)];
+        // Stored before the branches get the handles, and taken back from the lender only
+        // after the pair's `PairDone`, when the handles are gone.
         self.slots[slot] = Some(InFlight {
-            sample,
+            frame: lent,
             pair,
             receive_ns,
             labels: None,
         });
-        for (camera, images) in CameraId::ALL.into_iter().zip(forwards) {
+        for (camera, (images, frame)) in CameraId::ALL.into_iter().zip(forwards) {
             self.send_job(
                 camera,
                 BranchJob::Forward {
@@ -575,6 +579,27 @@ impl Daemon<'_> {
         } else {
             self.awaiting_labels.push_back(slot);
             Ok(())
+        }
+    }
+
+    /// A lease for the next sample to lend (the pool holds one for every sample that can be out
+    /// at once; a new one only if that count were wrong).
+    fn lease(&mut self) -> Lease {
+        self.leases.pop().unwrap_or_default()
+    }
+
+    /// A lender's owner back, its lease back to the pool; `None` (the owner leaked: a reader
+    /// or writer of its bytes may still run) if a handle is still out after `PairDone`.
+    fn take_back<S>(&mut self, owner: Result<(S, Lease), impl Sized>, what: &str) -> Option<S> {
+        match owner {
+            Ok((owner, lease)) => {
+                self.leases.push(lease);
+                Some(owner)
+            }
+            Err(_lender) => {
+                tracing::error!("a handle to the {what} is still out after its pair was done");
+                None
+            }
         }
     }
 
@@ -605,8 +630,11 @@ impl Daemon<'_> {
         let loan = |camera: CameraId| {
             let publisher = &self.ctx.node.ports().labels[camera.index()].publisher;
             let (width, height) = self.ctx.config.camera_size(camera);
+            // Zero-filled (a memset of the map, which also faults its pages in before the
+            // writer's turn): the pipeline overwrites every byte, and the sample is initialised
+            // bytes without an `assume_init`.
             publisher
-                .loan_slice_uninit(width as usize * height as usize)
+                .loan_slice(width as usize * height as usize)
                 .map_err(|err| {
                     tracing::error!(%camera, ?err, "cannot loan a label sample; pair dropped");
                 })
@@ -621,16 +649,11 @@ impl Daemon<'_> {
             }
             return Ok(());
         };
-        let mut loans = [cam120, cam60];
-        let buffers = loans.each_mut().map(|loan| {
-            // SAFETY: each loan is stored in `self.slots[slot]` right below (moving the loan
-            // does not move its payload, which lives in shared memory) and neither read nor
-            // written by this thread until the pair's `PairDone` shows the branch or the join
-            // stage dropped the buffer.
-            unsafe { LabelBuffer::new(loan.payload_mut()) }
-        });
+        let [(lent120, buffer120), (lent60, buffer60)] =
+            [cam120, cam60].map(|loan| LentLabels::new(loan, self.lease()));
+        let buffers = [buffer120, buffer60];
         if let Some(in_flight) = &mut self.slots[slot] {
-            in_flight.labels = Some(loans);
+            in_flight.labels = Some([lent120, lent60]);
         }
         self.labels_holder = Some(slot);
         if let Some(join) = &self.stages.labels_to_join {
@@ -667,7 +690,7 @@ impl Daemon<'_> {
             return Ok(());
         };
         let InFlight {
-            sample,
+            frame,
             pair,
             receive_ns,
             labels,
@@ -680,6 +703,9 @@ impl Daemon<'_> {
         if let Some(loans) = labels {
             for (loan, report) in loans.into_iter().zip(done.reports) {
                 let camera = report.camera;
+                let Some(loan) = self.take_back(loan.take_back(), "label buffer") else {
+                    continue;
+                };
                 match report.result {
                     Ok(()) => {
                         if let Some(header) =
@@ -703,7 +729,7 @@ impl Daemon<'_> {
             self.ctx.metrics.dropped(DropCause::Failed, 1);
         }
         // The branches and the join are done with the frame: release it to the sensor.
-        drop(sample);
+        drop(self.take_back(frame.take_back(), "frame"));
         if self.in_flight() == 0 {
             self.arrivals.idle_since_ns = Some(monotonic_now_ns());
         }
@@ -747,12 +773,8 @@ impl Daemon<'_> {
             join_end_timestamp_ns: join_end_ns,
         };
         *loan.user_header_mut() = header;
-        // SAFETY: the branch or the join stage wrote every byte of the payload (the label
-        // writes cover `width·height` bytes at row stride `width`, exactly the loaned length)
-        // before the pair's `PairDone` reached this thread.
-        let sample = unsafe { loan.assume_init() };
         let ports = &self.ctx.node.ports().labels[camera.index()];
-        if let Err(err) = sample.send() {
+        if let Err(err) = loan.send() {
             tracing::error!(%camera, ?err, "cannot send a label map");
             return None;
         }

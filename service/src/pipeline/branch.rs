@@ -290,11 +290,10 @@ pub fn run_serial<S, W: BranchWorker>(
 
 #[cfg(test)]
 mod tests {
-    use std::mem::MaybeUninit;
-
     use super::*;
+    use crate::borrow::{Lease, LentFrame, LentLabels};
     use crate::engine::weights::WeightFile;
-    use crate::handoff::{FrameBytes, ImagePlacement, LabelBuffer};
+    use crate::handoff::ImagePlacement;
 
     const WIDTH: usize = 40;
     const HEIGHT: usize = 24;
@@ -308,14 +307,10 @@ mod tests {
             .unwrap()
     }
 
-    /// Runs `Forward` then `WriteLabels` of one pair through `branch`.
-    fn serve_pair(
-        branch: &mut Branch<'_>,
-        image: &[u8],
-        labels: &mut [MaybeUninit<u8>],
-    ) -> BranchReport {
-        // SAFETY: `image` and `labels` outlive both jobs, which finish inside this function.
-        let frame = unsafe { FrameBytes::new(image) };
+    /// Runs `Forward` then `WriteLabels` of one pair through `branch`: its report and the
+    /// labels it wrote over `fill`.
+    fn serve_pair(branch: &mut Branch<'_>, image: &[u8], fill: u8) -> (BranchReport, Vec<u8>) {
+        let (frame_lent, frame) = LentFrame::new(Box::<[u8]>::from(image), Lease::new());
         let placement = ImagePlacement {
             format: semshare_proto::PixelFormat::Rgb8,
             byte_range: 0..image.len(),
@@ -329,11 +324,14 @@ mod tests {
             images: [placement.clone(), placement],
         };
         assert!(branch.handle(forward).is_none());
-        // SAFETY: as above; nothing else touches `labels` until the report is back.
-        let labels = unsafe { LabelBuffer::new(labels) };
-        branch
+        let (labels_lent, labels) =
+            LentLabels::new(vec![fill; WIDTH * HEIGHT].into_boxed_slice(), Lease::new());
+        let report = branch
             .handle(BranchJob::WriteLabels { slot: 1, labels })
-            .expect("labels finish a pair")
+            .expect("labels finish a pair");
+        assert!(frame_lent.take_back().is_ok(), "the branch kept the frame");
+        let (labels, _) = labels_lent.take_back().expect("the branch kept the labels");
+        (report, labels.into_vec())
     }
 
     #[test]
@@ -351,28 +349,19 @@ mod tests {
         let image: Vec<u8> = (0..3 * WIDTH * HEIGHT)
             .map(|i| (i * 37 % 251) as u8)
             .collect();
-        let mut before = vec![MaybeUninit::new(0u8); WIDTH * HEIGHT];
-        assert!(serve_pair(&mut branch, &image, &mut before).result.is_ok());
+        let (report, before) = serve_pair(&mut branch, &image, 0);
+        assert!(report.result.is_ok());
 
         branch.panic_next = true;
-        let mut scratch = vec![MaybeUninit::new(0u8); WIDTH * HEIGHT];
-        let report = serve_pair(&mut branch, &image, &mut scratch);
+        let (report, _) = serve_pair(&mut branch, &image, 0);
         assert!(
             matches!(&report.result, Err(BranchFailure::Panicked(message)) if message == "injected fault"),
             "{:?}",
             report.result
         );
 
-        let mut after = vec![MaybeUninit::new(0xFFu8); WIDTH * HEIGHT];
-        let report = serve_pair(&mut branch, &image, &mut after);
+        let (report, after) = serve_pair(&mut branch, &image, 0xFF);
         assert!(report.result.is_ok(), "{:?}", report.result);
-        // SAFETY: both buffers were initialised above.
-        let (before, after) = unsafe {
-            (
-                std::slice::from_raw_parts(before.as_ptr().cast::<u8>(), before.len()),
-                std::slice::from_raw_parts(after.as_ptr().cast::<u8>(), after.len()),
-            )
-        };
         assert_eq!(before, after);
     }
 }

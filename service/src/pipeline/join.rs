@@ -15,9 +15,10 @@ use semshare_proto::{CameraId, monotonic_now_ns};
 use super::StageWarmUpError;
 use super::branch::panic_message;
 use super::pools::EnginePool;
+use crate::borrow::LabelBuffer;
 use crate::engine::Isa;
 use crate::handoff::{
-    BranchFailure, BranchReport, BranchWorkspace, JoinInput, LabelBuffer, PAIRS_IN_FLIGHT, PairDone,
+    BranchFailure, BranchReport, BranchWorkspace, JoinInput, PAIRS_IN_FLIGHT, PairDone,
 };
 use crate::ipc::PairWaker;
 use crate::model::dual::{Cam60Workspace, Cam120Workspace, DualModel, JoinWorkspace};
@@ -358,7 +359,6 @@ pub fn run_dual_join(
 #[cfg(test)]
 mod tests {
     use std::collections::HashMap;
-    use std::mem::MaybeUninit;
 
     use crossbeam_channel::bounded;
     use safetensors::SafeTensors;
@@ -366,6 +366,7 @@ mod tests {
     use semshare_proto::PixelFormat;
 
     use super::*;
+    use crate::borrow::{Lease, LentLabels};
     use crate::engine::CameraImage;
     use crate::engine::weights::WeightFile;
 
@@ -487,22 +488,21 @@ mod tests {
         labels
     }
 
-    fn buffers(storage: &mut [Vec<MaybeUninit<u8>>; 2]) -> [LabelBuffer; 2] {
-        storage.each_mut().map(|bytes| {
-            // SAFETY: the test keeps `storage` alive and untouched until the pair is done.
-            unsafe { LabelBuffer::new(bytes) }
-        })
+    /// Both cameras' label maps as the test keeps them while the join writes them.
+    type Lenders = [LentLabels<Box<[u8]>>; 2];
+
+    /// Both cameras' label maps, 0xFF, lent to the join: the lenders and the buffers.
+    fn lent_labels() -> (Lenders, [LabelBuffer; 2]) {
+        let [(lent120, buffer120), (lent60, buffer60)] =
+            SIZES.map(|(w, h)| LentLabels::new(vec![0xFF; (w * h) as usize].into(), Lease::new()));
+        ([lent120, lent60], [buffer120, buffer60])
     }
 
-    fn written(storage: &[Vec<MaybeUninit<u8>>; 2]) -> [Vec<u8>; 2] {
-        storage.each_ref().map(|bytes| {
-            bytes
-                .iter()
-                .map(|b| {
-                    // SAFETY: initialised with 0xFF on creation, then written by the join.
-                    unsafe { b.assume_init() }
-                })
-                .collect()
+    /// The maps back from the lenders: the join must have dropped both buffers.
+    fn written(lent: Lenders) -> [Vec<u8>; 2] {
+        lent.map(|lent| {
+            let (bytes, _lease) = lent.take_back().expect("the join dropped the buffer");
+            bytes.into_vec()
         })
     }
 
@@ -524,18 +524,17 @@ mod tests {
         .unwrap();
         let (done_tx, done) = bounded::<PairDone>(2 * PAIRS_IN_FLIGHT);
         let mut finished = |pair: PairDone| done_tx.send(pair).is_ok();
-        let fresh = || SIZES.map(|(w, h)| vec![MaybeUninit::new(0xFF); (w * h) as usize]);
 
         // Pair A in slot 0, pair B in slot 1 behind it (CAM-120 reports come in pair order,
         // as the CAM-120 branch serves its jobs in order); A's labels come before its CAM-60.
         let [a120, a60] = reports(&model, isa, 0, 1);
         let [b120, b60] = reports(&model, isa, 1, 2);
-        let mut labels_a = fresh();
+        let (labels_a, buffers_a) = lent_labels();
         assert!(join.take(JoinInput::Report(a120), &mut finished));
         assert!(join.take(
             JoinInput::Labels {
                 slot: 0,
-                labels: buffers(&mut labels_a),
+                labels: buffers_a,
             },
             &mut finished
         ));
@@ -555,30 +554,30 @@ mod tests {
                 .iter()
                 .all(|r| r.result.is_ok() && r.workspace.is_none())
         );
-        assert_eq!(written(&labels_a), offline_labels(&model, isa, 1));
+        assert_eq!(written(labels_a), offline_labels(&model, isa, 1));
 
-        let mut labels_b = fresh();
+        let (labels_b, buffers_b) = lent_labels();
         assert!(join.take(
             JoinInput::Labels {
                 slot: 1,
-                labels: buffers(&mut labels_b),
+                labels: buffers_b,
             },
             &mut finished
         ));
         assert_eq!(done.len(), 1);
         assert_eq!(done.try_recv().unwrap().slot, 1);
-        assert_eq!(written(&labels_b), offline_labels(&model, isa, 2));
+        assert_eq!(written(labels_b), offline_labels(&model, isa, 2));
 
         // A failed CAM-120 branch: no join, both maps fail, the workspaces still go back.
         let [mut c120, c60] = reports(&model, isa, 0, 3);
         c120.result = Err(BranchFailure::Panicked("injected".into()));
-        let mut labels_c = fresh();
+        let (labels_c, buffers_c) = lent_labels();
         for input in [
             JoinInput::Report(c120),
             JoinInput::Report(c60),
             JoinInput::Labels {
                 slot: 0,
-                labels: buffers(&mut labels_c),
+                labels: buffers_c,
             },
         ] {
             assert!(join.take(input, &mut finished));
@@ -593,7 +592,7 @@ mod tests {
         ));
         assert_eq!((free120_rx.len(), free60_rx.len()), (3, 3));
         assert!(
-            written(&labels_c).iter().flatten().all(|&b| b == 0xFF),
+            written(labels_c).iter().flatten().all(|&b| b == 0xFF),
             "nothing written"
         );
 

@@ -25,8 +25,8 @@
 //! thread stops the daemon with [`DaemonExitCode::Runtime`] instead of waiting forever.
 //!
 //! The IPC thread (the caller of [`run`]) owns the node, every port and every sample; the branch
-//! threads and the join stage only see [`FrameBytes`](crate::handoff::FrameBytes) and
-//! [`LabelBuffer`](crate::handoff::LabelBuffer) handles into samples the IPC thread keeps alive
+//! threads and the join stage only see [`FrameBytes`](crate::borrow::FrameBytes) and
+//! [`LabelBuffer`](crate::borrow::LabelBuffer) handles into samples the IPC thread keeps alive
 //! until the pair's [`PairDone`] comes back. The messages live in [`crate::handoff`], all
 //! iceoryx2 code in [`crate::ipc`]. `service/README.md` draws the whole picture.
 
