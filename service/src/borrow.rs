@@ -122,36 +122,23 @@ impl FrameBytes {
     }
 }
 
-/// Owns a frame while [`FrameBytes`] handles to it are out.
+/// An owner and the lease its handles count: what both lenders share. Gives the owner back
+/// only when the lease is free, and leaks it when dropped under a handle.
 #[derive(Debug)]
-pub struct LentFrame<S: StableBytes> {
+struct Lent<S> {
     owner: ManuallyDrop<S>,
     lease: Lease,
 }
 
-impl<S: StableBytes> LentFrame<S> {
-    /// Lends `owner`'s bytes: the lender and the first handle.
-    pub fn new(owner: S, lease: Lease) -> (LentFrame<S>, FrameBytes) {
-        let bytes = owner.stable_bytes();
-        let handle = FrameBytes {
-            ptr: bytes.as_ptr(),
-            len: bytes.len(),
-            _lease: Arc::clone(&lease.0),
-        };
-        let lent = LentFrame {
+impl<S> Lent<S> {
+    fn new(owner: S, lease: Lease) -> Lent<S> {
+        Lent {
             owner: ManuallyDrop::new(owner),
             lease,
-        };
-        (lent, handle)
+        }
     }
 
-    /// The owner, read-only (handles only read too).
-    pub fn owner(&self) -> &S {
-        &self.owner
-    }
-
-    /// The owner and the lease, once every handle is gone; else the lender unchanged.
-    pub fn take_back(mut self) -> Result<(S, Lease), LentFrame<S>> {
+    fn take_back(mut self) -> Result<(S, Lease), Lent<S>> {
         if !self.lease.is_free() {
             return Err(self);
         }
@@ -167,13 +154,41 @@ impl<S: StableBytes> LentFrame<S> {
     }
 }
 
-impl<S: StableBytes> Drop for LentFrame<S> {
-    /// Frees the owner if no handle is out; leaks it otherwise (a reader may still look at it).
+impl<S> Drop for Lent<S> {
+    /// Frees the owner if no handle is out; leaks it otherwise (a handle's thread may still read
+    /// or write its bytes).
     fn drop(&mut self) {
         if self.lease.is_free() {
             // SAFETY: dropped once, here; `owner` is not used after.
             unsafe { ManuallyDrop::drop(&mut self.owner) }
         }
+    }
+}
+
+/// Owns a frame while [`FrameBytes`] handles to it are out.
+#[derive(Debug)]
+pub struct LentFrame<S: StableBytes>(Lent<S>);
+
+impl<S: StableBytes> LentFrame<S> {
+    /// Lends `owner`'s bytes: the lender and the first handle.
+    pub fn new(owner: S, lease: Lease) -> (LentFrame<S>, FrameBytes) {
+        let bytes = owner.stable_bytes();
+        let handle = FrameBytes {
+            ptr: bytes.as_ptr(),
+            len: bytes.len(),
+            _lease: Arc::clone(&lease.0),
+        };
+        (LentFrame(Lent::new(owner, lease)), handle)
+    }
+
+    /// The owner, read-only (handles only read too).
+    pub fn owner(&self) -> &S {
+        &self.0.owner
+    }
+
+    /// The owner and the lease, once every handle is gone; else the lender unchanged.
+    pub fn take_back(self) -> Result<(S, Lease), LentFrame<S>> {
+        self.0.take_back().map_err(LentFrame)
     }
 }
 
@@ -201,10 +216,7 @@ impl LabelBuffer {
 
 /// Owns a label buffer while its [`LabelBuffer`] is out.
 #[derive(Debug)]
-pub struct LentLabels<S: StableBytesMut> {
-    owner: ManuallyDrop<S>,
-    lease: Lease,
-}
+pub struct LentLabels<S: StableBytesMut>(Lent<S>);
 
 impl<S: StableBytesMut> LentLabels<S> {
     /// Lends `owner`'s bytes for writing: the lender and the buffer.
@@ -215,38 +227,13 @@ impl<S: StableBytesMut> LentLabels<S> {
             len: bytes.len(),
             _lease: Arc::clone(&lease.0),
         };
-        let lent = LentLabels {
-            owner: ManuallyDrop::new(owner),
-            lease,
-        };
-        (lent, handle)
+        (LentLabels(Lent::new(owner, lease)), handle)
     }
 
     /// The owner (with what the buffer wrote) and the lease, once the buffer is gone; else the
     /// lender unchanged.
-    pub fn take_back(mut self) -> Result<(S, Lease), LentLabels<S>> {
-        if !self.lease.is_free() {
-            return Err(self);
-        }
-        let mut this = ManuallyDrop::new(self);
-        // SAFETY: `this` is never used or dropped again: each field is moved out exactly once.
-        let (owner, lease) = unsafe {
-            (
-                ManuallyDrop::take(&mut this.owner),
-                std::ptr::read(&this.lease),
-            )
-        };
-        Ok((owner, lease))
-    }
-}
-
-impl<S: StableBytesMut> Drop for LentLabels<S> {
-    /// Frees the owner if the buffer is gone; leaks it otherwise (a writer may still write).
-    fn drop(&mut self) {
-        if self.lease.is_free() {
-            // SAFETY: dropped once, here; `owner` is not used after.
-            unsafe { ManuallyDrop::drop(&mut self.owner) }
-        }
+    pub fn take_back(self) -> Result<(S, Lease), LentLabels<S>> {
+        self.0.take_back().map_err(LentLabels)
     }
 }
 

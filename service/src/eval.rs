@@ -574,6 +574,14 @@ mod tests {
             .collect()
     }
 
+    /// The confusions of [`varied_pairs`].
+    fn varied_confusions() -> Vec<Confusion> {
+        varied_pairs()
+            .iter()
+            .map(|(t, p)| confusion(t, p))
+            .collect()
+    }
+
     fn total(pairs: &[Confusion]) -> Confusion {
         let mut sum = Confusion::default();
         for c in pairs {
@@ -639,10 +647,7 @@ mod tests {
 
     #[test]
     fn varied_pairs_give_an_interval_around_the_estimate_with_width() {
-        let pairs: Vec<Confusion> = varied_pairs()
-            .iter()
-            .map(|(t, p)| confusion(t, p))
-            .collect();
+        let pairs = varied_confusions();
         let point = total(&pairs).miou().unwrap();
         let (lo, hi) = Bootstrap::default().miou_ci95(&pairs).unwrap();
         assert!(lo < point && point < hi, "{lo} {point} {hi}");
@@ -653,10 +658,7 @@ mod tests {
 
     #[test]
     fn a_model_against_itself_differs_by_exactly_zero() {
-        let pairs: Vec<Confusion> = varied_pairs()
-            .iter()
-            .map(|(t, p)| confusion(t, p))
-            .collect();
+        let pairs = varied_confusions();
         let bootstrap = Bootstrap::default();
         assert_eq!(
             bootstrap.miou_difference_ci95(&pairs, &pairs),
@@ -699,10 +701,7 @@ mod tests {
 
     #[test]
     fn the_same_seed_gives_the_same_interval() {
-        let pairs: Vec<Confusion> = varied_pairs()
-            .iter()
-            .map(|(t, p)| confusion(t, p))
-            .collect();
+        let pairs = varied_confusions();
         let a = Bootstrap::new(500, 42).miou_ci95(&pairs);
         assert_eq!(a, Bootstrap::new(500, 42).miou_ci95(&pairs));
         assert_eq!(
