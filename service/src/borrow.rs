@@ -35,11 +35,14 @@ pub unsafe trait StableBytes {
     fn stable_bytes(&self) -> &[u8];
 }
 
-/// [`StableBytes`] that the owner may write.
+/// Writable bytes that stay where they are while their owner lives and moves: a loaned
+/// shared-memory sample or a boxed slice.
 ///
 /// # Safety
-/// As [`StableBytes`]; [`StableBytesMut::stable_bytes_mut`] returns the same bytes.
-pub unsafe trait StableBytesMut: StableBytes {
+/// [`StableBytesMut::stable_bytes_mut`] returns the same address and length on every call for
+/// the life of the value; moving the value does not move the bytes; nothing but the value reads
+/// or writes them.
+pub unsafe trait StableBytesMut {
     /// The bytes, writable.
     fn stable_bytes_mut(&mut self) -> &mut [u8];
 }
@@ -54,14 +57,7 @@ unsafe impl<S: Service, H: Debug + ZeroCopySend> StableBytes for Sample<S, [u8],
 }
 
 // SAFETY: a loaned sample is a handle to a chunk of the publisher's own data segment that is
-// this loan's alone until it is sent or dropped.
-unsafe impl<S: Service, H: Debug + ZeroCopySend> StableBytes for SampleMut<S, [u8], H> {
-    fn stable_bytes(&self) -> &[u8] {
-        self.payload()
-    }
-}
-
-// SAFETY: as above; the loan's chunk is written only through this value.
+// this loan's alone (read and written only through it) until it is sent or dropped.
 unsafe impl<S: Service, H: Debug + ZeroCopySend> StableBytesMut for SampleMut<S, [u8], H> {
     fn stable_bytes_mut(&mut self) -> &mut [u8] {
         self.payload_mut()
@@ -181,11 +177,6 @@ impl<S: StableBytes> LentFrame<S> {
         (LentFrame(Lent::new(owner, lease)), handle)
     }
 
-    /// The owner, read-only (handles only read too).
-    pub fn owner(&self) -> &S {
-        &self.0.owner
-    }
-
     /// The owner and the lease, once every handle is gone; else the lender unchanged.
     pub fn take_back(self) -> Result<(S, Lease), LentFrame<S>> {
         self.0.take_back().map_err(LentFrame)
@@ -259,7 +250,7 @@ mod tests {
         }
     }
 
-    // SAFETY: as above.
+    // SAFETY: as above; only the value touches the box.
     unsafe impl StableBytesMut for Counted<'_> {
         fn stable_bytes_mut(&mut self) -> &mut [u8] {
             &mut self.0
@@ -280,8 +271,8 @@ mod tests {
         assert_eq!(&*owner, [1, 2, 3]);
         assert!(lease.is_free());
         // The lease lends again.
-        let (lent, handle) = LentFrame::new(owner, lease);
-        assert_eq!(handle.bytes(), lent.owner().as_ref());
+        let (_lent, handle) = LentFrame::new(owner, lease);
+        assert_eq!(handle.bytes(), [1, 2, 3]);
     }
 
     #[test]

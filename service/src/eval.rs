@@ -65,9 +65,11 @@ impl Confusion {
     pub fn pixels(&self) -> u64 {
         self.counts.iter().flatten().sum()
     }
+}
 
+impl std::ops::AddAssign<&Confusion> for Confusion {
     /// Adds `other`'s counts: the confusion of the pixels of both.
-    pub fn merge(&mut self, other: &Confusion) {
+    fn add_assign(&mut self, other: &Confusion) {
         for (row, other_row) in self.counts.iter_mut().zip(&other.counts) {
             for (count, &other_count) in row.iter_mut().zip(other_row) {
                 *count += other_count;
@@ -76,9 +78,13 @@ impl Confusion {
     }
 }
 
-impl std::ops::AddAssign<&Confusion> for Confusion {
-    fn add_assign(&mut self, other: &Confusion) {
-        self.merge(other);
+impl<'a> std::iter::Sum<&'a Confusion> for Confusion {
+    fn sum<I: Iterator<Item = &'a Confusion>>(iter: I) -> Confusion {
+        let mut sum = Confusion::default();
+        for c in iter {
+            sum += c;
+        }
+        sum
     }
 }
 
@@ -231,11 +237,7 @@ impl SplitMix64 {
 
 /// The sum of the confusions of the pairs `indices` (an index drawn twice counts twice).
 fn resampled_sum(pairs: &[Confusion], indices: &[usize]) -> Confusion {
-    let mut sum = Confusion::default();
-    for &k in indices {
-        sum.merge(&pairs[k]);
-    }
-    sum
+    indices.iter().map(|&k| &pairs[k]).sum()
 }
 
 /// The percentile interval of `values` (one figure per resample): sorted ascending as
@@ -583,19 +585,15 @@ mod tests {
     }
 
     fn total(pairs: &[Confusion]) -> Confusion {
-        let mut sum = Confusion::default();
-        for c in pairs {
-            sum += c;
-        }
-        sum
+        pairs.iter().sum()
     }
 
     #[test]
-    fn merge_sums_the_counts_of_both() {
+    fn adding_sums_the_counts_of_both() {
         let (truth, pred) = synthetic_pair(1, 50, 0.3);
         let mut both = Confusion::default();
         both.add(&truth[..20], &pred[..20], None);
-        both.merge(&confusion(&truth[20..], &pred[20..]));
+        both += &confusion(&truth[20..], &pred[20..]);
         assert_eq!(both, confusion(&truth, &pred));
     }
 

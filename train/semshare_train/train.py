@@ -72,7 +72,7 @@ COMPAT_DEFAULTS = {  # what configs written before `tight`, `--flow-run` and the
     ("ffm", "flow_scale"): 0.4, ("finetune", "flow_scale"): 0.4,
     **{(stage, "class_weights"): "none" for stage in ("seg", "ffm", "finetune")},
     **{(stage, "ohem"): 0.0 for stage in ("seg", "ffm", "finetune")},
-    ("seg", "rare_crop"): 0.0,
+    **{(stage, "rare_crop"): 0.0 for stage in STAGE_DEFAULTS},
     **{(stage, "amp"): False for stage in STAGE_DEFAULTS},
 }
 OHEM_MIN_KEPT = 4096  # OHEM keeps at least this many pixels of a batch (all of them if fewer)

@@ -380,7 +380,7 @@ struct ModelEval {
     pairs: usize,
     /// CAM-60, CAM-120, 120-OL.
     cameras: [Confusion; 3],
-    /// The same per pair (in the order of the split), for the bootstrap: `cameras` is their sum.
+    /// The same per pair (in the order of the split), for the bootstrap; `cameras` is their sum.
     per_pair: [Vec<Confusion>; 3],
     /// The 95 % bootstrap interval of each camera's mIoU (`None`: no mIoU, or `--bootstrap 0`).
     miou_ci95: [Option<(f64, f64)>; 3],
@@ -517,11 +517,6 @@ fn evaluate(
         ),
     };
     let with_flow = matches!(&model, ServedModel::Dual(m) if m.flow() != semshare_service::model::dual::FlowKind::None);
-    let mut conf = [
-        Confusion::default(),
-        Confusion::default(),
-        Confusion::default(),
-    ];
     let mut per_pair: [Vec<Confusion>; 3] =
         std::array::from_fn(|_| Vec::with_capacity(stems.len()));
     let mut epe = EndPointError::default();
@@ -591,8 +586,7 @@ fn evaluate(
         if let Some(overlap) = &sample.overlap120 {
             pair[2].add(&sample.labels120, &pred120, Some(overlap));
         }
-        for ((total, pairs), pair) in conf.iter_mut().zip(&mut per_pair).zip(pair) {
-            *total += &pair;
+        for (pairs, pair) in per_pair.iter_mut().zip(pair) {
             pairs.push(pair);
         }
         if let (Some(exact), EvalWorkspace::Dual(dw)) = (&sample.flow, &*ws)
@@ -714,7 +708,7 @@ fn evaluate(
         ffm,
         params,
         pairs: stems.len(),
-        cameras: conf,
+        cameras: per_pair.each_ref().map(|pairs| pairs.iter().sum()),
         per_pair,
         miou_ci95: [None; 3],
         delta_ci95: [None; 3],
