@@ -288,6 +288,32 @@ fn eval_of_several_models_sets_them_side_by_side() {
         "{md}"
     );
     assert!(md.contains("## 2 models, `baseline` the reference"), "{md}");
+    // The warping ablation (Table V) carries intervals too: the first model's (the baseline's)
+    // row of its own CAM-60 output prints the JSON's mIoU and interval.
+    let own = md
+        .lines()
+        .find(|l| l.starts_with("| the model's CAM-60 output |"))
+        .unwrap_or_else(|| panic!("no Table V row in\n{md}"));
+    let cells: Vec<&str> = own.split('|').map(str::trim).collect();
+    let (miou, interval) = split(cells[cells.len() - 3]);
+    let theirs = &first["warp_ablation"]["model"];
+    assert_eq!(format!("{miou:.1}"), format!("{:.1}", pct(&theirs["miou"])));
+    let ci = &theirs["miou_ci95"];
+    let rounded = |v: &serde_json::Value| format!("{:.1}", pct(v)).parse::<f64>().unwrap();
+    assert_eq!(interval, (rounded(&ci[0]), rounded(&ci[1])), "{own}");
+    assert!(interval.0 <= interval.1, "{own}");
+    for row in [
+        "homography",
+        "exact_flow",
+        "truth_homography",
+        "truth_exact_flow",
+    ] {
+        let ci = &second["warp_ablation"][row]["miou_ci95"];
+        assert!(
+            ci[0].as_f64().unwrap() <= ci[1].as_f64().unwrap(),
+            "{row}: {ci}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

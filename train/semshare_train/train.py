@@ -433,13 +433,41 @@ def pwc_from_flow_run(run: Path) -> tuple[dict[str, Tensor], str]:
     """A flow run's PWC-Net for the loosely coupled dual model: (its state dict, its configuration
     name). The flow stage trains in ptlflow's convention (BGR input) and the dual model feeds the
     network RGB (`dual.py`), so the first convolution's input channels are reversed: the same
-    function of the same image."""
+    function of the same image.
+
+    `run` may also be an exported loosely coupled dual file with a PWC-Net (`semshare.flow =
+    pwc`, e.g. `models/loosely_pwc_bottleneck.safetensors`): its `flow.` tensors, already in the
+    dual model's RGB order, so that a shipped flow network can be put on a retrained
+    segmentation network without its flow run."""
+    if run.suffix == ".safetensors":
+        return pwc_from_dual_file(run)
     sd, cfg = load_init(run)
     if cfg["stage"] != "flow":
         raise SystemExit(f"--flow-run {run} is a {cfg['stage']} run, not a flow run")
     sd = dict(sd)
     sd["conv1a.0.weight"] = sd["conv1a.0.weight"].flip(1)
     return sd, cfg["pwc"]
+
+
+def pwc_from_dual_file(path: Path) -> tuple[dict[str, Tensor], str]:
+    """The PWC-Net of an exported loosely coupled dual file: (its `flow.` state dict in f32, its
+    configuration name)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    try:
+        meta = safe_open(str(path), "pt").metadata() or {}
+        sd = load_file(str(path))
+    except Exception as err:  # a missing file, or not safetensors
+        raise SystemExit(f"--flow-run {path}: {err}")
+    if meta.get("semshare.mode") != "loosely" or meta.get("semshare.flow") != "pwc":
+        raise SystemExit(f"--flow-run {path}: not a loosely coupled dual file with a PWC-Net "
+                         f"(semshare.mode = {meta.get('semshare.mode')!r}, semshare.flow = {meta.get('semshare.flow')!r})")
+    flow = {k[len("flow."):]: v.float() if v.is_floating_point() else v for k, v in sd.items() if k.startswith("flow.")}
+    for name in ("lite", "nvlabs"):
+        expected = flow_train.build_pwc(name).state_dict()
+        if expected.keys() == flow.keys() and all(expected[k].shape == flow[k].shape for k in flow):
+            return flow, name
+    raise SystemExit(f"--flow-run {path}: its flow. tensors are neither PWC-Net configuration (lite, nvlabs)")
 
 
 def trainable(model: nn.Module, args, step: int, steps: int) -> tuple[list[nn.Parameter], str]:
@@ -822,7 +850,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="correspondence after the homography: none (stage I only; the loosely coupled default), "
                         "the exact gt flow, or the model's own frozen flow network (the tightly coupled default)")
     p.add_argument("--pwc", choices=("lite", "nvlabs"), default="lite", help="flow: the PWC-Net configuration")
-    p.add_argument("--flow-run", help="ffm, loosely coupled: a flow run whose PWC-Net becomes the model's frozen "
+    p.add_argument("--flow-run", help="ffm, loosely coupled: a flow run (or an exported loosely coupled dual "
+                                      ".safetensors file with a PWC-Net) whose PWC-Net becomes the model's frozen "
                                       "flow network (then --flow model is the default)")
     p.add_argument("--flow-scale", type=float, default=dual.FLOW_SCALE,
                    help="loosely coupled with a PWC-Net: its working scale of the CAM-60 image (semshare.flow_scale)")

@@ -357,6 +357,21 @@ class ExportedDataTest(unittest.TestCase):
         self.assertEqual({k: got.metadata()[k] for k in ("semshare.mode", "semshare.flow", "semshare.flow_scale")},
                          {"semshare.mode": "loosely", "semshare.flow": "pwc", "semshare.flow_scale": "0.5"})
         self.assertEqual({k.split(".")[0] for k in got.keys()}, {"seg", "flow", "ffm60", "ffm120"})
+        # the exported file's PWC-Net onto another segmentation run (a shipped flow network on a
+        # retrained network): the same f16-rounded tensors, already in RGB order
+        stage("ffm", "--run", str(runs / "ffm_file"), "--init", str(runs / "seg"), "--flow-run", str(out),
+              "--flow-scale", "0.5", "--steps", "2")
+        again = torch.load(runs / "ffm_file" / "last.pt", weights_only=False)
+        self.assertEqual((again["config"]["flow"], again["config"]["flow_pwc"]), ("model", "lite"))
+        for k in got.keys():
+            if k.startswith("flow."):
+                torch.testing.assert_close(again["model"][k], got.get_tensor(k).float(), rtol=0, atol=0, msg=k)
+        refused = subprocess.run([sys.executable, "-m", "semshare_train.train", "ffm", "--run", str(runs / "x"),
+                                  "--init", str(runs / "seg"), "--flow-run",
+                                  str(REPO / "models/loosely_bottleneck.safetensors"), *common],
+                                 cwd=cwd, capture_output=True, text=True)
+        self.assertNotEqual(refused.returncode, 0)
+        self.assertIn("not a loosely coupled dual file with a PWC-Net", refused.stderr)
 
     def test_short_run_resumes_exactly_and_exports(self):
         run_dir = self.tmp / "run"

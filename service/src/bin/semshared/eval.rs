@@ -97,18 +97,50 @@ struct UnsupervisedRows {
     exact_flow: UnsupervisedLoss,
 }
 
+/// A confusion over the split kept pair by pair too, for the bootstrap interval of its mIoU.
+#[derive(Debug, Default)]
+struct PairedConfusion {
+    /// The sum of `pairs`.
+    total: Confusion,
+    pairs: Vec<Confusion>,
+    /// The 95 % bootstrap interval of `total`'s mIoU (set by [`set_intervals`]).
+    ci95: Option<(f64, f64)>,
+}
+
+impl PairedConfusion {
+    fn push(&mut self, pair: Confusion) {
+        self.total += &pair;
+        self.pairs.push(pair);
+    }
+}
+
 /// The rows of the warping ablation (see the module doc), each a confusion over the CAM-60
 /// pixels inside CAM-120.
 #[derive(Debug, Default)]
 struct WarpAblation {
-    homography: Confusion,
-    model_flow: Option<Confusion>,
-    exact_flow: Confusion,
-    own: Confusion,
+    homography: PairedConfusion,
+    model_flow: Option<PairedConfusion>,
+    exact_flow: PairedConfusion,
+    own: PairedConfusion,
     /// CAM-120's ground-truth labels (one-hot) warped by H and by H + the exact flow: how much
     /// the geometry alone loses, whatever the network.
-    truth_homography: Confusion,
-    truth_exact_flow: Confusion,
+    truth_homography: PairedConfusion,
+    truth_exact_flow: PairedConfusion,
+}
+
+impl WarpAblation {
+    fn rows_mut(&mut self) -> impl Iterator<Item = &mut PairedConfusion> {
+        [
+            Some(&mut self.homography),
+            self.model_flow.as_mut(),
+            Some(&mut self.exact_flow),
+            Some(&mut self.own),
+            Some(&mut self.truth_homography),
+            Some(&mut self.truth_exact_flow),
+        ]
+        .into_iter()
+        .flatten()
+    }
 }
 
 /// Per image size: stage I and the buffers the ablation reuses.
@@ -163,15 +195,15 @@ impl WarpPlan {
 }
 
 /// A markdown table row per confusion: per-class IoU, mIoU, pixel accuracy.
-fn iou_row(name: &str, c: &Confusion) -> String {
+fn iou_row(name: &str, c: &PairedConfusion) -> String {
     let mut row = format!("| {name} |");
-    for iou in c.iou() {
+    for iou in c.total.iou() {
         row.push_str(&format!(" {} |", fmt_pct(iou)));
     }
     row.push_str(&format!(
         " {} | {} |\n",
-        fmt_pct(c.miou()),
-        fmt_pct(c.pixel_accuracy())
+        fmt_miou(c.total.miou(), c.ci95),
+        fmt_pct(c.total.pixel_accuracy())
     ));
     row
 }
@@ -184,6 +216,13 @@ fn iou_json(c: &Confusion) -> serde_json::Value {
         "pixel_accuracy": c.pixel_accuracy(),
         "pixels": c.pixels(),
     })
+}
+
+/// A paired confusion's figures, the interval of its mIoU included.
+fn paired_json(c: &PairedConfusion) -> serde_json::Value {
+    let mut value = iou_json(&c.total);
+    value["miou_ci95"] = ci95_json(c.ci95);
+    value
 }
 
 enum EvalWorkspace {
@@ -319,6 +358,9 @@ fn fmt_delta(delta: Option<f64>, ci95: Option<(f64, f64)>) -> String {
 fn set_intervals(results: &mut [ModelEval], bootstrap: &Bootstrap) {
     for r in results.iter_mut() {
         r.miou_ci95 = std::array::from_fn(|c| bootstrap.miou_ci95(&r.per_pair[c]));
+        for row in r.ablation.rows_mut() {
+            row.ci95 = bootstrap.miou_ci95(&row.pairs);
+        }
     }
     if results.len() < 2 {
         return;
@@ -521,7 +563,7 @@ fn evaluate(
         std::array::from_fn(|_| Vec::with_capacity(stems.len()));
     let mut epe = EndPointError::default();
     let mut ablation = WarpAblation {
-        model_flow: with_flow.then(Confusion::default),
+        model_flow: with_flow.then(PairedConfusion::default),
         ..WarpAblation::default()
     };
     let mut unsupervised = UnsupervisedRows {
@@ -644,9 +686,13 @@ fn evaluate(
                     &mut plan.warped,
                     &mut plan.labels,
                 );
-                conf.add(&sample.labels60, &plan.labels, inside);
+                let mut pair = Confusion::default();
+                pair.add(&sample.labels60, &plan.labels, inside);
+                conf.push(pair);
             }
-            ablation.own.add(&sample.labels60, &pred60, inside);
+            let mut own = Confusion::default();
+            own.add(&sample.labels60, &pred60, inside);
+            ablation.own.push(own);
             for (dst, &v) in plan.img120.iter_mut().zip(&sample.cam120.data) {
                 *dst = f32::from(v) / 255.0;
             }
@@ -786,10 +832,10 @@ fn markdown(r: &ModelEval, data: &Path, threads: u16, note: Option<&str>) -> Str
         ));
     }
     let ablation = &r.ablation;
-    if ablation.own.pixels() > 0 {
+    if ablation.own.total.pixels() > 0 {
         md.push_str(&format!(
             "\nCAM-60 from CAM-120's segmentation alone, warped into CAM-60's view without fusion (the paper's Table V), over the {} CAM-60 pixels inside CAM-120:\n\n| CAM-60 labels |",
-            ablation.own.pixels()
+            ablation.own.total.pixels()
         ));
         for c in class_names() {
             md.push_str(&format!(" {c} |"));
@@ -900,7 +946,10 @@ fn comparison(results: &[ModelEval], note: &str) -> String {
                 cell(|v| v.0, 2),
                 cell(|v| v.1, 4),
                 cell(|v| v.2, 4),
-                fmt_pct(r.ablation.model_flow.as_ref().and_then(Confusion::miou))
+                r.ablation
+                    .model_flow
+                    .as_ref()
+                    .map_or_else(|| "—".into(), |c| fmt_miou(c.total.miou(), c.ci95))
             ));
         }
     }
@@ -944,14 +993,14 @@ fn json(r: &ModelEval, bootstrap: &Bootstrap) -> serde_json::Value {
         .collect();
     let (model_epe, stage_one_epe) = r.epe.means().unzip();
     let ablation = &r.ablation;
-    let warp = (ablation.own.pixels() > 0).then(|| {
+    let warp = (ablation.own.total.pixels() > 0).then(|| {
         serde_json::json!({
-            "homography": iou_json(&ablation.homography),
-            "model_flow": ablation.model_flow.as_ref().map(iou_json),
-            "exact_flow": iou_json(&ablation.exact_flow),
-            "model": iou_json(&ablation.own),
-            "truth_homography": iou_json(&ablation.truth_homography),
-            "truth_exact_flow": iou_json(&ablation.truth_exact_flow),
+            "homography": paired_json(&ablation.homography),
+            "model_flow": ablation.model_flow.as_ref().map(paired_json),
+            "exact_flow": paired_json(&ablation.exact_flow),
+            "model": paired_json(&ablation.own),
+            "truth_homography": paired_json(&ablation.truth_homography),
+            "truth_exact_flow": paired_json(&ablation.truth_exact_flow),
         })
     });
     let unsupervised_json = |loss: Option<&UnsupervisedLoss>| {
