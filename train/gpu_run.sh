@@ -23,6 +23,8 @@
 #   DEVICE=cuda THREADS=16 WORKERS=14 PAIRS=500 SIZE=960x604 CROP=480x302 SCALES=0.5,1.25
 #   SEG_MIN=2 FLOW_MIN=1 TIGHT_MIN=0.75 FFM_MIN=0.4 FT_MIN=0.75 (minutes per stage)
 #   SEG_BATCH=32 PAIR_BATCH=8 PAIR_SIZE=960x604 (the dual stages' pair size)
+#   FT_LR=0.002 (the fine-tune's rate: the stage's default 0.015 is the from-scratch one, and
+#   0.002 is what lifted the CPU-trained default, models/README.md)
 #   PYTHON=python
 #   TINY=1: DEVICE=cpu, 12 pairs at 256x160, 0.1 minutes per stage (a check of the script itself)
 set -euo pipefail
@@ -85,7 +87,8 @@ stage seg seg --run "$runs/seg" --crop "$CROP" --scales "$SCALES" --rare-crop 0.
 stage flow flow --run "$runs/flow" --crop "$FLOW_CROP" --batch "$PAIR_BATCH" --minutes "$FLOW_MIN"
 pairs=(--size "$PAIR_SIZE" --batch "$PAIR_BATCH")
 stage ffm ffm --run "$runs/ffm" --init "$runs/seg" "${pairs[@]}" --ohem 0.3 --minutes "$FFM_MIN"
-stage finetune finetune --run "$runs/ft" --init "$runs/ffm" "${pairs[@]}" --ohem 0.3 --minutes "$FT_MIN"
+stage finetune finetune --run "$runs/ft" --init "$runs/ffm" "${pairs[@]}" --ohem 0.3 --lr "${FT_LR:-0.002}" \
+    --minutes "$FT_MIN"
 stage ffm_pwc ffm --run "$runs/ffm_pwc" --init "$runs/seg" --flow-run "$runs/flow" --flow-scale 0.5 \
     "${pairs[@]}" --ohem 0.3 --minutes "$FFM_MIN"
 stage tight tight --run "$runs/tight" --init "$runs/seg" "${pairs[@]}" --minutes "$TIGHT_MIN"

@@ -14,13 +14,13 @@ use crate::model::rig::{Intrinsics, RigGeometry};
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../models/default.toml");
 
 /// The weights used when neither the config nor the command line names a file: the shipped
-/// trained model `models/loosely_bottleneck.safetensors` (its README says how it was made and
+/// trained model `models/loosely_bottleneck_ft.safetensors` (its README says how it was made and
 /// what it scores), compiled into the binary so that an installed `semshared` serves from any
 /// folder.
-pub const BUILT_IN_WEIGHTS: &[u8] = include_bytes!("../../models/loosely_bottleneck.safetensors");
+pub const BUILT_IN_WEIGHTS: &[u8] = include_bytes!("../../models/loosely_bottleneck_ft.safetensors");
 
 /// How the built-in weights are named in logs and messages.
-pub const BUILT_IN_WEIGHTS_NAME: &str = "built-in models/loosely_bottleneck.safetensors";
+pub const BUILT_IN_WEIGHTS_NAME: &str = "built-in models/loosely_bottleneck_ft.safetensors";
 
 /// Where the daemon's weights come from.
 #[derive(Clone, Debug, PartialEq, Eq)]

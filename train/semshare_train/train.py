@@ -386,9 +386,18 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
     elif cfg["stage"] in ("ffm", "finetune"):
         if (cfg["ffm60"], cfg["ffm120"], cfg["ffm_mid"]) != (args.ffm60, args.ffm120, args.ffm_mid):
             raise SystemExit(f"--init has FFMs {cfg['ffm60']}/{cfg['ffm120']} mid {cfg['ffm_mid']}")
-        if cfg.get("flow_scale", dual.FLOW_SCALE) != args.flow_scale:
-            raise SystemExit(f"--init ran its PWC-Net at --flow-scale {cfg.get('flow_scale')}, not {args.flow_scale}")
-        model.load_state_dict(sd, strict=True)
+        if args.flow_run:  # a PWC-Net added to a model without one: its FFMs retrained on the flow
+            if cfg.get("flow_pwc"):
+                raise SystemExit(f"--flow-run: --init {args.init} has a PWC-Net already")
+            missing, unexpected = model.load_state_dict(sd, strict=False)
+            stray = [k for k in missing if not k.startswith("flow.")] + list(unexpected)
+            if stray:
+                raise SystemExit(f"--init {args.init}: not a loosely coupled state dict ({stray[:5]})")
+            model.flow.load_state_dict(flow_sd, strict=True)
+        else:
+            if cfg.get("flow_scale", dual.FLOW_SCALE) != args.flow_scale:
+                raise SystemExit(f"--init ran its PWC-Net at --flow-scale {cfg.get('flow_scale')}, not {args.flow_scale}")
+            model.load_state_dict(sd, strict=True)
     else:
         raise SystemExit(f"--init {args.init} is a {cfg['stage']} run; {args.stage} starts from a seg, tight or ffm run")
     has_flow = args.mode == "tightly" or model.flow is not None

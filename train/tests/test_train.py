@@ -366,6 +366,20 @@ class ExportedDataTest(unittest.TestCase):
         for k in got.keys():
             if k.startswith("flow."):
                 torch.testing.assert_close(again["model"][k], got.get_tensor(k).float(), rtol=0, atol=0, msg=k)
+        # ... and onto a model whose FFMs were trained without a flow (an ffm or finetune run): its
+        # segmentation network and FFMs are the start, the file's PWC-Net is added
+        stage("ffm", "--run", str(runs / "ffm_plain"), "--init", str(runs / "seg"), "--steps", "2")
+        stage("ffm", "--run", str(runs / "ffm_added"), "--init", str(runs / "ffm_plain"), "--flow-run", str(out),
+              "--flow-scale", "0.5", "--steps", "2", "--lr", "0")
+        plain = torch.load(runs / "ffm_plain" / "last.pt", weights_only=False)["model"]
+        added = torch.load(runs / "ffm_added" / "last.pt", weights_only=False)
+        self.assertEqual((added["config"]["flow"], added["config"]["flow_pwc"]), ("model", "lite"))
+        for k, v in plain.items():  # lr 0: no weight moves (the trained FFM's BN statistics do)
+            if k.startswith("seg.") or not k.endswith(("running_mean", "running_var", "num_batches_tracked")):
+                torch.testing.assert_close(added["model"][k], v, rtol=0, atol=0, msg=k)
+        for k in got.keys():
+            if k.startswith("flow."):
+                torch.testing.assert_close(added["model"][k], got.get_tensor(k).float(), rtol=0, atol=0, msg=k)
         refused = subprocess.run([sys.executable, "-m", "semshare_train.train", "ffm", "--run", str(runs / "x"),
                                   "--init", str(runs / "seg"), "--flow-run",
                                   str(REPO / "models/loosely_bottleneck.safetensors"), *common],
