@@ -17,7 +17,8 @@ pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../models/default.toml");
 /// trained model `models/loosely_bottleneck_ft.safetensors` (its README says how it was made and
 /// what it scores), compiled into the binary so that an installed `semshared` serves from any
 /// folder.
-pub const BUILT_IN_WEIGHTS: &[u8] = include_bytes!("../../models/loosely_bottleneck_ft.safetensors");
+pub const BUILT_IN_WEIGHTS: &[u8] =
+    include_bytes!("../../models/loosely_bottleneck_ft.safetensors");
 
 /// How the built-in weights are named in logs and messages.
 pub const BUILT_IN_WEIGHTS_NAME: &str = "built-in models/loosely_bottleneck_ft.safetensors";
