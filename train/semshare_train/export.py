@@ -177,15 +177,11 @@ def load_dual(path: Path) -> nn.Module:
 
 
 def pwc_of(sd: dict[str, torch.Tensor]) -> nn.Module:
-    """The PWC-Net configuration (lite or NVlabs) whose state dict `sd` is."""
-    for name in ("lite", "nvlabs"):
-        net = flow_train.build_pwc(name)
-        try:
-            net.load_state_dict(sd, strict=True)
-            return net
-        except RuntimeError:
-            continue
-    raise SystemExit("flow.: neither a lite nor an NVlabs PWC-Net state dict")
+    """The PWC-Net configuration (lite or NVlabs) whose state dict `sd` is, built."""
+    name = flow_train.pwc_config_of(sd)
+    if name is None:
+        raise SystemExit("flow.: neither a lite nor an NVlabs PWC-Net state dict")
+    return flow_train.build_pwc(name)
 
 
 @torch.no_grad()

@@ -39,6 +39,16 @@ def build_pwc(name: str) -> PwcNet:
     return PwcNet(PwcConfig.lite() if name == "lite" else PwcConfig.nvlabs())
 
 
+def pwc_config_of(sd: dict[str, Tensor]) -> str | None:
+    """The PWC-Net configuration (`lite` or `nvlabs`) whose state dict `sd` is (its names and
+    shapes); None for neither."""
+    for name in ("lite", "nvlabs"):
+        expected = build_pwc(name).state_dict()
+        if expected.keys() == sd.keys() and all(expected[k].shape == sd[k].shape for k in sd):
+            return name
+    return None
+
+
 def warp_120_into_60(img120: Tensor, h: np.ndarray, size60: tuple[int, int]) -> tuple[Tensor, Tensor]:
     """Stage I: CAM-120 (C, H, W) sampled at H⁻¹(p) for every CAM-60 pixel p; (image, inside)."""
     coords, valid = sharing.map_60_to_120(h, (img120.shape[2], img120.shape[1]), size60, None,

@@ -472,10 +472,9 @@ def pwc_from_dual_file(path: Path) -> tuple[dict[str, Tensor], str]:
         raise SystemExit(f"--flow-run {path}: not a loosely coupled dual file with a PWC-Net "
                          f"(semshare.mode = {meta.get('semshare.mode')!r}, semshare.flow = {meta.get('semshare.flow')!r})")
     flow = {k[len("flow."):]: v.float() if v.is_floating_point() else v for k, v in sd.items() if k.startswith("flow.")}
-    for name in ("lite", "nvlabs"):
-        expected = flow_train.build_pwc(name).state_dict()
-        if expected.keys() == flow.keys() and all(expected[k].shape == flow[k].shape for k in flow):
-            return flow, name
+    name = flow_train.pwc_config_of(flow)
+    if name is not None:
+        return flow, name
     raise SystemExit(f"--flow-run {path}: its flow. tensors are neither PWC-Net configuration (lite, nvlabs)")
 
 

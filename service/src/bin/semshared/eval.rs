@@ -97,7 +97,8 @@ struct UnsupervisedRows {
     exact_flow: UnsupervisedLoss,
 }
 
-/// A confusion over the split kept pair by pair too, for the bootstrap interval of its mIoU.
+/// A confusion over the split kept pair by pair too, for the bootstrap interval of its mIoU: a
+/// camera of Table II or a row of the warping ablation.
 #[derive(Debug, Default)]
 struct PairedConfusion {
     /// The sum of `pairs`.
@@ -357,8 +358,7 @@ fn fmt_delta(delta: Option<f64>, ci95: Option<(f64, f64)>) -> String {
 /// paired difference to the first model's (the first one's to itself: `[0, 0]`).
 fn set_intervals(results: &mut [ModelEval], bootstrap: &Bootstrap) {
     for r in results.iter_mut() {
-        r.miou_ci95 = std::array::from_fn(|c| bootstrap.miou_ci95(&r.per_pair[c]));
-        for row in r.ablation.rows_mut() {
+        for row in r.cameras.iter_mut().chain(r.ablation.rows_mut()) {
             row.ci95 = bootstrap.miou_ci95(&row.pairs);
         }
     }
@@ -369,7 +369,7 @@ fn set_intervals(results: &mut [ModelEval], bootstrap: &Bootstrap) {
         .iter()
         .map(|r| {
             std::array::from_fn(|c| {
-                bootstrap.miou_difference_ci95(&r.per_pair[c], &results[0].per_pair[c])
+                bootstrap.miou_difference_ci95(&r.cameras[c].pairs, &results[0].cameras[c].pairs)
             })
         })
         .collect();
@@ -420,12 +420,9 @@ struct ModelEval {
     ffm: Option<String>,
     params: u64,
     pairs: usize,
-    /// CAM-60, CAM-120, 120-OL.
-    cameras: [Confusion; 3],
-    /// The same per pair (in the order of the split), for the bootstrap; `cameras` is their sum.
-    per_pair: [Vec<Confusion>; 3],
-    /// The 95 % bootstrap interval of each camera's mIoU (`None`: no mIoU, or `--bootstrap 0`).
-    miou_ci95: [Option<(f64, f64)>; 3],
+    /// CAM-60, CAM-120, 120-OL, pair by pair (in the order of the split) with each camera's
+    /// 95 % bootstrap interval (`None`: no mIoU, or `--bootstrap 0`).
+    cameras: [PairedConfusion; 3],
     /// The paired 95 % bootstrap interval of each camera's mIoU minus the first model's (set
     /// when several models are compared).
     delta_ci95: [Option<(f64, f64)>; 3],
@@ -447,7 +444,7 @@ impl ModelEval {
     }
 
     fn miou(&self, camera: usize) -> Option<f64> {
-        self.cameras[camera].miou()
+        self.cameras[camera].total.miou()
     }
 
     /// This model's mIoU minus `first`'s on `camera`.
@@ -559,8 +556,7 @@ fn evaluate(
         ),
     };
     let with_flow = matches!(&model, ServedModel::Dual(m) if m.flow() != semshare_service::model::dual::FlowKind::None);
-    let mut per_pair: [Vec<Confusion>; 3] =
-        std::array::from_fn(|_| Vec::with_capacity(stems.len()));
+    let mut cameras: [PairedConfusion; 3] = Default::default();
     let mut epe = EndPointError::default();
     let mut ablation = WarpAblation {
         model_flow: with_flow.then(PairedConfusion::default),
@@ -628,8 +624,8 @@ fn evaluate(
         if let Some(overlap) = &sample.overlap120 {
             pair[2].add(&sample.labels120, &pred120, Some(overlap));
         }
-        for (pairs, pair) in per_pair.iter_mut().zip(pair) {
-            pairs.push(pair);
+        for (camera, pair) in cameras.iter_mut().zip(pair) {
+            camera.push(pair);
         }
         if let (Some(exact), EvalWorkspace::Dual(dw)) = (&sample.flow, &*ws)
             && let Some(field) = dw.flow()
@@ -754,9 +750,7 @@ fn evaluate(
         ffm,
         params,
         pairs: stems.len(),
-        cameras: per_pair.each_ref().map(|pairs| pairs.iter().sum()),
-        per_pair,
-        miou_ci95: [None; 3],
+        cameras,
         delta_ci95: [None; 3],
         epe,
         ablation,
@@ -783,7 +777,8 @@ fn table_ii(results: &[ModelEval], named: bool) -> String {
     md.push_str(&"---:|".repeat(CLASSES.len() + 4));
     md.push('\n');
     for r in results {
-        for (camera, (name, c)) in CAMERAS.iter().zip(&r.cameras).enumerate() {
+        for (name, camera) in CAMERAS.iter().zip(&r.cameras) {
+            let c = &camera.total;
             if c.pixels() == 0 {
                 continue;
             }
@@ -796,7 +791,7 @@ fn table_ii(results: &[ModelEval], named: bool) -> String {
             }
             md.push_str(&format!(
                 " {} | {} | {:.2}M | {:.1} |\n",
-                fmt_miou(c.miou(), r.miou_ci95[camera]),
+                fmt_miou(c.miou(), camera.ci95),
                 fmt_pct(c.pixel_accuracy()),
                 r.params as f64 / 1e6,
                 r.fps()
@@ -911,7 +906,7 @@ fn comparison(results: &[ModelEval], note: &str) -> String {
             let delta_ci95 = if k == 0 { None } else { r.delta_ci95[camera] };
             md.push_str(&format!(
                 " {} | {} |",
-                fmt_miou(r.miou(camera), r.miou_ci95[camera]),
+                fmt_miou(r.miou(camera), r.cameras[camera].ci95),
                 fmt_delta(r.delta(first, camera), delta_ci95),
             ));
         }
@@ -984,12 +979,7 @@ fn json(r: &ModelEval, bootstrap: &Bootstrap) -> serde_json::Value {
     let cameras: serde_json::Map<String, serde_json::Value> = CAMERAS
         .iter()
         .zip(&r.cameras)
-        .zip(r.miou_ci95)
-        .map(|((name, c), ci95)| {
-            let mut camera = iou_json(c);
-            camera["miou_ci95"] = ci95_json(ci95);
-            ((*name).to_owned(), camera)
-        })
+        .map(|(name, c)| ((*name).to_owned(), paired_json(c)))
         .collect();
     let (model_epe, stage_one_epe) = r.epe.means().unzip();
     let ablation = &r.ablation;
