@@ -674,7 +674,7 @@ mod avx512 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
+    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
     use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
 
@@ -771,11 +771,11 @@ mod avx2 {
             if !job.bias.is_null() {
                 for v in 0..NV {
                     for h in 0..2 {
-                        if lanes[v][h] > 0 {
-                            init[v][h] = _mm256_maskload_ps(
-                                job.bias.add(col0 + v * PANEL_WIDTH + h * 8),
-                                masks[v][h],
-                            );
+                        let at = job.bias.add(col0 + v * PANEL_WIDTH + h * 8);
+                        if lanes[v][h] == 8 {
+                            init[v][h] = _mm256_loadu_ps(at);
+                        } else if lanes[v][h] > 0 {
+                            init[v][h] = _mm256_maskload_ps(at, masks[v][h]);
                         }
                     }
                 }
@@ -816,35 +816,86 @@ mod avx2 {
                     }
                 }
             }
-            for r in 0..MR {
-                if PARTIAL && r >= rows {
-                    break;
-                }
-                let c_row = job.c.add((row0 + r) * job.ldc + col0);
-                for v in 0..NV {
-                    for h in 0..2 {
-                        let n = lanes[v][h];
-                        if n == 0 {
-                            continue;
-                        }
-                        let offset = v * PANEL_WIDTH + h * 8;
-                        let sum = acc[r][v][h];
-                        let mut x = simd::activate::<simd::Avx2>(sum, job.activation, false);
-                        if !job.residual.is_null() {
-                            let res = job
-                                .residual
-                                .add((row0 + r) * job.ld_residual + col0 + offset);
-                            let res = if n == 8 {
-                                _mm256_loadu_ps(res)
-                            } else {
-                                _mm256_maskload_ps(res, masks[v][h])
-                            };
-                            x = _mm256_add_ps(x, res);
-                        }
-                        if n == 8 {
-                            _mm256_storeu_ps(c_row.add(offset), x);
-                        } else {
-                            _mm256_maskstore_ps(c_row.add(offset), masks[v][h], x);
+            // The store: one match on the activation per tile (an arm per activation, each
+            // a straight run of the tile's stores), so the accumulators stay in registers and
+            // no element dispatches on the activation or on its lane count (the match inside
+            // the loop was a jump table per vector, and the loop kept the tile on the stack).
+            let store = StoreTile {
+                c: job.c.add(row0 * job.ldc + col0),
+                ldc: job.ldc,
+                residual: if job.residual.is_null() {
+                    job.residual
+                } else {
+                    job.residual.add(row0 * job.ld_residual + col0)
+                },
+                ld_residual: job.ld_residual,
+                full: cols == NV * PANEL_WIDTH,
+                rows,
+            };
+            match job.activation {
+                Activation::None => store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, |x| x),
+                Activation::Relu => store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, |x| {
+                    simd::activate::<simd::Avx2>(x, Activation::Relu, false)
+                }),
+                Activation::Hardswish => store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, |x| {
+                    simd::activate::<simd::Avx2>(x, Activation::Hardswish, false)
+                }),
+                other => store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, |x| {
+                    simd::activate::<simd::Avx2>(x, other, false)
+                }),
+            }
+        }
+    }
+
+    /// Where one tile's values go: `rows` rows of `c` from its first column (`ldc` apart), the
+    /// residual rows to add (null: none); `full` when every lane of every panel is a column.
+    struct StoreTile {
+        c: *mut f32,
+        ldc: usize,
+        residual: *const f32,
+        ld_residual: usize,
+        full: bool,
+        rows: usize,
+    }
+
+    impl StoreTile {
+        /// Stores `act(acc) + residual` (masked lanes untouched).
+        ///
+        /// # Safety
+        /// AVX2 must be available; the tile's rows (the first `rows` of `MR`) of `c` and of the
+        /// residual hold every valid lane; `lanes` and `masks` describe the valid lanes.
+        #[inline(always)]
+        unsafe fn rows<const MR: usize, const NV: usize, const PARTIAL: bool>(
+            &self,
+            acc: &[[[__m256; 2]; NV]; MR],
+            lanes: &[[usize; 2]; NV],
+            masks: &[[__m256i; 2]; NV],
+            act: impl Fn(__m256) -> __m256,
+        ) {
+            // SAFETY: the caller's contract: every address below is a valid lane of the tile.
+            unsafe {
+                for r in 0..MR {
+                    if PARTIAL && r >= self.rows {
+                        break;
+                    }
+                    let c_row = self.c.add(r * self.ldc);
+                    let res_row = self.residual.wrapping_add(r * self.ld_residual);
+                    for v in 0..NV {
+                        for h in 0..2 {
+                            let offset = v * PANEL_WIDTH + h * 8;
+                            let mut x = act(acc[r][v][h]);
+                            if self.full {
+                                if !self.residual.is_null() {
+                                    x = _mm256_add_ps(x, _mm256_loadu_ps(res_row.add(offset)));
+                                }
+                                _mm256_storeu_ps(c_row.add(offset), x);
+                            } else if lanes[v][h] > 0 {
+                                if !self.residual.is_null() {
+                                    let res = _mm256_maskload_ps(res_row.add(offset), masks[v][h]);
+                                    x = _mm256_add_ps(x, res);
+                                }
+                                _mm256_maskstore_ps(c_row.add(offset), masks[v][h], x);
+                            }
                         }
                     }
                 }
