@@ -825,7 +825,12 @@ unsafe fn row_blocked<S: Simd, const K: usize, const SX: usize, const D: usize>(
                 ox += 1;
             }
         }
-        if S::LANES >= 16 {
+        // Eight pixels: eight independent chains of FMAs. With 8 lanes, for 5×5 filters only
+        // (14 of 16 ymm): four chains of five taps a filter row leave AVX2's two FMA units
+        // waiting on the latency (Zen 3, one thread, 5×5 rows 10–20 % faster at eight); a 3×3
+        // row has fewer taps per chain and its band of columns outgrew the prefetchers (a
+        // 151 × 240 × 72 3×3 row was slower at eight).
+        if S::LANES >= 16 || K >= 5 {
             while ox + 8 <= x_hi {
                 tile::<S, K, SX, D, 8, false>(&ctx, ox, t0, t1);
                 ox += 8;
