@@ -11,7 +11,8 @@
 //! the accumulators' initial value and the activation and residual are applied as the tile is
 //! stored (partial column panels use masked loads and stores). AVX-512 uses
 //! `(MR, NV) ∈ {(6, 4), (8, 3), (12, 2), (16, 1)}` zmm tiles (32 registers), AVX2 `(6, 1)`
-//! with two ymm per panel (16 registers), the portable path 4 × 1 panels the compiler
+//! with two ymm per panel (16 registers) and, for the last 24 columns of a width 8 past a
+//! multiple of 16, 3 × 24 tiles; the portable path 4 × 1 panels the compiler
 //! vectorises. Rows are split into tasks for rayon's current pool; problems too small to pay
 //! for a task run on the caller.
 
@@ -711,7 +712,22 @@ mod avx2 {
                     ..*job
                 }
             };
-            for panel in 0..b.panels {
+            // Where `n` is 8 past a multiple of 16 (24, 40, 72, 120, 184, 200: the early
+            // blocks of MobileNetV3), the last 24 columns are 3 × 24 tiles instead of a full
+            // and a half 16-column panel: no multiply-adds on padding (a third of the work of
+            // the projections to 24 channels was). Nine accumulators, three `B` vectors and the
+            // broadcast: 13 ymm (4 × 24 needs all 16 and spills).
+            let tail24 = b.n >= 24 && b.n % PANEL_WIDTH == 8;
+            let wide_panels = if tail24 { b.panels - 2 } else { b.panels };
+            if tail24 {
+                let prefetch_a = wide_panels == 0
+                    && job.window.taps_x > 1
+                    && job.window.a_step_x.unsigned_abs() >= PAGE_FLOATS;
+                // SAFETY: forwarded contract; panels `wide_panels` and `wide_panels + 1` hold
+                // the last 24 columns (all of them valid).
+                unsafe { row_tiles!(band, 3, 2, tile24, 1, b, &band, wide_panels, prefetch_a) }
+            }
+            for panel in 0..wide_panels {
                 let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
                 // An `A` of several taps (the column blocks of a sliced projection: 30 runs of
                 // 32 values per row, 285 KiB apart) defeats the hardware prefetcher, which
@@ -847,6 +863,128 @@ mod avx2 {
         }
     }
 
+    /// One `MR × 24` tile (`MR ≤ 3`): columns `panel·16..panel·16 + 24` (all valid: the panel
+    /// and the first half of the next), three ymm per row; otherwise as [`tile`]. (`NV` is
+    /// unused: the row-tile walker passes it.)
+    ///
+    /// # Safety
+    /// As [`tile`]; columns `panel·16..panel·16 + 24` are all below `n`.
+    #[inline(never)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile24<const MR: usize, const NV: usize, const PARTIAL: bool>(
+        b: &PackedB,
+        job: &RowBlock,
+        panel: usize,
+        prefetch_a: bool,
+        row0: usize,
+        rows: usize,
+    ) {
+        let panel_stride = b.k * PANEL_WIDTH;
+        let col0 = panel * PANEL_WIDTH;
+        // Offsets in packed B of the three groups of 8 columns, and in a row of C.
+        let group = [0, 8, panel_stride];
+        let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
+        let w = job.window;
+        // SAFETY: as in `tile`; all 24 columns are valid, so nothing is masked.
+        unsafe {
+            let mut init = [_mm256_setzero_ps(); 3];
+            if !job.bias.is_null() {
+                for u in 0..3 {
+                    init[u] = _mm256_loadu_ps(job.bias.add(col0 + u * 8));
+                }
+            }
+            let mut acc = [init; MR];
+            let a_tile = job.a.add(row0 * job.lda);
+            let b_block = b
+                .as_ptr()
+                .add(panel * panel_stride + job.b_first_row * PANEL_WIDTH);
+            for ty in 0..w.taps_y {
+                for tx in 0..w.taps_x {
+                    let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
+                    let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
+                    if prefetch_a && !PARTIAL {
+                        for r in 0..MR {
+                            let next = a_tap.wrapping_add((MR + r) * job.lda);
+                            let mut p = 0;
+                            while p < job.k {
+                                _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(p).cast());
+                                p += 16;
+                            }
+                        }
+                    }
+                    let a_rows: [*const f32; MR] =
+                        std::array::from_fn(|r| a_tap.add(row_offsets[r]));
+                    let b_groups = [
+                        b_tap.add(group[0]),
+                        b_tap.add(group[1]),
+                        b_tap.add(group[2]),
+                    ];
+                    acc = reduce24::<MR>(acc, a_rows, b_groups, job.k);
+                }
+            }
+            let c = job.c.add(row0 * job.ldc + col0);
+            let residual = if job.residual.is_null() {
+                job.residual
+            } else {
+                job.residual.add(row0 * job.ld_residual + col0)
+            };
+            let store = StoreTile {
+                c,
+                ldc: job.ldc,
+                residual,
+                ld_residual: job.ld_residual,
+                full: true,
+                rows,
+            };
+            match job.activation {
+                Activation::None => store.rows24::<MR, PARTIAL>(&acc, |x| x),
+                Activation::Relu => store.rows24::<MR, PARTIAL>(&acc, |x| {
+                    simd::activate::<simd::Avx2>(x, Activation::Relu, false)
+                }),
+                Activation::Hardswish => store.rows24::<MR, PARTIAL>(&acc, |x| {
+                    simd::activate::<simd::Avx2>(x, Activation::Hardswish, false)
+                }),
+                other => store
+                    .rows24::<MR, PARTIAL>(&acc, |x| simd::activate::<simd::Avx2>(x, other, false)),
+            }
+        }
+    }
+
+    /// `acc += A · B` over `k` for a [`tile24`]: rows of `A` at `a`, the three groups of 8
+    /// columns of `B` at `b` (rows 16 values apart). A function of its own that returns the
+    /// accumulators by value: inline in the tap loops, LLVM stored every accumulator to the
+    /// stack on every step (the epilogue's arms read them from there), at half the speed.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `k` values readable at every `a[r]`, `k` rows of 8 at every `b[u]`
+    /// (32-byte aligned).
+    #[inline(always)]
+    unsafe fn reduce24<const MR: usize>(
+        mut acc: [[__m256; 3]; MR],
+        a: [*const f32; MR],
+        b: [*const f32; 3],
+        k: usize,
+    ) -> [[__m256; 3]; MR] {
+        // SAFETY: the caller's contract.
+        unsafe {
+            for p in 0..k {
+                let at = p * PANEL_WIDTH;
+                let b_row = [
+                    _mm256_load_ps(b[0].add(at)),
+                    _mm256_load_ps(b[1].add(at)),
+                    _mm256_load_ps(b[2].add(at)),
+                ];
+                for r in 0..MR {
+                    let a_value = _mm256_set1_ps(*a[r].add(p));
+                    for u in 0..3 {
+                        acc[r][u] = _mm256_fmadd_ps(a_value, b_row[u], acc[r][u]);
+                    }
+                }
+            }
+        }
+        acc
+    }
+
     /// Where one tile's values go: `rows` rows of `c` from its first column (`ldc` apart), the
     /// residual rows to add (null: none); `full` when every lane of every panel is a column.
     struct StoreTile {
@@ -859,6 +997,35 @@ mod avx2 {
     }
 
     impl StoreTile {
+        /// [`rows`](Self::rows) for a [`tile24`]: three full ymm per row.
+        ///
+        /// # Safety
+        /// As [`rows`](Self::rows), with 24 valid columns.
+        #[inline(always)]
+        unsafe fn rows24<const MR: usize, const PARTIAL: bool>(
+            &self,
+            acc: &[[__m256; 3]; MR],
+            act: impl Fn(__m256) -> __m256,
+        ) {
+            // SAFETY: the caller's contract.
+            unsafe {
+                for r in 0..MR {
+                    if PARTIAL && r >= self.rows {
+                        break;
+                    }
+                    let c_row = self.c.add(r * self.ldc);
+                    let res_row = self.residual.wrapping_add(r * self.ld_residual);
+                    for u in 0..3 {
+                        let mut x = act(acc[r][u]);
+                        if !self.residual.is_null() {
+                            x = _mm256_add_ps(x, _mm256_loadu_ps(res_row.add(u * 8)));
+                        }
+                        _mm256_storeu_ps(c_row.add(u * 8), x);
+                    }
+                }
+            }
+        }
+
         /// Stores `act(acc) + residual` (masked lanes untouched).
         ///
         /// # Safety
@@ -1287,6 +1454,40 @@ mod tests {
             residual_stride_extra: Some(0),
             seed: 11,
         });
+    }
+
+    /// Widths 8 past a multiple of 16, whose last 24 columns are one AVX2 tile of 3 × 24
+    /// (the property test's widths are odd): every row tail of that tile, short and long
+    /// reductions (the banded and the plain path), every activation, with a residual.
+    #[test]
+    fn widths_eight_past_a_panel_match_reference() {
+        let activations = [
+            Activation::None,
+            Activation::Relu,
+            Activation::Hardswish,
+            Activation::Hardsigmoid,
+            Activation::Sigmoid,
+            Activation::LeakyRelu(0.1),
+        ];
+        let mut seed = 500;
+        for n in [24, 40, 56, 72, 120, 200] {
+            for m in [1, 2, 3, 4, 5, 7, 26, 31] {
+                for k in [1, 24, 72] {
+                    seed += 1;
+                    check(&Case {
+                        m,
+                        k,
+                        n,
+                        lda_extra: (seed % 2) as usize,
+                        ldc_extra: (seed % 3) as usize,
+                        with_bias: seed % 4 != 0,
+                        activation: activations[seed as usize % activations.len()],
+                        residual_stride_extra: (seed % 5 != 0).then_some(1),
+                        seed,
+                    });
+                }
+            }
+        }
     }
 
     #[test]
