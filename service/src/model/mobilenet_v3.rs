@@ -22,6 +22,7 @@ use crate::engine::weights::{WeightLoadError, Weights};
 use crate::engine::{CameraImage, Isa, Shape};
 use rayon::prelude::*;
 use std::ops::Range;
+use std::sync::Mutex;
 
 use super::layers::{
     DepthwiseConvBn, PointwiseConvBn, RgbStemConvBn, SqueezeExcitation, make_divisible,
@@ -208,8 +209,8 @@ pub struct BackboneWorkspace {
     banded: Vec<Option<BandPlan>>,
     /// Per block: its channel slices, where it runs slice by slice, or `None`.
     sliced: Vec<Option<ChannelSlices>>,
-    /// One per chunk of output rows of a banded block, or of the slices of a sliced one (up
-    /// to [`MAX_CHUNKS`]).
+    /// One per chunk of output rows of a banded block, or per pool thread running the slices
+    /// of a sliced one ([`MAX_CHUNKS`] of them).
     chunks: Vec<ChunkScratch>,
     /// The squeeze-excitation sums of a banded block, shared by its chunks.
     band_sums: ChannelSums,
@@ -705,30 +706,34 @@ impl MobileNetV3Large {
         let slice_out = out_shape.with_channels(plan.width);
         let count = plan.slices.len();
         let region = slice_out.len();
-        let chunks = (2 * rayon::current_num_threads())
-            .clamp(1, MAX_CHUNKS)
-            .min(count);
-        let per_chunk = count.div_ceil(chunks);
         let channels = block.depthwise_channels();
         ws.band_sums.reset(channels);
         let dw_out = &mut ws.depthwise[..region * count];
         {
             let _span = tracing::trace_span!("sliced_depthwise").entered();
             let sums = block.squeeze_excite.as_ref().map(|_| &ws.band_sums);
+            // One task per slice, each on the scratch of the pool thread that runs it: fixed
+            // chunks of slices left threads idle (21 slices in chunks of 6, 6, 6, 3 on two
+            // threads: 12 against 9). The tasks call nothing parallel, so a thread never
+            // holds two of them; the locks are for the borrow checker (and for pools wider
+            // than `MAX_CHUNKS`, whose threads share slots), never contended otherwise.
+            let mut scratch = ws.chunks.iter_mut();
+            let slots: [Mutex<Option<&mut ChunkScratch>>; MAX_CHUNKS] =
+                std::array::from_fn(|_| Mutex::new(scratch.next()));
             dw_out
-                .par_chunks_mut(per_chunk * region)
-                .zip(ws.chunks.par_iter_mut())
+                .par_chunks_mut(region)
                 .enumerate()
-                .for_each(|(chunk, (dst, scratch))| {
-                    for (j, slice_dw) in dst.chunks_mut(region).enumerate() {
-                        let s = chunk * per_chunk + j;
-                        let (expand, depthwise) = &plan.slices[s];
-                        let window = &mut scratch.window[..slice_in.len()];
-                        expand.forward_on_caller(isa, input, in_shape.pixels(), window, None, None);
-                        let sums = sums.map(|sums| (sums, s * plan.width));
-                        depthwise
-                            .forward_rows(isa, window, 0, slice_in, slice_dw, slice_out, 0, sums);
-                    }
+                .for_each(|(s, slice_dw)| {
+                    let slot = rayon::current_thread_index().unwrap_or(0) % MAX_CHUNKS;
+                    let mut guard = slots[slot].lock().unwrap_or_else(|e| e.into_inner());
+                    let scratch = guard
+                        .as_mut()
+                        .expect("sliced workspaces have MAX_CHUNKS scratch buffers");
+                    let (expand, depthwise) = &plan.slices[s];
+                    let window = &mut scratch.window[..slice_in.len()];
+                    expand.forward_on_caller(isa, input, in_shape.pixels(), window, None, None);
+                    let sums = sums.map(|sums| (sums, s * plan.width));
+                    depthwise.forward_rows(isa, window, 0, slice_in, slice_dw, slice_out, 0, sums);
                 });
         }
         let project_weights = match (&block.squeeze_excite, &mut ws.scaled_project[i]) {
@@ -961,8 +966,9 @@ mod tests {
         // The 1/16 blocks with an expansion to a multiple of 16 channels, squeeze-excitation
         // and residual among them.
         assert_eq!(sliced, [11, 12, 13, 14, 15]);
+        // Nine threads: more than the scratch slots of the sliced blocks, which then share.
         for isa in Isa::all_supported() {
-            for threads in [1, 2, 3] {
+            for threads in [1, 2, 3, 9] {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
