@@ -393,9 +393,10 @@ impl RgbStemConvBn {
 pub struct SqueezeExcitation {
     channels: usize,
     squeeze: usize,
-    fc1_weight: Vec<f32>,
+    /// `fc1` as a `channels × squeeze` GEMM operand, `fc2` as `squeeze × channels`.
+    fc1: PackedB,
     fc1_bias: Vec<f32>,
-    fc2_weight: Vec<f32>,
+    fc2: PackedB,
     fc2_bias: Vec<f32>,
     scale_activation: Activation,
 }
@@ -408,12 +409,14 @@ impl SqueezeExcitation {
         squeeze: usize,
         scale_activation: Activation,
     ) -> Result<SqueezeExcitation, WeightLoadError> {
+        let fc1_weight = w.pp("fc1").get("weight", &[squeeze, channels, 1, 1])?;
+        let fc2_weight = w.pp("fc2").get("weight", &[channels, squeeze, 1, 1])?;
         Ok(SqueezeExcitation {
             channels,
             squeeze,
-            fc1_weight: w.pp("fc1").get("weight", &[squeeze, channels, 1, 1])?,
+            fc1: PackedB::from_conv1x1(squeeze, channels, &fc1_weight),
             fc1_bias: w.pp("fc1").get("bias", &[squeeze])?,
-            fc2_weight: w.pp("fc2").get("weight", &[channels, squeeze, 1, 1])?,
+            fc2: PackedB::from_conv1x1(channels, squeeze, &fc2_weight),
             fc2_bias: w.pp("fc2").get("bias", &[channels])?,
             scale_activation,
         })
@@ -430,18 +433,37 @@ impl SqueezeExcitation {
     }
 
     /// Per-channel scales from per-channel means; `hidden` holds `squeeze` values of scratch.
-    pub fn scales(&self, means: &[f32], hidden: &mut [f32], scales: &mut [f32]) {
+    ///
+    /// Both layers are one-row GEMMs on the caller's thread (as scalar dot products, one
+    /// serial chain of additions each, they took ~0.25 ms per 960-channel block on Zen 3,
+    /// about 1 % of the network).
+    ///
+    /// # Panics
+    /// If `means` or `scales` hold fewer than `channels` values, or `hidden` fewer than
+    /// `squeeze`.
+    pub fn scales(&self, isa: Isa, means: &[f32], hidden: &mut [f32], scales: &mut [f32]) {
         let (c, s) = (self.channels, self.squeeze);
-        for (j, h) in hidden[..s].iter_mut().enumerate() {
-            let row = &self.fc1_weight[j * c..(j + 1) * c];
-            let dot: f32 = row.iter().zip(means).map(|(w, x)| w * x).sum();
-            *h = (dot + self.fc1_bias[j]).max(0.0);
-        }
-        for (i, out) in scales[..c].iter_mut().enumerate() {
-            let row = &self.fc2_weight[i * s..(i + 1) * s];
-            let dot: f32 = row.iter().zip(&hidden[..s]).map(|(w, x)| w * x).sum();
-            *out = self.scale_activation.apply(dot + self.fc2_bias[i]);
-        }
+        let fc1 = Epilogue {
+            bias: Some(&self.fc1_bias),
+            activation: Activation::Relu,
+            residual: None,
+        };
+        gemm_on_caller(isa, 1, &means[..c], c, &self.fc1, &mut hidden[..s], s, &fc1);
+        let fc2 = Epilogue {
+            bias: Some(&self.fc2_bias),
+            activation: self.scale_activation,
+            residual: None,
+        };
+        gemm_on_caller(
+            isa,
+            1,
+            &hidden[..s],
+            s,
+            &self.fc2,
+            &mut scales[..c],
+            c,
+            &fc2,
+        );
     }
 }
 

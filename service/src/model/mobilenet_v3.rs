@@ -596,7 +596,7 @@ impl MobileNetV3Large {
                 let (hidden, scales) = (&mut ws.hidden, &mut ws.scales[..c]);
                 let pixels = dw_shape.pixels();
                 Some(fold_squeeze_excitation(
-                    block, se, sums, pixels, hidden, scales, scaled,
+                    isa, block, se, sums, pixels, hidden, scales, scaled,
                 ))
             }
             _ => {
@@ -676,7 +676,7 @@ impl MobileNetV3Large {
             .expect("blocks with squeeze-excitation have scaled projection weights");
         let (hidden, scales) = (&mut ws.hidden, &mut ws.scales[..c]);
         let pixels = dw_shape.pixels();
-        let scaled = fold_squeeze_excitation(block, se, sums, pixels, hidden, scales, scaled);
+        let scaled = fold_squeeze_excitation(isa, block, se, sums, pixels, hidden, scales, scaled);
         let residual = block.residual.then_some(input);
         let _span = tracing::trace_span!("project").entered();
         block.project.forward(
@@ -743,7 +743,7 @@ impl MobileNetV3Large {
                 let (hidden, scales) = (&mut ws.hidden, &mut ws.scales[..channels]);
                 let pixels = slice_out.pixels();
                 Some(fold_squeeze_excitation(
-                    block, se, sums, pixels, hidden, scales, scaled,
+                    isa, block, se, sums, pixels, hidden, scales, scaled,
                 ))
             }
             _ => None,
@@ -767,6 +767,7 @@ impl MobileNetV3Large {
 /// frame: `sums` are the depthwise output's per-channel sums over `pixels` pixels (made means
 /// here), `hidden` and `scales` the excitation's scratch and result.
 fn fold_squeeze_excitation<'a>(
+    isa: Isa,
     block: &InvertedResidual,
     se: &SqueezeExcitation,
     sums: &mut [f32],
@@ -777,7 +778,7 @@ fn fold_squeeze_excitation<'a>(
 ) -> &'a PackedB {
     let inv = 1.0 / pixels as f32;
     sums.iter_mut().for_each(|s| *s *= inv);
-    se.scales(sums, hidden, scales);
+    se.scales(isa, sums, hidden, scales);
     scaled.assign_scaled_rows(block.project.weights(), scales);
     scaled
 }
