@@ -881,7 +881,7 @@ mod avx2 {
     ) {
         let panel_stride = b.k * PANEL_WIDTH;
         let col0 = panel * PANEL_WIDTH;
-        // Offsets in packed B of the three groups of 8 columns, and in a row of C.
+        // Offsets in packed B of the three groups of 8 columns (in a row of C: 0, 8, 16).
         let group = [0, 8, panel_stride];
         let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
         let w = job.window;
