@@ -679,6 +679,48 @@ mod avx2 {
     use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
 
+    /// Runs `$body` with `$act` bound to the activation as a closure the compiler sees whole:
+    /// one arm per common activation, so a tile's stores are a straight run of vector code
+    /// (a match per vector was a jump table, and kept the tile on the stack).
+    macro_rules! by_activation {
+        ($activation:expr, $act:ident => $body:expr) => {
+            match $activation {
+                Activation::None => {
+                    let $act = |x: __m256| x;
+                    $body
+                }
+                Activation::Relu => {
+                    let $act = |x: __m256| simd::activate::<simd::Avx2>(x, Activation::Relu, false);
+                    $body
+                }
+                Activation::Hardswish => {
+                    let $act =
+                        |x: __m256| simd::activate::<simd::Avx2>(x, Activation::Hardswish, false);
+                    $body
+                }
+                other => {
+                    let $act = move |x: __m256| simd::activate::<simd::Avx2>(x, other, false);
+                    $body
+                }
+            }
+        };
+    }
+
+    /// Asks for the `A` values of the next `MR` rows after a tile's (`k` per row, `lda` apart)
+    /// to be brought into L1; prefetches only form addresses, they never fault.
+    #[inline(always)]
+    fn prefetch_next_tile<const MR: usize>(a_tap: *const f32, lda: usize, k: usize) {
+        for r in 0..MR {
+            let next = a_tap.wrapping_add((MR + r) * lda);
+            let mut p = 0;
+            while p < k {
+                // SAFETY: a prefetch reads nothing and cannot fault.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(p).cast()) };
+                p += 16;
+            }
+        }
+    }
+
     /// # Safety
     /// AVX2 and FMA must be available; the memory contract of [`super::compute_row_block`]
     /// holds and the window is normalised (taps ≥ 1).
@@ -806,14 +848,7 @@ mod avx2 {
                     let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
                     let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
                     if prefetch_a && !PARTIAL {
-                        for r in 0..MR {
-                            let next = a_tap.wrapping_add((MR + r) * job.lda);
-                            let mut p = 0;
-                            while p < job.k {
-                                _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(p).cast());
-                                p += 16;
-                            }
-                        }
+                        prefetch_next_tile::<MR>(a_tap, job.lda, job.k);
                     }
                     for p in 0..job.k {
                         let b_row: [[__m256; 2]; NV] = std::array::from_fn(|v| {
@@ -832,10 +867,8 @@ mod avx2 {
                     }
                 }
             }
-            // The store: one match on the activation per tile (an arm per activation, each
-            // a straight run of the tile's stores), so the accumulators stay in registers and
-            // no element dispatches on the activation or on its lane count (the match inside
-            // the loop was a jump table per vector, and the loop kept the tile on the stack).
+            // The store: one activation dispatch per tile ([`by_activation`]), and no lane
+            // count checks per vector on full panels.
             let store = StoreTile {
                 c: job.c.add(row0 * job.ldc + col0),
                 ldc: job.ldc,
@@ -848,18 +881,9 @@ mod avx2 {
                 full: cols == NV * PANEL_WIDTH,
                 rows,
             };
-            match job.activation {
-                Activation::None => store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, |x| x),
-                Activation::Relu => store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, |x| {
-                    simd::activate::<simd::Avx2>(x, Activation::Relu, false)
-                }),
-                Activation::Hardswish => store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, |x| {
-                    simd::activate::<simd::Avx2>(x, Activation::Hardswish, false)
-                }),
-                other => store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, |x| {
-                    simd::activate::<simd::Avx2>(x, other, false)
-                }),
-            }
+            by_activation!(job.activation, act => {
+                store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, act)
+            });
         }
     }
 
@@ -903,14 +927,7 @@ mod avx2 {
                     let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
                     let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
                     if prefetch_a && !PARTIAL {
-                        for r in 0..MR {
-                            let next = a_tap.wrapping_add((MR + r) * job.lda);
-                            let mut p = 0;
-                            while p < job.k {
-                                _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(p).cast());
-                                p += 16;
-                            }
-                        }
+                        prefetch_next_tile::<MR>(a_tap, job.lda, job.k);
                     }
                     let a_rows: [*const f32; MR] =
                         std::array::from_fn(|r| a_tap.add(row_offsets[r]));
@@ -936,17 +953,7 @@ mod avx2 {
                 full: true,
                 rows,
             };
-            match job.activation {
-                Activation::None => store.rows24::<MR, PARTIAL>(&acc, |x| x),
-                Activation::Relu => store.rows24::<MR, PARTIAL>(&acc, |x| {
-                    simd::activate::<simd::Avx2>(x, Activation::Relu, false)
-                }),
-                Activation::Hardswish => store.rows24::<MR, PARTIAL>(&acc, |x| {
-                    simd::activate::<simd::Avx2>(x, Activation::Hardswish, false)
-                }),
-                other => store
-                    .rows24::<MR, PARTIAL>(&acc, |x| simd::activate::<simd::Avx2>(x, other, false)),
-            }
+            by_activation!(job.activation, act => store.rows24::<MR, PARTIAL>(&acc, act));
         }
     }
 
