@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use semshare_benches::values;
 use semshare_service::engine::Isa;
-use semshare_service::engine::kernels::Activation;
 use semshare_service::engine::kernels::gemm::{Epilogue, PackedB, gemm};
+use semshare_service::engine::kernels::{Activation, AlignedBuf};
 
 /// `(m, k, n)`: rows (pixels), reduction (input channels), columns (output channels).
 const SHAPES: [(usize, usize, usize); 7] = [
@@ -56,8 +56,10 @@ fn main() {
     );
     println!("|---|---:|---:|---:|---:|---:|---:|");
     for (m, k, n) in SHAPES {
-        let a = values(m * k, 1);
-        let b_kn = values(k * n, 2);
+        // Cache-line aligned, as the network's planned buffers are (a `Vec<f32>` of this size
+        // starts 16 bytes past a page, so every 64-byte row segment straddles two lines).
+        let a = AlignedBuf::from_slice(&values(m * k, 1));
+        let b_kn = AlignedBuf::from_slice(&values(k * n, 2));
         let b = PackedB::pack(k, n, &b_kn);
         let bias = values(n, 3);
         let epilogue = Epilogue {
@@ -65,8 +67,8 @@ fn main() {
             activation: Activation::Hardswish,
             residual: None,
         };
-        let mut ours = vec![0.0; m * n];
-        let mut theirs = vec![0.0; m * n];
+        let mut ours = AlignedBuf::zeros(m * n);
+        let mut theirs = AlignedBuf::zeros(m * n);
         let flop = (2 * m * k * n) as f64;
         for threads in [1, 2] {
             let pool = rayon::ThreadPoolBuilder::new()
