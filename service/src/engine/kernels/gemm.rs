@@ -706,6 +706,27 @@ mod avx2 {
         };
     }
 
+    /// Where a tile at output row `row0` of `panel` starts: its first `A` row (at the first
+    /// tap) and its panel's `B` from the job's first row.
+    ///
+    /// # Safety
+    /// Row `row0` is inside the job and `panel` inside `b`.
+    #[inline(always)]
+    unsafe fn tile_origin(
+        b: &PackedB,
+        job: &RowBlock,
+        panel: usize,
+        row0: usize,
+    ) -> (*const f32, *const f32) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let b_block = b
+                .as_ptr()
+                .add((panel * b.k + job.b_first_row) * PANEL_WIDTH);
+            (job.a.add(row0 * job.lda), b_block)
+        }
+    }
+
     /// Asks for the `A` values of the next `MR` rows after a tile's (`k` per row, `lda` apart)
     /// to be brought into L1; prefetches only form addresses, they never fault.
     #[inline(always)]
@@ -839,10 +860,7 @@ mod avx2 {
                 }
             }
             let mut acc = [init; MR];
-            let a_tile = job.a.add(row0 * job.lda);
-            let b_block = b
-                .as_ptr()
-                .add(panel * panel_stride + job.b_first_row * PANEL_WIDTH);
+            let (a_tile, b_block) = tile_origin(b, job, panel, row0);
             for ty in 0..w.taps_y {
                 for tx in 0..w.taps_x {
                     let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
@@ -869,18 +887,7 @@ mod avx2 {
             }
             // The store: one activation dispatch per tile ([`by_activation`]), and no lane
             // count checks per vector on full panels.
-            let store = StoreTile {
-                c: job.c.add(row0 * job.ldc + col0),
-                ldc: job.ldc,
-                residual: if job.residual.is_null() {
-                    job.residual
-                } else {
-                    job.residual.add(row0 * job.ld_residual + col0)
-                },
-                ld_residual: job.ld_residual,
-                full: cols == NV * PANEL_WIDTH,
-                rows,
-            };
+            let store = StoreTile::at(job, row0, col0, rows, cols == NV * PANEL_WIDTH);
             by_activation!(job.activation, act => {
                 store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, act)
             });
@@ -905,8 +912,6 @@ mod avx2 {
     ) {
         let panel_stride = b.k * PANEL_WIDTH;
         let col0 = panel * PANEL_WIDTH;
-        // Offsets in packed B of the three groups of 8 columns (in a row of C: 0, 8, 16).
-        let group = [0, 8, panel_stride];
         let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
         let w = job.window;
         // SAFETY: as in `tile`; all 24 columns are valid, so nothing is masked.
@@ -918,10 +923,7 @@ mod avx2 {
                 }
             }
             let mut acc = [init; MR];
-            let a_tile = job.a.add(row0 * job.lda);
-            let b_block = b
-                .as_ptr()
-                .add(panel * panel_stride + job.b_first_row * PANEL_WIDTH);
+            let (a_tile, b_block) = tile_origin(b, job, panel, row0);
             for ty in 0..w.taps_y {
                 for tx in 0..w.taps_x {
                     let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
@@ -931,28 +933,13 @@ mod avx2 {
                     }
                     let a_rows: [*const f32; MR] =
                         std::array::from_fn(|r| a_tap.add(row_offsets[r]));
-                    let b_groups = [
-                        b_tap.add(group[0]),
-                        b_tap.add(group[1]),
-                        b_tap.add(group[2]),
-                    ];
+                    // The three groups of 8 columns: both halves of the panel and the first of
+                    // the next (in a row of C: 0, 8, 16).
+                    let b_groups = [b_tap, b_tap.add(8), b_tap.add(panel_stride)];
                     acc = reduce24::<MR>(acc, a_rows, b_groups, job.k);
                 }
             }
-            let c = job.c.add(row0 * job.ldc + col0);
-            let residual = if job.residual.is_null() {
-                job.residual
-            } else {
-                job.residual.add(row0 * job.ld_residual + col0)
-            };
-            let store = StoreTile {
-                c,
-                ldc: job.ldc,
-                residual,
-                ld_residual: job.ld_residual,
-                full: true,
-                rows,
-            };
+            let store = StoreTile::at(job, row0, col0, rows, true);
             by_activation!(job.activation, act => store.rows24::<MR, PARTIAL>(&acc, act));
         }
     }
@@ -1004,6 +991,29 @@ mod avx2 {
     }
 
     impl StoreTile {
+        /// The store of the tile of `job` at row `row0`, column `col0`, `rows` rows.
+        ///
+        /// # Safety
+        /// Row `row0` and column `col0` lie inside the job's `C` (and residual).
+        #[inline(always)]
+        unsafe fn at(job: &RowBlock, row0: usize, col0: usize, rows: usize, full: bool) -> Self {
+            // SAFETY: the caller's contract.
+            unsafe {
+                StoreTile {
+                    c: job.c.add(row0 * job.ldc + col0),
+                    ldc: job.ldc,
+                    residual: if job.residual.is_null() {
+                        job.residual
+                    } else {
+                        job.residual.add(row0 * job.ld_residual + col0)
+                    },
+                    ld_residual: job.ld_residual,
+                    full,
+                    rows,
+                }
+            }
+        }
+
         /// [`rows`](Self::rows) for a [`tile24`]: three full ymm per row.
         ///
         /// # Safety
