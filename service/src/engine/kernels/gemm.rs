@@ -1014,6 +1014,22 @@ mod avx2 {
             }
         }
 
+        /// `x` plus the residual (if any) into row `r`, columns `offset..offset + 8` (all valid).
+        ///
+        /// # Safety
+        /// AVX2; those 8 values of row `r` lie inside `c` (and the residual).
+        #[inline(always)]
+        unsafe fn store_full(&self, r: usize, offset: usize, mut x: __m256) {
+            // SAFETY: the caller's contract.
+            unsafe {
+                if !self.residual.is_null() {
+                    let res = self.residual.add(r * self.ld_residual + offset);
+                    x = _mm256_add_ps(x, _mm256_loadu_ps(res));
+                }
+                _mm256_storeu_ps(self.c.add(r * self.ldc + offset), x);
+            }
+        }
+
         /// [`rows`](Self::rows) for a [`tile24`]: three full ymm per row.
         ///
         /// # Safety
@@ -1030,14 +1046,8 @@ mod avx2 {
                     if PARTIAL && r >= self.rows {
                         break;
                     }
-                    let c_row = self.c.add(r * self.ldc);
-                    let res_row = self.residual.wrapping_add(r * self.ld_residual);
                     for u in 0..3 {
-                        let mut x = act(acc[r][u]);
-                        if !self.residual.is_null() {
-                            x = _mm256_add_ps(x, _mm256_loadu_ps(res_row.add(u * 8)));
-                        }
-                        _mm256_storeu_ps(c_row.add(u * 8), x);
+                        self.store_full(r, u * 8, act(acc[r][u]));
                     }
                 }
             }
@@ -1069,10 +1079,7 @@ mod avx2 {
                             let offset = v * PANEL_WIDTH + h * 8;
                             let mut x = act(acc[r][v][h]);
                             if self.full {
-                                if !self.residual.is_null() {
-                                    x = _mm256_add_ps(x, _mm256_loadu_ps(res_row.add(offset)));
-                                }
-                                _mm256_storeu_ps(c_row.add(offset), x);
+                                self.store_full(r, offset, x);
                             } else if lanes[v][h] > 0 {
                                 if !self.residual.is_null() {
                                     let res = _mm256_maskload_ps(res_row.add(offset), masks[v][h]);
