@@ -95,7 +95,15 @@ impl Conv3x3Bn {
         })
     }
 
-    fn forward(&self, isa: Isa, input: &[f32], in_shape: Shape, out: &mut [f32], act: Activation) {
+    fn forward(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        in_shape: Shape,
+        out: &mut [f32],
+        act: Activation,
+        scratch: &mut [f32],
+    ) {
         let out_shape = Shape::new(in_shape.h, in_shape.w, self.weights.out_channels());
         conv2d(
             isa,
@@ -106,7 +114,7 @@ impl Conv3x3Bn {
             out,
             out_shape,
             act,
-            &mut [],
+            scratch,
         );
     }
 }
@@ -175,6 +183,8 @@ pub struct FusionWorkspace {
     concat: AlignedBuf,
     hidden_a: AlignedBuf,
     hidden_b: AlignedBuf,
+    /// The 3 × 3 convolutions' scratch.
+    conv_scratch: AlignedBuf,
 }
 
 /// Hidden width of a module, read off its first hidden weight.
@@ -297,12 +307,20 @@ impl FeatureFusion {
             ),
             FfmKind::Bottleneck => (self.classes * pixels, self.mid * pixels, self.mid * pixels),
         };
+        let conv_scratch = match &self.layers {
+            Layers::Basic { .. } => 0,
+            Layers::Residual { conv1, conv2, .. } => {
+                conv1.weights.scratch_len().max(conv2.weights.scratch_len())
+            }
+            Layers::Bottleneck { conv, .. } => conv.weights.scratch_len(),
+        };
         FusionWorkspace {
             height,
             width,
             concat: AlignedBuf::zeros(concat),
             hidden_a: AlignedBuf::zeros(a),
             hidden_b: AlignedBuf::zeros(b),
+            conv_scratch: AlignedBuf::zeros(conv_scratch),
         }
     }
 
@@ -357,6 +375,7 @@ impl FeatureFusion {
                     Shape::new(h, w, cat),
                     &mut ws.hidden_a,
                     Activation::Relu,
+                    &mut ws.conv_scratch,
                 );
                 let mid_shape = Shape::new(h, w, self.mid);
                 conv2.forward(
@@ -365,6 +384,7 @@ impl FeatureFusion {
                     mid_shape,
                     &mut ws.hidden_b,
                     Activation::None,
+                    &mut ws.conv_scratch,
                 );
                 add_in_place(isa, &mut ws.hidden_b, &ws.hidden_a);
                 activation_in_place(isa, &mut ws.hidden_b, Activation::Relu);
@@ -389,6 +409,7 @@ impl FeatureFusion {
                     Shape::new(h, w, self.mid),
                     &mut ws.hidden_b,
                     Activation::Relu,
+                    &mut ws.conv_scratch,
                 );
                 project.forward(isa, &ws.hidden_b, pixels, out, Some(sum), None);
                 activation_in_place(isa, out, Activation::Relu);

@@ -61,6 +61,8 @@ pub struct PyramidWorkspace {
     /// Level `l` at index `l − 1`, with its shape.
     levels: [(AlignedBuf, Shape); 4],
     scratch: AlignedBuf,
+    /// The convolutions' scratch.
+    conv_scratch: AlignedBuf,
 }
 
 impl PyramidWorkspace {
@@ -97,9 +99,11 @@ impl LightPyramid {
             (AlignedBuf::zeros(shape.len()), shape)
         });
         let scratch = levels.iter().map(|(v, _)| v.len()).max().unwrap_or(0);
+        let conv_scratch = self.levels.iter().flatten().map(Conv3x3::scratch_len).max();
         PyramidWorkspace {
             levels,
             scratch: AlignedBuf::zeros(scratch),
+            conv_scratch: AlignedBuf::zeros(conv_scratch.unwrap_or(0)),
         }
     }
 
@@ -118,13 +122,15 @@ impl LightPyramid {
         let normalization = InputNormalization::imagenet();
         let mut shape =
             self.levels[0][0].forward_image(isa, image, &normalization, &mut ws.scratch);
-        shape =
-            self.levels[0][1].forward(isa, &ws.scratch[..shape.len()], shape, &mut ws.levels[0].0);
+        let cs = &mut ws.conv_scratch[..];
+        let first = &ws.scratch[..shape.len()];
+        shape = self.levels[0][1].forward(isa, first, shape, &mut ws.levels[0].0, cs);
         for level in 1..4 {
             let (done, rest) = ws.levels.split_at_mut(level);
             let input = &done[level - 1].0[..shape.len()];
-            let a = self.levels[level][0].forward(isa, input, shape, &mut ws.scratch);
-            shape = self.levels[level][1].forward(isa, &ws.scratch[..a.len()], a, &mut rest[0].0);
+            let a = self.levels[level][0].forward(isa, input, shape, &mut ws.scratch, cs);
+            let a_out = &ws.scratch[..a.len()];
+            shape = self.levels[level][1].forward(isa, a_out, a, &mut rest[0].0, cs);
         }
     }
 }
@@ -218,6 +224,12 @@ impl TightFlow {
         let chain_len = max(&|_, s| s.h * s.w * DECODER_CHANNELS.iter().max().unwrap_or(&0));
         let pixels = max(&|_, s| s.h * s.w);
         let finest = shapes[0];
+        let conv_scratch = self
+            .decoders
+            .iter()
+            .flat_map(|d| d.convs.iter().chain([&d.predict_flow]))
+            .map(Conv3x3::scratch_len)
+            .max();
         TightJoinWorkspace {
             stage_one,
             shapes,
@@ -233,6 +245,7 @@ impl TightFlow {
             up_feat: AlignedBuf::zeros(2 * pixels),
             grid_flow: AlignedBuf::zeros(finest.h * finest.w * 2),
             grid_shape: finest.with_channels(2),
+            conv_scratch: AlignedBuf::zeros(conv_scratch.unwrap_or(0)),
         }
     }
 
@@ -326,14 +339,17 @@ impl TightFlow {
                 );
             }
             let [a, b] = &mut ws.chain;
-            let mut shape = decoder.convs[0].forward(isa, x, feat.with_channels(total), a);
+            let cs = &mut ws.conv_scratch[..];
+            let mut shape = decoder.convs[0].forward(isa, x, feat.with_channels(total), a, cs);
             let (mut src, mut dst) = (a, b);
             for conv in &decoder.convs[1..] {
-                shape = conv.forward(isa, &src[..shape.len()], shape, dst);
+                shape = conv.forward(isa, &src[..shape.len()], shape, dst, cs);
                 std::mem::swap(&mut src, &mut dst);
             }
             let out = &src[..shape.len()];
-            let flow_shape = decoder.predict_flow.forward(isa, out, shape, &mut ws.flow);
+            let flow_shape = decoder
+                .predict_flow
+                .forward(isa, out, shape, &mut ws.flow, cs);
             if let Some((deconv, upfeat)) = &decoder.upsample {
                 let [up_flow, up_feat] = &mut ws.up_full;
                 up_shape = deconv.forward(isa, &ws.flow[..flow_shape.len()], flow_shape, up_flow);
@@ -384,6 +400,8 @@ pub struct TightJoinWorkspace {
     up_feat: AlignedBuf,
     grid_flow: AlignedBuf,
     grid_shape: Shape,
+    /// The convolutions' scratch.
+    conv_scratch: AlignedBuf,
 }
 
 impl TightJoinWorkspace {

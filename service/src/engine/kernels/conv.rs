@@ -11,9 +11,16 @@
 //! vertically simply run fewer taps, and the few output columns near the left/right edges run as
 //! single rows with their own tap range. With dilation 1 and one group, the taps of a kernel row
 //! read consecutive memory and run as one long reduction.
+//!
+//! 3 × 3, stride-1, single-group convolutions with at least 8 channels in and out (PWC-Net's
+//! decoders and context network, the fusion modules) run by Winograd's F(2 × 2, 3 × 3) instead
+//! ([`winograd`](super::winograd)): 16 GEMMs on transformed tiles, 4/9 of the multiply-adds.
+//! Their weights are transformed at load time (and not packed for the implicit GEMM) and they
+//! need the scratch [`conv2d_scratch_len`] gives.
 
 use super::Activation;
 use super::gemm::{PackedB, RowBlock, TapWindow, compute_row_block, rows_per_task};
+use super::winograd::{self, WinogradWeights};
 use crate::engine::{Isa, Shape};
 use rayon::prelude::*;
 
@@ -97,9 +104,12 @@ pub struct Conv2dWeights {
     pub(super) in_channels: usize,
     kernel_h: usize,
     kernel_w: usize,
+    groups: usize,
     /// One packed matrix per group: rows `(ky · kernel_w + kx) · cin_g + ci`, columns the
-    /// group's output channels.
+    /// group's output channels; empty where the convolution runs by Winograd.
     pub(super) per_group: Vec<PackedB>,
+    /// The transformed filters where [`winograd::applies`] (3 × 3, stride 1, one group).
+    winograd: Option<WinogradWeights>,
     pub(super) bias: Option<Vec<f32>>,
 }
 
@@ -135,7 +145,10 @@ impl Conv2dWeights {
                 "Conv2dWeights: bias must have {out_channels} values"
             );
         }
-        let per_group = (0..groups)
+        let winograd = winograd::applies(params, in_channels, out_channels)
+            .then(|| WinogradWeights::from_oihw(out_channels, in_channels, weight_oihw));
+        let direct_groups = if winograd.is_some() { 0 } else { groups };
+        let per_group = (0..direct_groups)
             .map(|g| {
                 PackedB::from_fn(kh * kw * cin_g, cout_g, |row, j| {
                     let (tap, ci) = (row / cin_g, row % cin_g);
@@ -150,7 +163,9 @@ impl Conv2dWeights {
             in_channels,
             kernel_h: kh,
             kernel_w: kw,
+            groups,
             per_group,
+            winograd,
             bias: bias.map(<[f32]>::to_vec),
         }
     }
@@ -165,23 +180,41 @@ impl Conv2dWeights {
         self.in_channels
     }
 
+    /// The scratch ([`conv2d_scratch_len`]) these weights need at any image size, with the
+    /// params they were packed for.
+    pub fn scratch_len(&self) -> usize {
+        self.winograd
+            .as_ref()
+            .map_or(0, |w| winograd::scratch_len(w.cin(), w.cout()))
+    }
+
     pub(super) fn check_params(&self, params: &Conv2dParams) {
         assert!(
             params.kernel_h == self.kernel_h
                 && params.kernel_w == self.kernel_w
-                && params.groups == self.per_group.len(),
+                && params.groups == self.groups,
             "conv2d: params {params:?} do not match the packed weights ({}×{} kernel, {} groups)",
             self.kernel_h,
             self.kernel_w,
-            self.per_group.len()
+            self.groups
+        );
+        assert_eq!(
+            winograd::applies(params, self.in_channels, self.out_channels),
+            self.winograd.is_some(),
+            "conv2d: params {params:?} differ in stride from the ones the weights were packed for"
         );
     }
 }
 
-/// Scratch that [`conv2d`] needs, in `f32` values: none (the implicit GEMM reads the input in
-/// place); kept so callers can plan buffers if a later strategy needs some.
-pub fn conv2d_scratch_len(_params: &Conv2dParams, _input: Shape, _out: Shape) -> usize {
-    0
+/// Scratch that [`conv2d`] and [`conv2d_concat`] need, in `f32` values: none for the implicit
+/// GEMM (it reads the input in place); the transformed tiles of the Winograd path (3 × 3,
+/// stride 1, one group, at least 8 channels in and out) otherwise.
+pub fn conv2d_scratch_len(params: &Conv2dParams, input: Shape, out: Shape) -> usize {
+    if winograd::applies(params, input.c, out.c) {
+        winograd::scratch_len(input.c, out.c)
+    } else {
+        0
+    }
 }
 
 /// `out = activation(conv2d(input, weights) + bias)`, NHWC, zero padding; the bias is the one
@@ -223,7 +256,12 @@ pub fn conv2d(
         out_shape.len(),
         "conv2d: output length does not match {out_shape:?}"
     );
-    assert!(scratch.len() >= conv2d_scratch_len(params, in_shape, out_shape));
+    let needed = conv2d_scratch_len(params, in_shape, out_shape);
+    assert!(
+        scratch.len() >= needed,
+        "conv2d: scratch of {} values, {in_shape:?} → {out_shape:?} needs {needed} (conv2d_scratch_len)",
+        scratch.len()
+    );
     // SAFETY: `input` and `out` are distinct slices holding exactly `in_shape` and `out_shape`
     // (asserted), which the full-width windows describe; the shapes match the params.
     unsafe {
@@ -238,6 +276,7 @@ pub fn conv2d(
             out_shape,
             ChannelWindow::whole(out_shape.c),
             activation,
+            scratch,
         )
     };
 }
@@ -296,8 +335,49 @@ unsafe fn conv2d_windows(
     out_shape: Shape,
     out_window: ChannelWindow,
     activation: Activation,
+    scratch: &mut [f32],
 ) {
     if out_shape.is_empty() {
+        return;
+    }
+    if let Some(transformed) = &weights.winograd {
+        // SAFETY: the windows' offsets are inside a pixel (contract), so the `add`s stay in
+        // the buffers.
+        let (inp, outp) = unsafe {
+            (
+                winograd::Image {
+                    ptr: input.add(in_window.offset),
+                    h: in_shape.h,
+                    w: in_shape.w,
+                    stride: in_window.stride,
+                    channels: in_shape.c,
+                },
+                winograd::Image {
+                    ptr: out.add(out_window.offset),
+                    h: out_shape.h,
+                    w: out_shape.w,
+                    stride: out_window.stride,
+                    channels: out_shape.c,
+                },
+            )
+        };
+        // SAFETY: the windows describe the caller's buffers (contract), offset to their first
+        // channel; the weights were transformed for these channel counts and `check_params`
+        // proved the params 3 × 3, stride 1; the output size is the params' (contract);
+        // `conv2d` and `conv2d_concat` checked the scratch length.
+        unsafe {
+            winograd::conv3x3(
+                isa,
+                inp,
+                outp,
+                transformed,
+                weights.bias.as_deref(),
+                (params.pad_h, params.pad_w),
+                (params.dilation_h, params.dilation_w),
+                activation,
+                scratch,
+            )
+        };
         return;
     }
     let groups = weights.per_group.len();
@@ -375,6 +455,7 @@ pub fn conv2d_concat(
     weights: &Conv2dWeights,
     params: &Conv2dParams,
     activation: Activation,
+    scratch: &mut [f32],
 ) {
     weights.check_params(params);
     let cout = weights.out_channels;
@@ -404,6 +485,12 @@ pub fn conv2d_concat(
         Some(out_shape),
         "conv2d_concat: the convolution must keep the spatial size"
     );
+    let needed = conv2d_scratch_len(params, in_shape, out_shape);
+    assert!(
+        scratch.len() >= needed,
+        "conv2d_concat: scratch of {} values, {in_shape:?} → {out_shape:?} needs {needed} (conv2d_scratch_len)",
+        scratch.len()
+    );
     let base = buffer.as_mut_ptr();
     // SAFETY: both windows describe `buffer` (its length is `shape`, both ranges fit
     // `shape.c`); the ranges are disjoint, so nothing written is read; `buffer` is borrowed
@@ -426,6 +513,7 @@ pub fn conv2d_concat(
                 offset: output_offset,
             },
             activation,
+            scratch,
         )
     };
 }
@@ -764,6 +852,115 @@ mod tests {
         }
     }
 
+    /// The Winograd path's shapes (3 × 3, stride 1, one group, at least 8 channels each side),
+    /// with padding and dilation apart per axis: from a single output to several tasks of tiles,
+    /// odd sizes whose last tiles are cut, patches reaching past every border.
+    fn winograd_case() -> impl Strategy<Value = Case> {
+        (
+            (1usize..=26, 1usize..=26, 8usize..=40, 8usize..=40),
+            (0usize..=3, 0usize..=3, 1usize..=3, 1usize..=3),
+            (any::<bool>(), any::<bool>(), any::<u64>()),
+        )
+            .prop_filter_map(
+                "the output is not empty",
+                |((h, w, cin, cout), (pad_h, pad_w, dil_h, dil_w), (with_bias, leaky, seed))| {
+                    let params = Conv2dParams {
+                        pad_h,
+                        pad_w,
+                        dilation_h: dil_h,
+                        dilation_w: dil_w,
+                        ..Conv2dParams::square(3, 1, 0, 1)
+                    };
+                    let in_shape = Shape::new(h, w, cin);
+                    params.output_shape(in_shape, cout)?;
+                    Some(Case {
+                        in_shape,
+                        out_channels: cout,
+                        params,
+                        with_bias,
+                        activation: if leaky {
+                            Activation::LeakyRelu(0.1)
+                        } else {
+                            Activation::None
+                        },
+                        seed,
+                    })
+                },
+            )
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+        #[test]
+        fn winograd_matches_reference(case in winograd_case()) {
+            prop_assert!(winograd::applies(&case.params, case.in_shape.c, case.out_channels));
+            check(&case);
+        }
+    }
+
+    /// A tile's values do not depend on the task it falls in or on the threads: the same bits
+    /// on 1, 2 and 3 threads (several tasks of tiles, dilation 2, a cut last tile row).
+    #[test]
+    fn winograd_gives_the_same_bits_on_every_split() {
+        let (in_shape, cout) = (Shape::new(41, 38, 37), 21);
+        let params = Conv2dParams::square(3, 1, 2, 2);
+        let out_shape = params.output_shape(in_shape, cout).unwrap();
+        let input = random_values(11, in_shape.len());
+        let weight = random_values(12, cout * in_shape.c * 9);
+        let bias = random_values(13, cout);
+        let weights = Conv2dWeights::from_pytorch(cout, in_shape.c, &params, &weight, Some(&bias));
+        let mut scratch = vec![0.0; weights.scratch_len()];
+        for isa in Isa::all_supported() {
+            let runs: Vec<Vec<u32>> = [1, 2, 3]
+                .into_iter()
+                .map(|threads| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    let mut out = vec![0.0; out_shape.len()];
+                    pool.install(|| {
+                        conv2d(
+                            isa,
+                            &input,
+                            in_shape,
+                            &weights,
+                            &params,
+                            &mut out,
+                            out_shape,
+                            Activation::LeakyRelu(0.1),
+                            &mut scratch,
+                        )
+                    });
+                    out.iter().map(|v| v.to_bits()).collect()
+                })
+                .collect();
+            assert!(runs.iter().all(|r| *r == runs[0]), "{}", isa.level());
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "conv2d_scratch_len")]
+    fn winograd_without_its_scratch_names_what_it_needs() {
+        let params = Conv2dParams::square(3, 1, 1, 1);
+        let weights = Conv2dWeights::from_pytorch(16, 16, &params, &[0.0; 16 * 16 * 9], None);
+        let shape = Shape::new(4, 4, 16);
+        let mut out = vec![0.0; shape.len()];
+        let input = vec![0.0; shape.len()];
+        let isa = Isa::portable();
+        conv2d(
+            isa,
+            &input,
+            shape,
+            &weights,
+            &params,
+            &mut out,
+            shape,
+            Activation::None,
+            &mut [],
+        );
+    }
+
     #[test]
     fn pwc_net_like_shapes_match_reference() {
         let cases = [
@@ -838,6 +1035,7 @@ mod tests {
             Activation::None,
         );
         let weights = Conv2dWeights::from_pytorch(cout, cin, &params, &weight, Some(&bias));
+        let mut scratch = vec![0.0; weights.scratch_len()];
         for isa in Isa::all_supported() {
             let mut out = buffer.clone();
             conv2d_concat(
@@ -849,6 +1047,7 @@ mod tests {
                 &weights,
                 &params,
                 activation,
+                &mut scratch,
             );
             let what = format!(
                 "concat {shape:?} {input:?} → {out_at}+{cout} on {}",
@@ -913,6 +1112,7 @@ mod tests {
             &weights,
             &params,
             Activation::None,
+            &mut [],
         );
     }
 

@@ -24,6 +24,7 @@ pub mod resize;
 pub(crate) mod simd;
 pub mod stem;
 pub mod warp;
+pub(crate) mod winograd;
 
 pub use activation::Activation;
 pub use buffer::AlignedBuf;

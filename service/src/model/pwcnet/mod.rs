@@ -119,12 +119,14 @@ impl Conv3x3 {
         out_shape
     }
 
+    /// The conv, with `scratch` of at least [`scratch_len`](Self::scratch_len) values.
     pub(crate) fn forward(
         &self,
         isa: Isa,
         input: &[f32],
         in_shape: Shape,
         out: &mut [f32],
+        scratch: &mut [f32],
     ) -> Shape {
         let out_shape = self.output_shape(in_shape);
         conv2d(
@@ -136,9 +138,14 @@ impl Conv3x3 {
             &mut out[..out_shape.len()],
             out_shape,
             self.activation,
-            &mut [],
+            scratch,
         );
         out_shape
+    }
+
+    /// Scratch values [`forward`](Self::forward) needs at any image size.
+    pub(crate) fn scratch_len(&self) -> usize {
+        self.weights.scratch_len()
     }
 }
 
@@ -225,6 +232,7 @@ impl FeaturePyramid {
         in_shape: Shape,
         features: &mut [AlignedBuf; 6],
         scratch: &mut [AlignedBuf; 2],
+        conv_scratch: &mut [f32],
     ) {
         let mut shape = in_shape;
         for (level, convs) in self.levels.iter().enumerate() {
@@ -236,9 +244,10 @@ impl FeaturePyramid {
             } else {
                 &done[level - 1][..shape.len()]
             };
-            let a = convs[0].forward(isa, input, shape, s0);
-            let aa = convs[1].forward(isa, &s0[..a.len()], a, s1);
-            shape = convs[2].forward(isa, &s1[..aa.len()], aa, &mut rest[0]);
+            let cs = &mut *conv_scratch;
+            let a = convs[0].forward(isa, input, shape, s0, cs);
+            let aa = convs[1].forward(isa, &s0[..a.len()], a, s1, cs);
+            shape = convs[2].forward(isa, &s1[..aa.len()], aa, &mut rest[0], cs);
         }
     }
 }
@@ -406,6 +415,8 @@ pub struct PwcWorkspace {
     /// Per image, level `l` features at index `l − 1`.
     features: [[AlignedBuf; 6]; 2],
     pyramid_scratch: [AlignedBuf; 2],
+    /// The convolutions' scratch ([`PwcNet::conv_scratch_len`]).
+    conv_scratch: AlignedBuf,
     /// The decoder input (dense: the whole concatenation).
     x: AlignedBuf,
     /// Chain decoders' conv outputs, alternately.
@@ -512,6 +523,26 @@ impl PwcNet {
         Shape::new(height >> level, width >> level, channels)
     }
 
+    /// Scratch values the largest of the network's convolutions needs ([`Conv3x3::scratch_len`]):
+    /// the same at every input size.
+    fn conv_scratch_len(&self) -> usize {
+        let pyramid = self.pyramid.levels.iter().flatten();
+        let decoders = self
+            .decoders
+            .iter()
+            .flat_map(|d| d.convs.iter().chain([&d.predict_flow]));
+        let context = self
+            .context
+            .iter()
+            .flat_map(|c| c.convs.iter().chain([&c.predict]));
+        pyramid
+            .chain(decoders)
+            .chain(context)
+            .map(Conv3x3::scratch_len)
+            .max()
+            .unwrap_or(0)
+    }
+
     /// Plans every buffer of [`forward`](Self::forward) for a `height × width` network input.
     ///
     /// # Panics
@@ -567,6 +598,7 @@ impl PwcNet {
                 AlignedBuf::zeros(scratch_len),
                 AlignedBuf::zeros(scratch_len),
             ],
+            conv_scratch: AlignedBuf::zeros(self.conv_scratch_len()),
             x: AlignedBuf::zeros(x_len),
             chain: [AlignedBuf::zeros(chain_len), AlignedBuf::zeros(chain_len)],
             warped: AlignedBuf::zeros(warped_len),
@@ -608,10 +640,11 @@ impl PwcNet {
             "PWC-Net image 2 must be {input:?}"
         );
         let [f1, f2] = &mut ws.features;
+        let cs = &mut ws.conv_scratch[..];
         self.pyramid
-            .forward(isa, image1, input, f1, &mut ws.pyramid_scratch);
+            .forward(isa, image1, input, f1, &mut ws.pyramid_scratch, cs);
         self.pyramid
-            .forward(isa, image2, input, f2, &mut ws.pyramid_scratch);
+            .forward(isa, image2, input, f2, &mut ws.pyramid_scratch, cs);
         let cfg = &self.config;
         let cost_channels = cost_volume_channels(MAX_DISPLACEMENT);
         let mut flow_shape = Shape::new(0, 0, 2);
@@ -675,6 +708,7 @@ impl PwcNet {
                         &conv.weights,
                         &conv.params,
                         conv.activation,
+                        cs,
                     );
                     read_from = write_at;
                 }
@@ -684,9 +718,9 @@ impl PwcNet {
                 let mut shape = x_shape;
                 let mut src: &mut AlignedBuf = a;
                 let mut dst: &mut AlignedBuf = b;
-                shape = decoder.convs[0].forward(isa, x, shape, src);
+                shape = decoder.convs[0].forward(isa, x, shape, src, cs);
                 for conv in &decoder.convs[1..] {
-                    shape = conv.forward(isa, &src[..shape.len()], shape, dst);
+                    shape = conv.forward(isa, &src[..shape.len()], shape, dst, cs);
                     std::mem::swap(&mut src, &mut dst);
                 }
                 (&src[..shape.len()], shape.c)
@@ -694,22 +728,22 @@ impl PwcNet {
             let out_shape = Shape::new(feat.h, feat.w, out_channels);
             flow_shape = decoder
                 .predict_flow
-                .forward(isa, out, out_shape, &mut ws.flow);
+                .forward(isa, out, out_shape, &mut ws.flow, cs);
             if let Some((deconv, upfeat)) = &decoder.upsample {
                 deconv.forward(isa, &ws.flow, flow_shape, &mut ws.up_flow);
                 upfeat.forward(isa, out, out_shape, &mut ws.up_feat);
             } else if let Some(context) = &self.context {
                 let _span = tracing::trace_span!("pwcnet.context").entered();
                 let [a, b] = &mut ws.context;
-                let mut shape = context.convs[0].forward(isa, out, out_shape, a);
+                let mut shape = context.convs[0].forward(isa, out, out_shape, a, cs);
                 let (mut src, mut dst) = (a, b);
                 for conv in &context.convs[1..] {
-                    shape = conv.forward(isa, &src[..shape.len()], shape, dst);
+                    shape = conv.forward(isa, &src[..shape.len()], shape, dst, cs);
                     std::mem::swap(&mut src, &mut dst);
                 }
                 context
                     .predict
-                    .forward(isa, &src[..shape.len()], shape, &mut ws.context_flow);
+                    .forward(isa, &src[..shape.len()], shape, &mut ws.context_flow, cs);
                 add_in_place(
                     isa,
                     &mut ws.flow[..flow_shape.len()],
