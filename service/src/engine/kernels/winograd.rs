@@ -606,7 +606,10 @@ mod tests {
     fn tasks_are_whole_micro_kernel_rows() {
         for (cin, cout) in [(8, 8), (117, 128), (565, 128), (32, 2000), (4000, 4000)] {
             let t = tiles_per_task(cin, cout);
-            assert!(t.is_multiple_of(6) && (6..=96).contains(&t), "{cin} → {cout}: {t}");
+            assert!(
+                t.is_multiple_of(6) && (6..=96).contains(&t),
+                "{cin} → {cout}: {t}"
+            );
         }
     }
 }
