@@ -7,6 +7,7 @@ use semshare_proto::PixelFormat;
 use semshare_service::engine::weights::WeightFile;
 use semshare_service::engine::{CameraImage, Isa, Rgb8Image};
 use semshare_service::model::LrasppMobileNetV3;
+use semshare_service::model::pwcnet::{PwcNet, detect_config};
 use semshare_test_support::CountingAllocator;
 
 #[global_allocator]
@@ -60,6 +61,52 @@ fn forward_and_labels_allocate_nothing_after_planning() {
                     isa.level()
                 );
             }
+        }
+    }
+    flow_allocates_nothing_after_planning();
+}
+
+/// PWC-Net's pass (its 3 × 3 convolutions by Winograd, each task on a planned scratch slot, and
+/// the resizes around the network) allocates nothing either, on one and two threads. Run from
+/// the test above: the counts are the whole process's, so no other test may run meanwhile (nor
+/// finish: the harness allocates to report it).
+fn flow_allocates_nothing_after_planning() {
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/pwcnet/lite_weights.safetensors");
+    let file = WeightFile::open(weights).unwrap();
+    let net = PwcNet::from_file(&file, &detect_config(&file).unwrap()).unwrap();
+    // Not a multiple of the network's stride: the input and output resizes run too.
+    let (width, height) = (101, 70);
+    let frame = |shift: usize| -> Vec<u8> {
+        (0..height * width * 3)
+            .map(|i| ((i / 3 % width + shift) * 5 + (i / 3 / width) * 3 + i % 3 * 40) as u8)
+            .collect()
+    };
+    let (a, b) = (frame(0), frame(2));
+    let a = Rgb8Image::packed(&a, width, height).unwrap();
+    let b = Rgb8Image::packed(&b, width, height).unwrap();
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        for isa in Isa::all_supported() {
+            let mut ws = net.flow_workspace(height, width);
+            pool.install(|| net.flow_rgb8(isa, a, b, &mut ws).map(|_| ()))
+                .unwrap();
+            let before = CountingAllocator::counts();
+            for _ in 0..3 {
+                pool.install(|| net.flow_rgb8(isa, a, b, &mut ws).map(|_| ()))
+                    .unwrap();
+            }
+            let counted = CountingAllocator::counts() - before;
+            let (count, bytes) = (counted.allocations, counted.bytes);
+            assert_eq!(
+                (count, bytes),
+                (0, 0),
+                "PWC-Net, {threads} thread(s), {}: {count} allocation(s), {bytes} B in three passes",
+                isa.level()
+            );
         }
     }
 }
