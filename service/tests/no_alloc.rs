@@ -43,23 +43,12 @@ fn forward_and_labels_allocate_nothing_after_planning() {
             for isa in Isa::all_supported() {
                 let mut ws = model.workspace(height, width);
                 let mut labels = vec![0u8; width * height];
-                // Warm-up: thread-local state of the pool's workers is created here.
-                pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
-                    .unwrap();
-                let before = CountingAllocator::counts();
-                for _ in 0..3 {
-                    pool.install(|| model.segment(isa, view, &mut ws, &mut labels, width))
-                        .unwrap();
-                }
-                let counted = CountingAllocator::counts() - before;
-                let (count, bytes) = (counted.allocations, counted.bytes);
-                assert_eq!(
-                    (count, bytes),
-                    (0, 0),
-                    "{}, {threads} thread(s), {}: {count} allocation(s), {bytes} B in three passes",
-                    view.format(),
-                    isa.level()
-                );
+                let what = format!("{}, {threads} thread(s), {}", view.format(), isa.level());
+                assert_passes_allocate_nothing(&what, &pool, || {
+                    model
+                        .segment(isa, view, &mut ws, &mut labels, width)
+                        .unwrap()
+                });
             }
         }
     }
@@ -92,21 +81,31 @@ fn flow_allocates_nothing_after_planning() {
             .unwrap();
         for isa in Isa::all_supported() {
             let mut ws = net.flow_workspace(height, width);
-            pool.install(|| net.flow_rgb8(isa, a, b, &mut ws).map(|_| ()))
-                .unwrap();
-            let before = CountingAllocator::counts();
-            for _ in 0..3 {
-                pool.install(|| net.flow_rgb8(isa, a, b, &mut ws).map(|_| ()))
-                    .unwrap();
-            }
-            let counted = CountingAllocator::counts() - before;
-            let (count, bytes) = (counted.allocations, counted.bytes);
-            assert_eq!(
-                (count, bytes),
-                (0, 0),
-                "PWC-Net, {threads} thread(s), {}: {count} allocation(s), {bytes} B in three passes",
-                isa.level()
-            );
+            let what = format!("PWC-Net, {threads} thread(s), {}", isa.level());
+            assert_passes_allocate_nothing(&what, &pool, || {
+                net.flow_rgb8(isa, a, b, &mut ws).map(|_| ()).unwrap()
+            });
         }
     }
+}
+
+/// Runs `pass` once in `pool` (warm-up: the pool's workers create their thread-local state
+/// here), then three times, and fails naming `what` if those three allocated anything.
+fn assert_passes_allocate_nothing(
+    what: &str,
+    pool: &rayon::ThreadPool,
+    mut pass: impl FnMut() + Send,
+) {
+    pool.install(&mut pass);
+    let before = CountingAllocator::counts();
+    for _ in 0..3 {
+        pool.install(&mut pass);
+    }
+    let counted = CountingAllocator::counts() - before;
+    let (count, bytes) = (counted.allocations, counted.bytes);
+    assert_eq!(
+        (count, bytes),
+        (0, 0),
+        "{what}: {count} allocation(s), {bytes} B in three passes"
+    );
 }
