@@ -183,9 +183,10 @@ impl Conv2dWeights {
     /// The scratch ([`conv2d_scratch_len`]) these weights need at any image size, with the
     /// params they were packed for.
     pub fn scratch_len(&self) -> usize {
-        self.winograd
-            .as_ref()
-            .map_or(0, |w| winograd::scratch_len(w.cin(), w.cout()))
+        match self.winograd {
+            Some(_) => winograd::scratch_len(self.in_channels, self.out_channels),
+            None => 0,
+        }
     }
 
     pub(super) fn check_params(&self, params: &Conv2dParams) {
@@ -255,12 +256,6 @@ pub fn conv2d(
         out.len(),
         out_shape.len(),
         "conv2d: output length does not match {out_shape:?}"
-    );
-    let needed = conv2d_scratch_len(params, in_shape, out_shape);
-    assert!(
-        scratch.len() >= needed,
-        "conv2d: scratch of {} values, {in_shape:?} → {out_shape:?} needs {needed} (conv2d_scratch_len)",
-        scratch.len()
     );
     // SAFETY: `input` and `out` are distinct slices holding exactly `in_shape` and `out_shape`
     // (asserted), which the full-width windows describe; the shapes match the params.
@@ -337,6 +332,13 @@ unsafe fn conv2d_windows(
     activation: Activation,
     scratch: &mut [f32],
 ) {
+    // Both public entry points come through here: one check, naming what to call.
+    let needed = conv2d_scratch_len(params, in_shape, out_shape);
+    assert!(
+        scratch.len() >= needed,
+        "conv2d: scratch of {} values, {in_shape:?} → {out_shape:?} needs {needed} (conv2d_scratch_len)",
+        scratch.len()
+    );
     if out_shape.is_empty() {
         return;
     }
@@ -363,8 +365,8 @@ unsafe fn conv2d_windows(
         };
         // SAFETY: the windows describe the caller's buffers (contract), offset to their first
         // channel; the weights were transformed for these channel counts and `check_params`
-        // proved the params 3 × 3, stride 1; the output size is the params' (contract);
-        // `conv2d` and `conv2d_concat` checked the scratch length.
+        // proved the params 3 × 3, stride 1; the output size is the params' (contract); the
+        // scratch length is checked above.
         unsafe {
             winograd::conv3x3(
                 isa,
@@ -484,12 +486,6 @@ pub fn conv2d_concat(
         params.output_shape(in_shape, cout),
         Some(out_shape),
         "conv2d_concat: the convolution must keep the spatial size"
-    );
-    let needed = conv2d_scratch_len(params, in_shape, out_shape);
-    assert!(
-        scratch.len() >= needed,
-        "conv2d_concat: scratch of {} values, {in_shape:?} → {out_shape:?} needs {needed} (conv2d_scratch_len)",
-        scratch.len()
     );
     let base = buffer.as_mut_ptr();
     // SAFETY: both windows describe `buffer` (its length is `shape`, both ranges fit

@@ -60,8 +60,7 @@ const MIN_CHANNELS: usize = 8;
 /// `cin × cout` [`PackedB`].
 #[derive(Clone, Debug)]
 pub(crate) struct WinogradWeights {
-    cin: usize,
-    cout: usize,
+    /// One per patch position, all `cin × cout`.
     u: Vec<PackedB>,
 }
 
@@ -109,15 +108,15 @@ impl WinogradWeights {
                 })
             })
             .collect();
-        WinogradWeights { cin, cout, u }
+        WinogradWeights { u }
     }
 
     pub(crate) fn cin(&self) -> usize {
-        self.cin
+        self.u[0].k()
     }
 
     pub(crate) fn cout(&self) -> usize {
-        self.cout
+        self.u[0].n()
     }
 }
 
@@ -238,7 +237,7 @@ pub(crate) unsafe fn conv3x3(
     activation: Activation,
     scratch: &mut [f32],
 ) {
-    let (cin, cout) = (weights.cin, weights.cout);
+    let (cin, cout) = (weights.cin(), weights.cout());
     debug_assert!(input.channels == cin && output.channels == cout);
     let plan = Plan::new(cin, cout);
     assert!(
