@@ -51,7 +51,7 @@ from torch import nn, Tensor
 from torch.utils.data import DataLoader, Subset
 
 from . import data, dual, flow_train, sharing
-from .ffm import FFM_TYPES, build_ffm
+from .ffm import FFM_TYPES, build_ffm, ffm_mid
 from .fixtures import build_model
 
 NUM_CLASSES = len(data.CLASSES)
@@ -257,7 +257,10 @@ def log_json(run: Path, record: dict) -> None:
 
 
 def load_init(path: Path) -> tuple[dict[str, Tensor], dict]:
-    """A run directory (its last.pt) or a checkpoint file → (model state dict, its config)."""
+    """A run directory (its last.pt), a checkpoint file, or an exported dual file (`export
+    --dual-out`, e.g. a shipped model) → (model state dict, its config)."""
+    if path.suffix == ".safetensors":
+        return dual_file_init(path)
     if path.is_dir():
         path = path / "last.pt"
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
@@ -265,6 +268,41 @@ def load_init(path: Path) -> tuple[dict[str, Tensor], dict]:
         print(f"note: {path} is step {ckpt['step']}/{ckpt['config']['steps']} ({ckpt.get('reason')}), "
               "not a finished run; RUN/epoch.pt is the last validated state", flush=True)
     return ckpt["model"], ckpt["config"]
+
+
+def dual_file_init(path: Path) -> tuple[dict[str, Tensor], dict]:
+    """An exported dual file as the finished ffm stage it was exported from: its tensors in f32
+    (the file's f16 values) and the config fields that the ffm and finetune stages check, so that
+    a shipped model can be fine-tuned, or its FFMs retrained, without the run that made it."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    try:
+        meta = safe_open(str(path), "pt").metadata() or {}
+        sd = load_file(str(path))
+    except Exception as err:  # a missing file, or not safetensors
+        raise SystemExit(f"--init {path}: {err}")
+    mode, flow = meta.get("semshare.mode"), meta.get("semshare.flow")
+    if mode not in ("loosely", "tightly"):
+        raise SystemExit(f"--init {path}: not an exported dual file (semshare.mode = {mode!r}); a segmentation "
+                         "network's file starts the seg stage (--init-weights)")
+    sd = {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+    kinds = (meta.get("semshare.ffm60"), meta.get("semshare.ffm120"))
+    try:
+        mids = {ffm_mid(kind, sd, prefix) for kind, prefix in zip(kinds, ("ffm60.", "ffm120."))} - {0}
+    except ValueError as err:
+        raise SystemExit(f"--init {path}: {err}")
+    if len(mids) > 1:
+        raise SystemExit(f"--init {path}: its FFMs have different hidden widths {sorted(mids)} (one --ffm-mid)")
+    cfg = {"stage": "ffm", "mode": mode, "ffm60": kinds[0], "ffm120": kinds[1],
+           "ffm_mid": mids.pop() if mids else 32, "flow": "model" if flow in ("tight", "pwc") else "none",
+           "flow_pwc": None, "steps": 0, "init_file": str(path)}
+    if flow == "pwc":
+        cfg["flow_pwc"] = flow_train.pwc_config_of(
+            {k[len("flow."):]: v for k, v in sd.items() if k.startswith("flow.")})
+        if cfg["flow_pwc"] is None:
+            raise SystemExit(f"--init {path}: its flow. tensors are neither PWC-Net configuration (lite, nvlabs)")
+        cfg["flow_scale"] = float(meta.get("semshare.flow_scale", dual.FLOW_SCALE))
+    return sd, cfg
 
 
 class Progress:
@@ -355,7 +393,8 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
     ffm60 = build_ffm(args.ffm60, LIGHT_CHANNELS, NUM_CLASSES, args.ffm_mid)
     ffm120 = build_ffm(args.ffm120, NUM_CLASSES, NUM_CLASSES, args.ffm_mid)
     if not args.init:
-        raise SystemExit(f"stage {args.stage} needs --init (a seg or tight run for ffm, an ffm run for finetune)")
+        raise SystemExit(f"stage {args.stage} needs --init (a seg or tight run for ffm, an ffm run for finetune, "
+                         "or an exported dual .safetensors file for either)")
     sd, cfg = load_init(Path(args.init))
     args.mode = {"seg": "loosely", "tight": "tightly"}.get(cfg["stage"]) or cfg.get("mode") or "loosely"
     if args.mode == "tightly":
@@ -840,7 +879,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--data", required=True, help="a `semshare sim export` folder")
     p.add_argument("--run", required=True, help="run directory (checkpoints, log.jsonl); rerun to resume")
     p.add_argument("--init", help="previous stage's run directory or checkpoint (tight: a seg run; ffm: a seg run, "
-                                  "or a tight run for the tightly coupled model; finetune: an ffm run)")
+                                  "or a tight run for the tightly coupled model; finetune: an ffm run; ffm and finetune: "
+                                  "also an exported dual .safetensors file, e.g. a shipped model)")
     p.add_argument("--size", help="CAM-120 training size WxH (default: the export's)")
     p.add_argument("--size60", help="CAM-60 training size WxH (default: --size, or the export's)")
     p.add_argument("--epochs", type=int, help="epochs (default per stage)")

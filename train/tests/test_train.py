@@ -324,6 +324,22 @@ class ExportedDataTest(unittest.TestCase):
                                   str(self.tmp / "x.safetensors")], cwd=cwd, capture_output=True, text=True)
         self.assertNotEqual(refused.returncode, 0)
         self.assertIn("no fusion modules", refused.stderr)
+        # the exported file starts the fine-tune stage in place of its run: the file's values, in f32
+        stage("finetune", "--run", str(runs / "ft"), "--init", str(out), "--steps", "1",
+              "--ffm60", "basic", "--ffm120", "basic")
+        ft = torch.load(runs / "ft" / "last.pt", weights_only=False)
+        self.assertEqual((ft["config"]["mode"], ft["config"]["flow"]), ("tightly", "model"))
+        for k in got.keys():
+            if k.startswith(("light.", "flow.")):  # not trained by finetune
+                torch.testing.assert_close(ft["model"][k], got.get_tensor(k).float(), rtol=0, atol=0, msg=k)
+        seg_file = self.tmp / "seg-only.safetensors"
+        subprocess.run([sys.executable, "-m", "semshare_train.export", str(runs / "seg"), "--seg-out", str(seg_file)],
+                       cwd=cwd, check=True, capture_output=True)
+        refused = subprocess.run([sys.executable, "-m", "semshare_train.train", "finetune", "--run",
+                                  str(runs / "ft2"), "--init", str(seg_file), "--steps", "1", *common],
+                                 cwd=cwd, capture_output=True, text=True)
+        self.assertNotEqual(refused.returncode, 0)
+        self.assertIn("not an exported dual file", refused.stderr)
 
     def test_loosely_coupled_pwc_stage_trains_and_exports(self):
         cwd = Path(__file__).resolve().parents[1]
