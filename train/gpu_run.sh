@@ -21,7 +21,8 @@
 #
 # Environment (defaults for the GPU machine):
 #   DEVICE=cuda THREADS=16 WORKERS=14 PAIRS=500 SIZE=960x604 CROP=480x302 SCALES=0.5,1.25
-#   SEG_MIN=2 FLOW_MIN=1 TIGHT_MIN=0.75 FFM_MIN=0.4 FT_MIN=0.75 (minutes per stage)
+#   SEG_MIN=2 FLOW_MIN=1 TIGHT_MIN=0.75 FFM_MIN=0.4 FT_MIN=0.75 (minutes per stage; FT_MIN for
+#   each of the two fine-tunes, loosely and tightly coupled)
 #   SEG_BATCH=32 PAIR_BATCH=8 PAIR_SIZE=960x604 (the dual stages' pair size)
 #   FT_LR=0.002 (the fine-tune's rate: the stage's default 0.015 is the from-scratch one, and
 #   0.002 is what lifted the CPU-trained default, models/README.md)
@@ -93,6 +94,8 @@ stage ffm_pwc ffm --run "$runs/ffm_pwc" --init "$runs/seg" --flow-run "$runs/flo
     "${pairs[@]}" --ohem 0.3 --minutes "$FFM_MIN"
 stage tight tight --run "$runs/tight" --init "$runs/seg" "${pairs[@]}" --minutes "$TIGHT_MIN"
 stage ffm_tight ffm --run "$runs/ffm_tight" --init "$runs/tight" "${pairs[@]}" --ohem 0.3 --minutes "$FFM_MIN"
+stage ft_tight finetune --run "$runs/ft_tight" --init "$runs/ffm_tight" "${pairs[@]}" --ohem 0.3 \
+    --lr "${FT_LR:-0.002}" --minutes "$FT_MIN"
 
 models=$out/models
 check=()
@@ -115,7 +118,7 @@ fi
 export_one "$runs/ffm" --dual-out "$models/loosely_bottleneck.safetensors" "${dual[@]}"
 export_one "$runs/ft" --dual-out "$models/loosely_bottleneck_ft.safetensors" "${dual[@]}"
 export_one "$runs/ffm_pwc" --dual-out "$models/loosely_pwc_bottleneck.safetensors" --flow-scale 0.5 "${dual[@]}"
-export_one "$runs/ffm_tight" --dual-out "$models/tightly_bottleneck.safetensors" "${dual[@]}"
+export_one "$runs/ft_tight" --dual-out "$models/tightly_bottleneck.safetensors" "${dual[@]}"
 for f in "$models"/*.safetensors; do
     size=$(stat -c %s "$f")
     if (( size >= 16 * 1024 * 1024 )); then
