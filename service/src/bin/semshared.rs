@@ -6,6 +6,10 @@ use std::time::Instant;
 
 #[path = "semshared/eval.rs"]
 mod eval;
+#[path = "semshared/profile.rs"]
+mod profile;
+
+use profile::Profile;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -144,24 +148,25 @@ struct InferArgs {
     /// both label writes).
     #[arg(long, default_value_t = 0)]
     repeat: usize,
+    /// Time the engine's layer spans over the `--repeat` passes in memory and print their
+    /// per-pass medians as a table before the last line (unlike `RUST_LOG=…=trace`, which
+    /// writes a line per span from inside the pass and slows a two-thread pass by a quarter).
+    #[arg(long)]
+    profile: bool,
     /// Engine threads.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=256))]
     threads: u16,
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        // Layer spans are at TRACE: `RUST_LOG=semshare_service=trace` prints each layer's time.
-        .with_span_events(tracing_subscriber::fmt::format::FmtSpan::CLOSE)
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    let profile = match &cli.command {
+        Command::Infer(args) if args.profile => Some(Profile::default()),
+        _ => None,
+    };
+    init_tracing(profile.as_ref());
     let result = match cli.command {
-        Command::Infer(args) => infer(&args),
+        Command::Infer(args) => infer(&args, profile.as_ref()),
         Command::Eval(args) => eval::eval(&args),
         Command::Serve(args) => return serve(&args),
         Command::Cleanup(args) => cleanup(&args),
@@ -251,7 +256,35 @@ fn serve(args: &ServeArgs) -> ExitCode {
     }
 }
 
-fn infer(args: &InferArgs) -> Result<()> {
+/// Logs to stderr as `RUST_LOG` says (default `info`); layer spans are at TRACE:
+/// `RUST_LOG=semshare_service=trace` prints each layer's time as it closes. With `profile`, the
+/// engine's spans are also timed into it, whatever `RUST_LOG` says.
+fn init_tracing(profile: Option<&Profile>) {
+    use tracing_subscriber::Layer as _;
+    use tracing_subscriber::layer::SubscriberExt as _;
+    use tracing_subscriber::util::SubscriberInitExt as _;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let log = tracing_subscriber::fmt::layer()
+        .with_span_events(tracing_subscriber::fmt::format::FmtSpan::CLOSE)
+        .with_writer(std::io::stderr)
+        .with_filter(filter);
+    let profile = profile.map(|profile| {
+        profile.layer().with_filter(
+            tracing_subscriber::filter::Targets::new()
+                .with_target("semshare_service", tracing::Level::TRACE),
+        )
+    });
+    tracing_subscriber::registry()
+        .with(log)
+        .with(profile)
+        .init();
+}
+
+fn infer(args: &InferArgs, profile: Option<&Profile>) -> Result<()> {
+    if profile.is_some() && args.repeat == 0 {
+        bail!("--profile times the --repeat passes: give --repeat N (N ≥ 1)");
+    }
     let isa = Isa::from_env()?;
     tracing::info!(kernels = %isa.level(), "kernel path selected");
     let pool = rayon::ThreadPoolBuilder::new()
@@ -261,9 +294,11 @@ fn infer(args: &InferArgs) -> Result<()> {
     let file = WeightFile::open(&args.weights)?;
     let is_dual = ServedModel::is_dual_file(&file);
     match (args.model, is_dual) {
-        (Some(InferModel::Pwcnet), _) => infer_flow(args, &file, isa, &pool),
-        (Some(InferModel::Dual) | None, true) => infer_dual(args, &file, isa, &pool),
-        (None | Some(InferModel::Lraspp), false) => infer_segmentation(args, &file, isa, &pool),
+        (Some(InferModel::Pwcnet), _) => infer_flow(args, &file, isa, &pool, profile),
+        (Some(InferModel::Dual) | None, true) => infer_dual(args, &file, isa, &pool, profile),
+        (None | Some(InferModel::Lraspp), false) => {
+            infer_segmentation(args, &file, isa, &pool, profile)
+        }
         (Some(InferModel::Lraspp), true) => bail!(
             "{} is a dual-camera model file (it has `semshare.mode` metadata): leave out \
              --model or give --model dual, with --pair CAM120.png CAM60.png",
@@ -276,12 +311,14 @@ fn infer(args: &InferArgs) -> Result<()> {
     }
 }
 
-/// Runs `run` once, then `repeat` timed times, printing `{label}=<median ms>` when timed.
+/// Runs `run` once, then `repeat` timed times, printing `{label}=<median ms>` when timed, and
+/// before it, with `profile`, the layer spans' table of the timed passes.
 fn run_timed<E>(
     pool: &rayon::ThreadPool,
     repeat: usize,
     threads: u16,
     label: &str,
+    profile: Option<&Profile>,
     mut run: impl FnMut() -> std::result::Result<(), E> + Send,
 ) -> std::result::Result<(), E>
 where
@@ -290,10 +327,17 @@ where
     pool.install(&mut run)?;
     if repeat > 0 {
         let mut times = Vec::with_capacity(repeat);
-        for _ in 0..repeat {
+        for pass in 0..repeat {
+            if let Some(profile) = profile {
+                profile.start_pass(pass);
+            }
             let start = Instant::now();
             pool.install(&mut run)?;
             times.push(start.elapsed().as_secs_f64() * 1e3);
+        }
+        if let Some(profile) = profile {
+            profile.stop();
+            print!("{}", profile.report(repeat));
         }
         times.sort_by(f64::total_cmp);
         let median = if times.len() % 2 == 1 {
@@ -327,6 +371,7 @@ fn infer_dual(
     file: &WeightFile,
     isa: Isa,
     pool: &rayon::ThreadPool,
+    profile: Option<&Profile>,
 ) -> Result<()> {
     let Some([path120, path60]) = args.pair.as_deref() else {
         bail!("a dual-camera model needs --pair CAM120.png CAM60.png");
@@ -363,18 +408,25 @@ fn infer_dual(
         cam60 = format_args!("{}×{}", cam60.width, cam60.height),
         "dual-camera model loaded"
     );
-    run_timed(pool, args.repeat, args.threads, "pair_ms_median", || {
-        model.forward(isa, view120, view60, &mut ws);
-        model.write_labels(
-            isa,
-            &ws.join,
-            &mut labels120,
-            cam120.width,
-            &mut labels60,
-            cam60.width,
-        );
-        Ok::<(), std::convert::Infallible>(())
-    })?;
+    run_timed(
+        pool,
+        args.repeat,
+        args.threads,
+        "pair_ms_median",
+        profile,
+        || {
+            model.forward(isa, view120, view60, &mut ws);
+            model.write_labels(
+                isa,
+                &ws.join,
+                &mut labels120,
+                cam120.width,
+                &mut labels60,
+                cam60.width,
+            );
+            Ok::<(), std::convert::Infallible>(())
+        },
+    )?;
 
     if let Some(path) = &args.logits_out {
         let (logits120, shape120) = ws.logits120();
@@ -421,6 +473,7 @@ fn infer_flow(
     file: &WeightFile,
     isa: Isa,
     pool: &rayon::ThreadPool,
+    profile: Option<&Profile>,
 ) -> Result<()> {
     let Some([path_a, path_b]) = args.pair.as_deref() else {
         bail!("--model pwcnet needs --pair A.png B.png");
@@ -455,9 +508,14 @@ fn infer_flow(
         );
     }
     let mut ws = model.flow_workspace(a.height, a.width);
-    run_timed(pool, args.repeat, args.threads, "forward_ms_median", || {
-        model.flow_rgb8(isa, view_a, view_b, &mut ws).map(|_| ())
-    })?;
+    run_timed(
+        pool,
+        args.repeat,
+        args.threads,
+        "forward_ms_median",
+        profile,
+        || model.flow_rgb8(isa, view_a, view_b, &mut ws).map(|_| ()),
+    )?;
     if let Some(path) = &args.flow_out {
         write_flo(path, ws.flow(), a.width, a.height)?;
     }
@@ -469,6 +527,7 @@ fn infer_segmentation(
     file: &WeightFile,
     isa: Isa,
     pool: &rayon::ThreadPool,
+    profile: Option<&Profile>,
 ) -> Result<()> {
     let Some(image_path) = &args.image else {
         bail!("--model lraspp needs --image");
@@ -484,9 +543,14 @@ fn infer_segmentation(
 
     let mut ws = model.workspace(image.height, image.width);
     let mut labels = vec![0u8; image.width * image.height];
-    run_timed(pool, args.repeat, args.threads, "forward_ms_median", || {
-        model.segment(isa, view, &mut ws, &mut labels, image.width)
-    })?;
+    run_timed(
+        pool,
+        args.repeat,
+        args.threads,
+        "forward_ms_median",
+        profile,
+        || model.segment(isa, view, &mut ws, &mut labels, image.width),
+    )?;
 
     if let Some(path) = &args.logits_out {
         let (logits, shape) = ws.logits();

@@ -158,3 +158,67 @@ fn bad_inputs_are_errors_naming_what_is_wrong() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn profile_prints_the_layer_spans_per_pass_before_the_median() {
+    let weights = fixtures().join("weights.safetensors");
+    let image = fixtures().join("img_97x131.png");
+    let output = semshared()
+        .args(["infer", "--weights"])
+        .arg(&weights)
+        .arg("--image")
+        .arg(&image)
+        .args(["--repeat", "3", "--threads", "2", "--profile"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let stdout = String::from_utf8(output.stdout).unwrap();
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert!(
+        lines.last().unwrap().starts_with("forward_ms_median="),
+        "{stdout}"
+    );
+    assert!(
+        lines[0].starts_with("| span (3 passes) | median ms | share |"),
+        "{stdout}"
+    );
+    // The network's root span is the whole pass, its blocks nested under it, each with a time.
+    let row = |name: &str| {
+        lines
+            .iter()
+            .find(|l| {
+                l.trim_start_matches("| ")
+                    .trim_start_matches('\u{a0}')
+                    .starts_with(name)
+            })
+            .unwrap_or_else(|| panic!("no row {name:?} in\n{stdout}"))
+    };
+    let ms = |line: &str| -> f64 { line.split('|').nth(2).unwrap().trim().parse().unwrap() };
+    let pass = row("the pass (its root spans)");
+    assert!(pass.ends_with("| 100.0 % |"), "{stdout}");
+    assert!(ms(pass) >= ms(row("mobilenet_v3_large ")), "{stdout}");
+    assert!(
+        row("features{index=14}").contains("\u{a0}\u{a0}features"),
+        "{stdout}"
+    );
+    assert!(ms(row("features{index=14}")) > 0.0, "{stdout}");
+    assert!(ms(row("lraspp_head")) > 0.0, "{stdout}");
+    // RUST_LOG does not decide what is profiled, and the log stays as quiet as it says.
+    assert!(!String::from_utf8_lossy(&output.stderr).contains("close time.busy"));
+
+    let err = infer_error(&[
+        "--weights".as_ref(),
+        weights.as_ref(),
+        "--image".as_ref(),
+        image.as_ref(),
+        "--profile".as_ref(),
+    ]);
+    assert!(
+        err.contains("--profile") && err.contains("--repeat"),
+        "{err}"
+    );
+}
