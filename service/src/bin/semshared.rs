@@ -311,12 +311,11 @@ fn infer(args: &InferArgs, profile: Option<&Profile>) -> Result<()> {
     }
 }
 
-/// Runs `run` once, then `repeat` timed times, printing `{label}=<median ms>` when timed, and
+/// Runs `run` once, then `args.repeat` timed times, printing `{label}=<median ms>` when timed, and
 /// before it, with `profile`, the layer spans' table of the timed passes.
 fn run_timed<E>(
     pool: &rayon::ThreadPool,
-    repeat: usize,
-    threads: u16,
+    args: &InferArgs,
     label: &str,
     profile: Option<&Profile>,
     mut run: impl FnMut() -> std::result::Result<(), E> + Send,
@@ -324,6 +323,7 @@ fn run_timed<E>(
 where
     E: Send,
 {
+    let (repeat, threads) = (args.repeat, args.threads);
     pool.install(&mut run)?;
     if repeat > 0 {
         let mut times = Vec::with_capacity(repeat);
@@ -408,25 +408,18 @@ fn infer_dual(
         cam60 = format_args!("{}×{}", cam60.width, cam60.height),
         "dual-camera model loaded"
     );
-    run_timed(
-        pool,
-        args.repeat,
-        args.threads,
-        "pair_ms_median",
-        profile,
-        || {
-            model.forward(isa, view120, view60, &mut ws);
-            model.write_labels(
-                isa,
-                &ws.join,
-                &mut labels120,
-                cam120.width,
-                &mut labels60,
-                cam60.width,
-            );
-            Ok::<(), std::convert::Infallible>(())
-        },
-    )?;
+    run_timed(pool, args, "pair_ms_median", profile, || {
+        model.forward(isa, view120, view60, &mut ws);
+        model.write_labels(
+            isa,
+            &ws.join,
+            &mut labels120,
+            cam120.width,
+            &mut labels60,
+            cam60.width,
+        );
+        Ok::<(), std::convert::Infallible>(())
+    })?;
 
     if let Some(path) = &args.logits_out {
         let (logits120, shape120) = ws.logits120();
@@ -508,14 +501,9 @@ fn infer_flow(
         );
     }
     let mut ws = model.flow_workspace(a.height, a.width);
-    run_timed(
-        pool,
-        args.repeat,
-        args.threads,
-        "forward_ms_median",
-        profile,
-        || model.flow_rgb8(isa, view_a, view_b, &mut ws).map(|_| ()),
-    )?;
+    run_timed(pool, args, "forward_ms_median", profile, || {
+        model.flow_rgb8(isa, view_a, view_b, &mut ws).map(|_| ())
+    })?;
     if let Some(path) = &args.flow_out {
         write_flo(path, ws.flow(), a.width, a.height)?;
     }
@@ -543,14 +531,9 @@ fn infer_segmentation(
 
     let mut ws = model.workspace(image.height, image.width);
     let mut labels = vec![0u8; image.width * image.height];
-    run_timed(
-        pool,
-        args.repeat,
-        args.threads,
-        "forward_ms_median",
-        profile,
-        || model.segment(isa, view, &mut ws, &mut labels, image.width),
-    )?;
+    run_timed(pool, args, "forward_ms_median", profile, || {
+        model.segment(isa, view, &mut ws, &mut labels, image.width)
+    })?;
 
     if let Some(path) = &args.logits_out {
         let (logits, shape) = ws.logits();

@@ -19,6 +19,13 @@ fn semshared() -> Command {
     cmd
 }
 
+/// The stdout and stderr of a run that must have succeeded (else its stderr is the failure).
+fn succeeded(output: std::process::Output) -> (String, String) {
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert!(output.status.success(), "{stderr}");
+    (String::from_utf8(output.stdout).unwrap(), stderr)
+}
+
 #[test]
 fn writes_logits_labels_and_overlay_and_reports_the_median() {
     let dir = scratch_dir("ok");
@@ -36,12 +43,7 @@ fn writes_logits_labels_and_overlay_and_reports_the_median() {
         .args(["--repeat", "3", "--threads", "1"])
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let stdout = String::from_utf8(output.stdout).unwrap();
+    let (stdout, _) = succeeded(output);
     let last = stdout.lines().last().unwrap();
     let median: f64 = last
         .strip_prefix("forward_ms_median=")
@@ -171,12 +173,7 @@ fn profile_prints_the_layer_spans_per_pass_before_the_median() {
         .args(["--repeat", "3", "--threads", "2", "--profile"])
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let stdout = String::from_utf8(output.stdout).unwrap();
+    let (stdout, stderr) = succeeded(output);
     let lines: Vec<&str> = stdout.lines().collect();
     assert!(
         lines.last().unwrap().starts_with("forward_ms_median="),
@@ -208,7 +205,7 @@ fn profile_prints_the_layer_spans_per_pass_before_the_median() {
     assert!(ms(row("features{index=14}")) > 0.0, "{stdout}");
     assert!(ms(row("lraspp_head")) > 0.0, "{stdout}");
     // RUST_LOG does not decide what is profiled, and the log stays as quiet as it says.
-    assert!(!String::from_utf8_lossy(&output.stderr).contains("close time.busy"));
+    assert!(!stderr.contains("close time.busy"), "{stderr}");
 
     let err = infer_error(&[
         "--weights".as_ref(),
