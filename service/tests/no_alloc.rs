@@ -35,22 +35,16 @@ fn forward_and_labels_allocate_nothing_after_planning() {
     ];
     for view in views {
         let (width, height) = (view.width(), view.height());
-        for threads in [1, 2] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            for isa in Isa::all_supported() {
-                let mut ws = model.workspace(height, width);
-                let mut labels = vec![0u8; width * height];
-                let what = format!("{}, {threads} thread(s), {}", view.format(), isa.level());
-                assert_passes_allocate_nothing(&what, &pool, || {
-                    model
-                        .segment(isa, view, &mut ws, &mut labels, width)
-                        .unwrap()
-                });
-            }
-        }
+        on_every_pool_and_isa(|pool, threads, isa| {
+            let mut ws = model.workspace(height, width);
+            let mut labels = vec![0u8; width * height];
+            let what = format!("{}, {threads} thread(s), {}", view.format(), isa.level());
+            assert_passes_allocate_nothing(&what, pool, || {
+                model
+                    .segment(isa, view, &mut ws, &mut labels, width)
+                    .unwrap()
+            });
+        });
     }
     flow_allocates_nothing_after_planning();
 }
@@ -74,17 +68,24 @@ fn flow_allocates_nothing_after_planning() {
     let (a, b) = (frame(0), frame(2));
     let a = Rgb8Image::packed(&a, width, height).unwrap();
     let b = Rgb8Image::packed(&b, width, height).unwrap();
+    on_every_pool_and_isa(|pool, threads, isa| {
+        let mut ws = net.flow_workspace(height, width);
+        let what = format!("PWC-Net, {threads} thread(s), {}", isa.level());
+        assert_passes_allocate_nothing(&what, pool, || {
+            net.flow_rgb8(isa, a, b, &mut ws).map(|_| ()).unwrap()
+        });
+    });
+}
+
+/// Runs `check` with a pool of one and of two threads, on every ISA this CPU supports.
+fn on_every_pool_and_isa(mut check: impl FnMut(&rayon::ThreadPool, usize, Isa)) {
     for threads in [1, 2] {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
             .unwrap();
         for isa in Isa::all_supported() {
-            let mut ws = net.flow_workspace(height, width);
-            let what = format!("PWC-Net, {threads} thread(s), {}", isa.level());
-            assert_passes_allocate_nothing(&what, &pool, || {
-                net.flow_rgb8(isa, a, b, &mut ws).map(|_| ()).unwrap()
-            });
+            check(&pool, threads, isa);
         }
     }
 }
