@@ -270,7 +270,7 @@ fn init_tracing(profile: Option<&Profile>) {
         .with_writer(std::io::stderr)
         .with_filter(filter);
     let profile = profile.map(|profile| {
-        profile.layer().with_filter(
+        profile.clone().with_filter(
             tracing_subscriber::filter::Targets::new()
                 .with_target("semshare_service", tracing::Level::TRACE),
         )

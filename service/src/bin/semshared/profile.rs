@@ -22,7 +22,8 @@ use tracing_subscriber::registry::LookupSpan;
 /// Not recording: the warm-up pass, and after the last timed pass.
 const IDLE: usize = usize::MAX;
 
-/// The spans' busy times per pass, shared by the layer and the caller that reports them.
+/// The spans' busy times per pass, shared by its clones: one installed as the tracing layer,
+/// one the caller starts the passes with and reports from.
 #[derive(Clone, Default)]
 pub struct Profile {
     shared: Arc<Shared>,
@@ -75,13 +76,6 @@ struct Timing {
 }
 
 impl Profile {
-    /// The layer that records into this profile (filter it to the spans to time).
-    pub fn layer(&self) -> ProfileLayer {
-        ProfileLayer {
-            shared: Arc::clone(&self.shared),
-        }
-    }
-
     /// Spans that close from now on belong to pass `pass` (0, 1, …).
     pub fn start_pass(&self, pass: usize) {
         self.shared.pass.store(pass, Ordering::SeqCst);
@@ -142,11 +136,6 @@ impl Profile {
     }
 }
 
-/// The [`Layer`] of a [`Profile`].
-pub struct ProfileLayer {
-    shared: Arc<Shared>,
-}
-
 /// A span's fields as `{a=1 b=2}` (empty without fields).
 #[derive(Default)]
 struct Fields(String);
@@ -158,7 +147,8 @@ impl Visit for Fields {
     }
 }
 
-impl<S> Layer<S> for ProfileLayer
+/// A clone of a profile is a layer that records into it (filter it to the spans to time).
+impl<S> Layer<S> for Profile
 where
     S: Subscriber + for<'a> LookupSpan<'a>,
 {
@@ -304,7 +294,7 @@ mod tests {
     #[test]
     fn only_the_spans_of_the_timed_passes_are_recorded_with_their_paths() {
         let profile = Profile::default();
-        let subscriber = tracing_subscriber::registry().with(profile.layer());
+        let subscriber = tracing_subscriber::registry().with(profile.clone());
         tracing::subscriber::with_default(subscriber, || {
             tracing::trace_span!("warm_up").in_scope(|| spin(1));
             for pass in 0..3 {
