@@ -37,7 +37,7 @@ from torch import nn
 from . import data, dual, flow_train
 from .ffm import build_ffm, ffm_mid
 from .fixtures import NUM_CLASSES, build_model, load_weights, read_rgb, to_input
-from .train import load_init
+from .train import load_init, split_prefix
 
 SEG_METADATA = {"format": "pt", "arch": "torchvision lraspp_mobilenet_v3_large", "num_classes": str(NUM_CLASSES)}
 
@@ -53,10 +53,6 @@ def f16_state(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
             v = h
         out[k] = v.contiguous()
     return out
-
-
-def split_prefix(sd: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
-    return {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
 
 
 def export(ckpt: Path, seg_out: Path | None, dual_out: Path | None, flow_out: Path | None = None,

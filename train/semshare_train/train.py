@@ -270,22 +270,33 @@ def load_init(path: Path) -> tuple[dict[str, Tensor], dict]:
     return ckpt["model"], ckpt["config"]
 
 
-def dual_file_init(path: Path) -> tuple[dict[str, Tensor], dict]:
-    """An exported dual file as the finished ffm stage it was exported from: its tensors in f32
-    (the file's f16 values) and the config fields that the ffm and finetune stages check, so that
-    a shipped model can be fine-tuned, or its FFMs retrained, without the run that made it."""
+def read_safetensors(path: Path, flag: str) -> tuple[dict[str, str], dict[str, Tensor]]:
+    """(metadata, tensors with the floating-point ones in f32) of a safetensors file; an error
+    naming `flag` and the file if it is missing or not safetensors."""
     from safetensors import safe_open
     from safetensors.torch import load_file
     try:
         meta = safe_open(str(path), "pt").metadata() or {}
         sd = load_file(str(path))
     except Exception as err:  # a missing file, or not safetensors
-        raise SystemExit(f"--init {path}: {err}")
+        raise SystemExit(f"{flag} {path}: {err}")
+    return meta, {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+
+
+def split_prefix(sd: dict[str, Tensor], prefix: str) -> dict[str, Tensor]:
+    """The tensors whose names start with `prefix`, the prefix removed."""
+    return {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+
+
+def dual_file_init(path: Path) -> tuple[dict[str, Tensor], dict]:
+    """An exported dual file as the finished ffm stage it was exported from: its tensors in f32
+    (the file's f16 values) and the config fields that the ffm and finetune stages check, so that
+    a shipped model can be fine-tuned, or its FFMs retrained, without the run that made it."""
+    meta, sd = read_safetensors(path, "--init")
     mode, flow = meta.get("semshare.mode"), meta.get("semshare.flow")
     if mode not in ("loosely", "tightly"):
         raise SystemExit(f"--init {path}: not an exported dual file (semshare.mode = {mode!r}); a segmentation "
                          "network's file starts the seg stage (--init-weights)")
-    sd = {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
     kinds = (meta.get("semshare.ffm60"), meta.get("semshare.ffm120"))
     try:
         mids = {ffm_mid(kind, sd, prefix) for kind, prefix in zip(kinds, ("ffm60.", "ffm120."))} - {0}
@@ -297,8 +308,7 @@ def dual_file_init(path: Path) -> tuple[dict[str, Tensor], dict]:
            "ffm_mid": mids.pop() if mids else 32, "flow": "model" if flow in ("tight", "pwc") else "none",
            "flow_pwc": None, "steps": 0, "init_file": str(path)}
     if flow == "pwc":
-        cfg["flow_pwc"] = flow_train.pwc_config_of(
-            {k[len("flow."):]: v for k, v in sd.items() if k.startswith("flow.")})
+        cfg["flow_pwc"] = flow_train.pwc_config_of(split_prefix(sd, "flow."))
         if cfg["flow_pwc"] is None:
             raise SystemExit(f"--init {path}: its flow. tensors are neither PWC-Net configuration (lite, nvlabs)")
         cfg["flow_scale"] = float(meta.get("semshare.flow_scale", dual.FLOW_SCALE))
@@ -455,14 +465,8 @@ def build_stage(args, device) -> tuple[nn.Module, object, object]:
 def load_seg_weights(path: Path) -> dict[str, Tensor]:
     """The segmentation network of a safetensors file (`export --seg-out`: torchvision's names; or a
     dual file, `export --dual-out`: its `seg.` tensors), as f32."""
-    from safetensors.torch import load_file
-    try:
-        sd = load_file(str(path))
-    except Exception as err:  # a missing file, or not safetensors
-        raise SystemExit(f"--init-weights {path}: {err}")
-    if any(k.startswith("seg.") for k in sd):
-        sd = {k[len("seg."):]: v for k, v in sd.items() if k.startswith("seg.")}
-    return {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+    _, sd = read_safetensors(path, "--init-weights")
+    return split_prefix(sd, "seg.") if any(k.startswith("seg.") for k in sd) else sd
 
 
 def parse_scales(text: str | None) -> tuple[float, float]:
@@ -500,17 +504,11 @@ def pwc_from_flow_run(run: Path) -> tuple[dict[str, Tensor], str]:
 def pwc_from_dual_file(path: Path) -> tuple[dict[str, Tensor], str]:
     """The PWC-Net of an exported loosely coupled dual file: (its `flow.` state dict in f32, its
     configuration name)."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-    try:
-        meta = safe_open(str(path), "pt").metadata() or {}
-        sd = load_file(str(path))
-    except Exception as err:  # a missing file, or not safetensors
-        raise SystemExit(f"--flow-run {path}: {err}")
+    meta, sd = read_safetensors(path, "--flow-run")
     if meta.get("semshare.mode") != "loosely" or meta.get("semshare.flow") != "pwc":
         raise SystemExit(f"--flow-run {path}: not a loosely coupled dual file with a PWC-Net "
                          f"(semshare.mode = {meta.get('semshare.mode')!r}, semshare.flow = {meta.get('semshare.flow')!r})")
-    flow = {k[len("flow."):]: v.float() if v.is_floating_point() else v for k, v in sd.items() if k.startswith("flow.")}
+    flow = split_prefix(sd, "flow.")
     name = flow_train.pwc_config_of(flow)
     if name is not None:
         return flow, name
