@@ -57,8 +57,30 @@ struct SumsAt<'a> {
 
 /// `value` in the fixed-point units of [`FixedSums`] (saturating; NaN counts as 0).
 fn to_fixed(value: f32) -> i128 {
-    (f64::from(value) * SUM_UNITS_PER_ONE).round() as i128
+    let units = f64::from(value) * SUM_UNITS_PER_ONE;
+    // Through `i64` where it fits (every sum of a sane activation map: |value| < 2^22), in
+    // inline instructions where `round` and `f64 as i128` are library calls (0.8 % of a
+    // one-thread pass); the same value as the plain conversion, rounding half away from zero.
+    if units.abs() < I64_EXACT {
+        // Exact: below 2^53 `whole` and `units - whole` are representable, above it `units` is
+        // an integer.
+        let whole = units as i64;
+        let frac = units - whole as f64;
+        let rounded = if frac >= 0.5 {
+            whole + 1
+        } else if frac <= -0.5 {
+            whole - 1
+        } else {
+            whole
+        };
+        i128::from(rounded)
+    } else {
+        units.round() as i128
+    }
 }
+
+/// Fixed-point values below this magnitude convert through `i64` exactly.
+const I64_EXACT: f64 = (1u64 << 62) as f64;
 
 /// Channels computed together along a row by [`row_generic`] (a multiple of 16).
 const CHANNEL_TILE: usize = 64;
@@ -1247,6 +1269,48 @@ pub mod reference {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// The `i64` fast path of `to_fixed` gives the value of the plain `f64 → i128` conversion,
+    /// on both sides of its threshold, at the saturation ends and for NaN.
+    #[test]
+    fn to_fixed_equals_the_i128_conversion() {
+        let plain = |v: f32| (f64::from(v) * SUM_UNITS_PER_ONE).round() as i128;
+        let edge = (I64_EXACT / SUM_UNITS_PER_ONE) as f32;
+        let mut cases = vec![
+            0.0,
+            -0.0,
+            f32::MIN_POSITIVE,
+            0.5 / SUM_UNITS_PER_ONE as f32,
+            1.5 / SUM_UNITS_PER_ONE as f32,
+            -2.5 / SUM_UNITS_PER_ONE as f32,
+            1.0,
+            -1.0,
+            123.456,
+            edge,
+            -edge,
+            edge.next_down(),
+            edge.next_up(),
+            -edge.next_up(),
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ];
+        cases.extend(values(1000, 9).iter().map(|v| v * 1e3));
+        // Halves and their neighbours, in units, both signs.
+        for units in [0.5f64, 1.5, 2.5, 1e6 + 0.5, (1u64 << 52) as f64 + 1.0] {
+            for u in [units, -units] {
+                let v = (u / SUM_UNITS_PER_ONE) as f32;
+                cases.extend([v, v.next_up(), v.next_down()]);
+            }
+        }
+        for v in cases {
+            assert_eq!(to_fixed(v), plain(v), "to_fixed({v:e})");
+        }
+        assert_eq!(to_fixed(f32::NAN), 0);
+        assert_eq!(to_fixed(f32::INFINITY), i128::MAX);
+    }
 
     fn values(n: usize, seed: u64) -> Vec<f32> {
         // Deterministic pseudo-random values in [-2, 2).
