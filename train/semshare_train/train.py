@@ -72,6 +72,7 @@ COMPAT_DEFAULTS = {  # what configs written before `tight`, `--flow-run` and the
     ("ffm", "flow_scale"): 0.4, ("finetune", "flow_scale"): 0.4,
     **{(stage, "class_weights"): "none" for stage in ("seg", "ffm", "finetune")},
     **{(stage, "ohem"): 0.0 for stage in ("seg", "ffm", "finetune")},
+    ("finetune", "loss60_weight"): 1.0,
     **{(stage, "rare_crop"): 0.0 for stage in STAGE_DEFAULTS},
     **{(stage, "amp"): False for stage in STAGE_DEFAULTS},
 }
@@ -613,7 +614,7 @@ def loss_for(model, maps, batch, args, phase: str) -> Tensor:
         return loss60
     if phase == "ffm120":
         return loss120
-    return loss60 + loss120
+    return args.loss60_weight * loss60 + loss120
 
 
 def tight_loss(front: dict[str, Tensor], batch: dict[str, Tensor]) -> Tensor:
@@ -919,6 +920,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ohem", type=float, default=0.0,
                    help="seg / ffm / finetune: average the cross-entropy over the hardest fraction F of the "
                         "labelled pixels of each batch only (0: all pixels)")
+    p.add_argument("--loss60-weight", type=float,
+                   help="finetune: weight of the CAM-60 loss against the CAM-120 loss's 1 (default 1): the "
+                        "segmentation network is shared, so this trades one camera's mIoU for the other's")
     p.add_argument("--init-weights", help="seg: start from the segmentation network of a safetensors file "
                                           "(export --seg-out, or a dual file's seg. tensors), e.g. a shipped model")
     p.add_argument("--minutes", type=float,
@@ -952,6 +956,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--val-every {args.val_every}: at least 1")
     if not 0 <= args.ohem <= 1:
         p.error(f"--ohem {args.ohem}: a fraction in [0, 1]")
+    if args.loss60_weight is not None and args.stage != "finetune":
+        p.error(f"--loss60-weight is for the finetune stage, not {args.stage}")
+    if args.loss60_weight is not None and not args.loss60_weight > 0:
+        p.error(f"--loss60-weight {args.loss60_weight}: must be positive")
+    if args.stage == "finetune" and args.loss60_weight is None:
+        args.loss60_weight = 1.0
     if args.minutes is not None and not args.minutes > 0:
         p.error(f"--minutes {args.minutes}: must be positive")
     if args.device.startswith("cuda") and not torch.cuda.is_available():

@@ -3,6 +3,8 @@
 found: $SEMSHARE or target/release/semshare) the data loader, a short run with kill + resume,
 and the export."""
 
+import contextlib
+import io
 import os
 import shutil
 import signal
@@ -199,6 +201,14 @@ class RecipeTest(unittest.TestCase):
         np.testing.assert_allclose(unclipped[2] / unclipped[0], np.sqrt(0.6 / 0.02))
         self.assertEqual(train.sqrt_weights(np.array([0.5, 0.5, 0.0]), cap=5.0)[2], 5.0)
 
+    def test_loss60_weight_is_the_finetune_stages(self):
+        base = ["--data", "d", "--run", "r"]
+        self.assertEqual(train.parse_args(["finetune", *base]).loss60_weight, 1.0)
+        self.assertEqual(train.parse_args(["finetune", *base, "--loss60-weight", "2"]).loss60_weight, 2.0)
+        for argv in (["ffm", *base, "--loss60-weight", "2"], ["finetune", *base, "--loss60-weight", "0"]):
+            with self.assertRaises(SystemExit), contextlib.redirect_stderr(io.StringIO()):
+                train.parse_args(argv)
+
     def test_ohem_is_the_mean_of_the_hardest_pixels(self):
         gen = torch.Generator().manual_seed(0)
         logits = torch.randn(2, 6, 80, 64, generator=gen)
@@ -326,7 +336,7 @@ class ExportedDataTest(unittest.TestCase):
         self.assertIn("no fusion modules", refused.stderr)
         # the exported file starts the fine-tune stage in place of its run: the file's values, in f32
         stage("finetune", "--run", str(runs / "ft"), "--init", str(out), "--steps", "1",
-              "--ffm60", "basic", "--ffm120", "basic")
+              "--ffm60", "basic", "--ffm120", "basic", "--loss60-weight", "2")
         ft = torch.load(runs / "ft" / "last.pt", weights_only=False)
         self.assertEqual((ft["config"]["mode"], ft["config"]["flow"]), ("tightly", "model"))
         for k in got.keys():
