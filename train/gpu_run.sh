@@ -94,7 +94,7 @@ stage ffm_pwc ffm --run "$runs/ffm_pwc" --init "$runs/seg" --flow-run "$runs/flo
     "${pairs[@]}" --ohem 0.3 --minutes "$FFM_MIN"
 stage tight tight --run "$runs/tight" --init "$runs/seg" "${pairs[@]}" --minutes "$TIGHT_MIN"
 stage ffm_tight ffm --run "$runs/ffm_tight" --init "$runs/tight" "${pairs[@]}" --ohem 0.3 --minutes "$FFM_MIN"
-stage ft_tight finetune --run "$runs/ft_tight" --init "$runs/ffm_tight" "${pairs[@]}" --ohem 0.3 \
+stage ft_tight finetune --run "$runs/ft_tight" --init "$runs/ffm_tight" "${pairs[@]}" --ohem 0.3 --loss60-weight 2 \
     --lr "${FT_LR:-0.002}" --minutes "$FT_MIN"
 
 models=$out/models
