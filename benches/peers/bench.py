@@ -32,6 +32,7 @@ from quiet import loadavg, wait_quiet  # noqa: E402
 from runners import Engine, Policy, ort_block, ov_block  # noqa: E402
 
 REPO = nets.REPO
+DEFAULT_ENGINE = REPO / "target" / "release" / "semshared"
 CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
 
 
@@ -62,10 +63,11 @@ def parse_args() -> argparse.Namespace:
                     help="OpenVINO bf16: auto = where the CPU has avx512_bf16 or amx_bf16")
     ap.add_argument("--out", type=Path, default=REPO / "target" / "peers",
                     help="where results.json, results.md and the exported files go (default: target/peers)")
-    ap.add_argument("--engine", type=Path, default=REPO / "target" / "release" / "semshared",
-                    help="the semshared binary (built with cargo if missing)")
-    ap.add_argument("--build", action="store_true",
-                    help="run `cargo build --release -p semshare-service --bin semshared` first")
+    ap.add_argument("--engine", type=Path, default=DEFAULT_ENGINE,
+                    help="the semshared binary (default: target/release/semshared, built from the tree first)")
+    ap.add_argument("--no-build", action="store_true",
+                    help="time target/release/semshared as it is, without `cargo build` first (the table then "
+                         "says that the binary may not be the tree's code)")
     ap.add_argument("--other-max", type=float, default=0.25,
                     help="cores other processes may use during a block before it is re-run (default: 0.25)")
     ap.add_argument("--retries", type=int, default=4, help="tries per block on a busy machine (default: 4)")
@@ -126,15 +128,22 @@ def git_state() -> str:
     return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
-def ensure_engine(args: argparse.Namespace) -> Path:
+def ensure_engine(args: argparse.Namespace) -> tuple[Path, bool]:
+    """The engine binary, and whether it was built from the tree just now. The default binary is
+    rebuilt every run (a no-op when it is current), so the table's tree is the code it timed;
+    a binary given with `--engine`, or `--no-build`, is timed as it is."""
     binary = args.engine
-    if args.build or not binary.exists():
+    build = binary == DEFAULT_ENGINE and not args.no_build
+    if build or not binary.exists():
+        if binary != DEFAULT_ENGINE:
+            sys.exit(f"--engine {binary}: no such file")
         cmd = ["cargo", "build", "--release", "-p", "semshare-service", "--bin", "semshared"]
         log(f"building the engine: {' '.join(cmd)}")
         subprocess.run(cmd, cwd=REPO, check=True)
+        build = True
     if not binary.exists():
         sys.exit(f"{binary} is missing after the build")
-    return binary
+    return binary, build
 
 
 def fma_peak(threads: list[int]) -> dict[str, dict]:
@@ -209,7 +218,8 @@ def main() -> None:
         + " ".join(f"{k}={'yes' if v else 'no'}" for k, v in flags.items()))
     if max(args.threads) > (mach["logical_cpus"] or 1):
         log(f"[warn] {max(args.threads)} threads on {mach['logical_cpus']} logical CPUs")
-    engine = Engine(ensure_engine(args))
+    binary, built = ensure_engine(args)
+    engine = Engine(binary)
     vers = versions()
     log("peers: " + ", ".join(f"{k} {v}" for k, v in vers.items()))
 
@@ -242,7 +252,7 @@ def main() -> None:
     result = {
         "started_utc": started.isoformat(timespec="seconds"),
         "machine": mach,
-        "engine": {"binary": str(engine.binary), "git": git_state(), "kernels": kernels,
+        "engine": {"binary": str(engine.binary), "git": git_state(), "built_from_tree": built, "kernels": kernels,
                    "variants": [name for name, _ in variants],
                    "binary_mtime_utc": dt.datetime.fromtimestamp(engine.binary.stat().st_mtime, dt.timezone.utc)
                    .isoformat(timespec="seconds")},

@@ -71,7 +71,9 @@ def markdown(result: dict) -> str:
         + (f"; lacks {' '.join(lack)}" if lack else "") + f" (Linux {mach['kernel']})",
         f"- semshare kernel path (as `semshared` logged it): **{eng['kernels']}**"
         + ("; `SEMSHARE_KERNELS=avx2` timed beside it" if avx2_beside else ""),
-        f"- semshare: `{eng['binary']}` built {eng['binary_mtime_utc']}, tree {eng['git']}",
+        f"- semshare: `{eng['binary']}` built {eng['binary_mtime_utc']}"
+        + (f" from the tree {eng['git']}" if eng.get("built_from_tree", True)
+           else f", **not rebuilt** (the tree is {eng['git']}; the binary may be other code)"),
         f"- peers: ONNX Runtime {vers['onnxruntime']}, OpenVINO {vers['openvino']}"
         + ("" if bf16 else " (bf16 not timed: the CPU has neither avx512_bf16 nor amx_bf16)")
         + f"; ONNX from torch {vers['torch']}, torchvision {vers['torchvision']}; Python {mach['python']}",
