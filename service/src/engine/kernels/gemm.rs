@@ -940,7 +940,9 @@ mod avx2 {
     /// a few KiB.
     const BAND_ROWS: usize = 24;
 
-    /// One `MR × (NV·16)` tile, two ymm per panel (used with `NV = 1`); see the AVX-512 version.
+    /// One `MR × (NV·16)` tile, two ymm per panel (used with `NV = 1`) with masked lanes: the
+    /// partial panels and the tail rows (whole tiles go through [`full_tiles`]); see the AVX-512
+    /// version.
     ///
     /// # Safety
     /// As the AVX-512 `tile`.
