@@ -88,7 +88,7 @@ stage seg seg --run "$runs/seg" --crop "$CROP" --scales "$SCALES" --rare-crop 0.
 stage flow flow --run "$runs/flow" --crop "$FLOW_CROP" --batch "$PAIR_BATCH" --minutes "$FLOW_MIN"
 pairs=(--size "$PAIR_SIZE" --batch "$PAIR_BATCH")
 stage ffm ffm --run "$runs/ffm" --init "$runs/seg" "${pairs[@]}" --ohem 0.3 --minutes "$FFM_MIN"
-stage finetune finetune --run "$runs/ft" --init "$runs/ffm" "${pairs[@]}" --ohem 0.3 --lr "${FT_LR:-0.002}" \
+stage finetune finetune --run "$runs/ft" --init "$runs/ffm" "${pairs[@]}" --ohem 0.3 --loss60-weight 2 --lr "${FT_LR:-0.002}" \
     --minutes "$FT_MIN"
 stage ffm_pwc ffm --run "$runs/ffm_pwc" --init "$runs/seg" --flow-run "$runs/flow" --flow-scale 0.5 \
     "${pairs[@]}" --ohem 0.3 --minutes "$FFM_MIN"
