@@ -131,19 +131,20 @@ def git_state() -> str:
 def ensure_engine(args: argparse.Namespace) -> tuple[Path, bool]:
     """The engine binary, and whether it was built from the tree just now. The default binary is
     rebuilt every run (a no-op when it is current), so the table's tree is the code it timed;
-    a binary given with `--engine`, or `--no-build`, is timed as it is."""
+    a binary given with `--engine`, or the default one with `--no-build`, is timed as it is."""
     binary = args.engine
-    build = binary == DEFAULT_ENGINE and not args.no_build
-    if build or not binary.exists():
-        if binary != DEFAULT_ENGINE:
+    if binary != DEFAULT_ENGINE:
+        if not binary.exists():
             sys.exit(f"--engine {binary}: no such file")
-        cmd = ["cargo", "build", "--release", "-p", "semshare-service", "--bin", "semshared"]
-        log(f"building the engine: {' '.join(cmd)}")
-        subprocess.run(cmd, cwd=REPO, check=True)
-        build = True
+        return binary, False
+    if args.no_build and binary.exists():
+        return binary, False
+    cmd = ["cargo", "build", "--release", "-p", "semshare-service", "--bin", "semshared"]
+    log(f"building the engine: {' '.join(cmd)}")
+    subprocess.run(cmd, cwd=REPO, check=True)
     if not binary.exists():
         sys.exit(f"{binary} is missing after the build")
-    return binary, build
+    return binary, True
 
 
 def fma_peak(threads: list[int]) -> dict[str, dict]:
