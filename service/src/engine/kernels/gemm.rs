@@ -533,7 +533,7 @@ fn tile_row_offsets<const MR: usize, const PARTIAL: bool>(lda: usize, rows: usiz
 /// Walks the rows of one column block in tiles: full `MR` tiles, then the tail as a partial
 /// `MR` tile, partial `SMALL` tiles or single rows.
 macro_rules! row_tiles {
-    ($job:expr, $mr:literal, $small:literal, $tile:ident, $nv:literal, $($arg:expr),*) => {{
+    ($job:expr, $mr:tt, $small:tt, $tile:ident, $nv:tt, $($arg:expr),*) => {{
         let rows = $job.rows;
         let mut r = 0;
         while r + $mr <= rows {
@@ -556,32 +556,324 @@ macro_rules! row_tiles {
     }};
 }
 
+/// Runs `$body` with `$act` bound to the activation as a closure on `$v` vectors of `$simd`
+/// that the compiler sees whole: one arm per common activation, so a tile's stores are a
+/// straight run of vector code (a match per vector was a jump table, and kept the tile on the
+/// stack).
+#[cfg(target_arch = "x86_64")]
+macro_rules! by_activation {
+    ($activation:expr, $v:ty, $simd:ty, $act:ident => $body:expr) => {
+        match $activation {
+            Activation::None => {
+                let $act = |x: $v| x;
+                $body
+            }
+            Activation::Relu => {
+                let $act = |x: $v| simd::activate::<$simd>(x, Activation::Relu, false);
+                $body
+            }
+            Activation::Hardswish => {
+                let $act = |x: $v| simd::activate::<$simd>(x, Activation::Hardswish, false);
+                $body
+            }
+            other => {
+                let $act = move |x: $v| simd::activate::<$simd>(x, other, false);
+                $body
+            }
+        }
+    };
+}
+
+/// `f32` in a 4 KiB page: taps whose `A` runs are farther apart are prefetched by hand.
+#[cfg(target_arch = "x86_64")]
+const PAGE_FLOATS: usize = 1024;
+
+/// Whether `job`'s taps are runs of `A` far apart (the column blocks of a sliced projection:
+/// 30 runs of 32 values per row, 285 KiB apart). They defeat the hardware prefetcher, which
+/// stops at every run, so the first column block, which brings `A` into L2, asks for the next
+/// tile's runs itself (2280 × 960 × 160 in 30 blocks: 9.8 → 8.6 ms on Zen 3). (A
+/// convolution's taps are neighbouring pixels, which the prefetcher follows.)
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn far_taps(job: &RowBlock) -> bool {
+    job.window.taps_x > 1 && job.window.a_step_x.unsigned_abs() >= PAGE_FLOATS
+}
+
+/// Asks for the `A` values of the next `MR` rows after a tile's (`k` per row, `lda` apart)
+/// to be brought into L1; prefetches only form addresses, they never fault.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn prefetch_next_tile<const MR: usize>(a_tap: *const f32, lda: usize, k: usize) {
+    use core::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+    for r in 0..MR {
+        let next = a_tap.wrapping_add((MR + r) * lda);
+        let mut p = 0;
+        while p < k {
+            // SAFETY: a prefetch reads nothing and cannot fault.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(p).cast()) };
+            p += 16;
+        }
+    }
+}
+
+/// Rows `r..r + rows` of `job`.
+///
+/// # Safety
+/// Those rows are inside the job.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn sub_block(job: &RowBlock, r: usize, rows: usize) -> RowBlock {
+    // SAFETY: the caller's contract.
+    unsafe {
+        RowBlock {
+            rows,
+            a: job.a.add(r * job.lda),
+            c: job.c.add(r * job.ldc),
+            residual: if job.residual.is_null() {
+                job.residual
+            } else {
+                job.residual.add(r * job.ld_residual)
+            },
+            ..*job
+        }
+    }
+}
+
+/// Reductions up to this length (`k` × taps) are bound by storing `C`, not by the
+/// multiply-adds: they take bands of rows across all panels, so whole `C` rows are written
+/// while their lines are in cache (`B` is a few KiB).
+#[cfg(target_arch = "x86_64")]
+const SHORT_REDUCTION: usize = 64;
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{PANEL_WIDTH, PackedB, RowBlock, column_block_width, tile_row_offsets};
+    use super::{
+        Activation, PANEL_WIDTH, PackedB, RowBlock, SHORT_REDUCTION, column_block_width, far_taps,
+        prefetch_next_tile, sub_block, tile_row_offsets,
+    };
     use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
+
+    /// Rows of a band of a short reduction: a multiple of every tile height (6, 8, 12, 16).
+    const BAND_ROWS: usize = 48;
 
     /// # Safety
     /// AVX-512F/BW/DQ/VL and FMA must be available; the memory contract of
     /// [`super::compute_row_block`] holds and the window is normalised (taps ≥ 1).
     #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
     pub(super) unsafe fn row_block(b: &PackedB, job: &RowBlock) {
-        let mut panel = 0;
-        while panel < b.panels {
-            let nv = column_block_width(b.panels - panel, 4);
-            let cols = (b.n - panel * PANEL_WIDTH).min(nv * PANEL_WIDTH);
-            // SAFETY: forwarded contract; every panel of the block holds ≥ 1 of the `cols`.
-            unsafe {
-                match nv {
-                    4 => row_tiles!(job, 6, 4, tile, 4, b, job, panel, cols),
-                    3 => row_tiles!(job, 8, 4, tile, 3, b, job, panel, cols),
-                    2 => row_tiles!(job, 12, 4, tile, 2, b, job, panel, cols),
-                    _ => row_tiles!(job, 16, 4, tile, 1, b, job, panel, cols),
+        let reduction = job.k * job.window.taps_y * job.window.taps_x;
+        let band_rows = if reduction <= SHORT_REDUCTION {
+            BAND_ROWS
+        } else {
+            job.rows
+        };
+        let mut r = 0;
+        while r < job.rows {
+            let rows = band_rows.min(job.rows - r);
+            // SAFETY: rows r..r + rows are inside the job.
+            let band = unsafe { sub_block(job, r, rows) };
+            let mut panel = 0;
+            while panel < b.panels {
+                let nv = column_block_width(b.panels - panel, 4);
+                let cols = (b.n - panel * PANEL_WIDTH).min(nv * PANEL_WIDTH);
+                // Far-apart taps: the first column block brings `A` into L2 ([`far_taps`]).
+                let prefetch_a = panel == 0 && far_taps(job);
+                // SAFETY: forwarded contract; every panel of the block holds ≥ 1 of the `cols`.
+                unsafe {
+                    match nv {
+                        4 => column_block::<6, 4>(b, &band, panel, cols, prefetch_a),
+                        3 => column_block::<8, 3>(b, &band, panel, cols, prefetch_a),
+                        2 => column_block::<12, 2>(b, &band, panel, cols, prefetch_a),
+                        _ => column_block::<16, 1>(b, &band, panel, cols, prefetch_a),
+                    }
+                }
+                panel += nv;
+            }
+            r += rows;
+        }
+    }
+
+    /// All rows of `job` against the `NV` panels from `panel` (`cols` columns): its whole
+    /// `MR`-row tiles in one call of [`full_tiles`], the tail rows as [`tile`]s.
+    ///
+    /// # Safety
+    /// As [`row_block`]; every one of the `NV` panels from `panel` holds at least one of the
+    /// `cols` columns.
+    #[inline(always)]
+    unsafe fn column_block<const MR: usize, const NV: usize>(
+        b: &PackedB,
+        job: &RowBlock,
+        panel: usize,
+        cols: usize,
+        prefetch_a: bool,
+    ) {
+        let full = job.rows / MR;
+        // SAFETY: the caller's contract; rows 0..MR·full and MR·full.. are inside the job.
+        unsafe {
+            full_tiles::<MR, NV>(b, job, panel, cols, prefetch_a, full);
+            if full * MR < job.rows {
+                let tail = sub_block(job, full * MR, job.rows - full * MR);
+                row_tiles!(tail, MR, 4, tile, NV, b, &tail, panel, cols, prefetch_a);
+            }
+        }
+    }
+
+    /// The lane masks of the `NV` panels from `panel` that hold `cols` columns.
+    #[inline(always)]
+    fn panel_masks<const NV: usize>(cols: usize) -> [__mmask16; NV] {
+        std::array::from_fn(|v| {
+            let n = (cols - v * PANEL_WIDTH).min(PANEL_WIDTH);
+            ((1u32 << n) - 1) as __mmask16
+        })
+    }
+
+    /// The first `count` `MR × (NV·16)` tiles of `job` from column `panel·16` (rows
+    /// `0..MR·count`). The same arithmetic as [`tile`] (bias, the products in order, the
+    /// activation, the residual), with the setup and the activation's dispatch once per call
+    /// rather than per tile, and the accumulators kept in registers through the store ([`tile`]
+    /// dispatches the activation per vector).
+    ///
+    /// # Safety
+    /// As [`tile`], with `MR·count ≤ job.rows`.
+    #[inline(never)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
+    unsafe fn full_tiles<const MR: usize, const NV: usize>(
+        b: &PackedB,
+        job: &RowBlock,
+        panel: usize,
+        cols: usize,
+        prefetch_a: bool,
+        count: usize,
+    ) {
+        // SAFETY: forwarded contract; the activation closures are register arithmetic.
+        unsafe {
+            by_activation!(job.activation, __m512, simd::Avx512, act => {
+                full_tiles_with::<MR, NV>(b, job, panel, cols, prefetch_a, count, act)
+            })
+        }
+    }
+
+    /// [`full_tiles`] with its activation.
+    ///
+    /// # Safety
+    /// As [`full_tiles`].
+    #[inline(always)]
+    unsafe fn full_tiles_with<const MR: usize, const NV: usize>(
+        b: &PackedB,
+        job: &RowBlock,
+        panel: usize,
+        cols: usize,
+        prefetch_a: bool,
+        count: usize,
+        act: impl Fn(__m512) -> __m512,
+    ) {
+        let panel_stride = b.k * PANEL_WIDTH;
+        let col0 = panel * PANEL_WIDTH;
+        let masks = panel_masks::<NV>(cols);
+        let w = job.window;
+        let short = job.k * w.taps_y * w.taps_x <= 32;
+        // SAFETY: the caller's contract: every tile's `A` rows and taps, its panels' `B` rows,
+        // the valid lanes of its columns of `C`, the bias and the residual are inside their
+        // regions (masked lanes are not accessed).
+        unsafe {
+            let b_block = b
+                .as_ptr()
+                .add(panel * panel_stride + job.b_first_row * PANEL_WIDTH);
+            let mut init = [_mm512_setzero_ps(); NV];
+            if !job.bias.is_null() {
+                for (v, init_v) in init.iter_mut().enumerate() {
+                    *init_v = _mm512_maskz_loadu_ps(masks[v], job.bias.add(col0 + v * PANEL_WIDTH));
                 }
             }
-            panel += nv;
+            for t in 0..count {
+                let row0 = t * MR;
+                let mut acc = [init; MR];
+                let a_tile = job.a.add(row0 * job.lda);
+                if short {
+                    prefetch_short::<MR, NV>(job, a_tile, row0, col0);
+                }
+                for ty in 0..w.taps_y {
+                    for tx in 0..w.taps_x {
+                        let a_tap =
+                            a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
+                        let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
+                        if prefetch_a {
+                            prefetch_next_tile::<MR>(a_tap, job.lda, job.k);
+                        }
+                        let a_rows: [*const f32; MR] =
+                            std::array::from_fn(|r| a_tap.add(r * job.lda));
+                        let b_panels: [*const f32; NV] =
+                            std::array::from_fn(|v| b_tap.add(v * panel_stride));
+                        acc = reduce::<MR, NV>(acc, a_rows, b_panels, job.k);
+                    }
+                }
+                let c = job.c.add(row0 * job.ldc + col0);
+                for (r, acc_r) in acc.iter().enumerate() {
+                    for (v, &acc_rv) in acc_r.iter().enumerate() {
+                        let mut x = act(acc_rv);
+                        if !job.residual.is_null() {
+                            let res = job
+                                .residual
+                                .add((row0 + r) * job.ld_residual + col0 + v * PANEL_WIDTH);
+                            x = _mm512_add_ps(x, _mm512_maskz_loadu_ps(masks[v], res));
+                        }
+                        _mm512_mask_storeu_ps(c.add(r * job.ldc + v * PANEL_WIDTH), masks[v], x);
+                    }
+                }
+            }
         }
+    }
+
+    /// Short reductions are bound by streaming `A` and `C`: asks for the next tile's `A` rows
+    /// and `C` lines early (prefetches never fault; the address is only formed).
+    #[inline(always)]
+    fn prefetch_short<const MR: usize, const NV: usize>(
+        job: &RowBlock,
+        a_tile: *const f32,
+        row0: usize,
+        col0: usize,
+    ) {
+        for r in 0..MR {
+            let c_next = job.c.wrapping_add((row0 + MR + r) * job.ldc + col0);
+            // SAFETY: prefetches read nothing and cannot fault.
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(a_tile.wrapping_add((MR + r) * job.lda).cast());
+                for v in 0..NV {
+                    _mm_prefetch::<_MM_HINT_ET0>(c_next.wrapping_add(v * PANEL_WIDTH).cast());
+                }
+            }
+        }
+    }
+
+    /// `acc += A · B` over `k` for an `MR × (NV·16)` tile: rows of `A` at `a`, the `NV` panels
+    /// of `B` at `b` (rows 16 values apart). Returns the accumulators by value, as the AVX2
+    /// `reduce` does (inline in the tap loops, LLVM keeps them on the stack).
+    ///
+    /// # Safety
+    /// AVX-512F; `k` values readable at every `a[r]`, `k` rows of 16 at every `b[v]` (64-byte
+    /// aligned).
+    #[inline(always)]
+    unsafe fn reduce<const MR: usize, const NV: usize>(
+        mut acc: [[__m512; NV]; MR],
+        a: [*const f32; MR],
+        b: [*const f32; NV],
+        k: usize,
+    ) -> [[__m512; NV]; MR] {
+        // SAFETY: the caller's contract.
+        unsafe {
+            for p in 0..k {
+                let at = p * PANEL_WIDTH;
+                let b_row: [__m512; NV] = std::array::from_fn(|v| _mm512_load_ps(b[v].add(at)));
+                for r in 0..MR {
+                    let a_value = _mm512_set1_ps(*a[r].add(p));
+                    for v in 0..NV {
+                        acc[r][v] = _mm512_fmadd_ps(a_value, b_row[v], acc[r][v]);
+                    }
+                }
+            }
+        }
+        acc
     }
 
     /// One `MR × (NV·16)` tile at output row `row0` (`rows ≤ MR` of them stored).
@@ -596,15 +888,13 @@ mod avx512 {
         job: &RowBlock,
         panel: usize,
         cols: usize,
+        prefetch_a: bool,
         row0: usize,
         rows: usize,
     ) {
         let panel_stride = b.k * PANEL_WIDTH;
         let col0 = panel * PANEL_WIDTH;
-        let masks: [__mmask16; NV] = std::array::from_fn(|v| {
-            let n = (cols - v * PANEL_WIDTH).min(PANEL_WIDTH);
-            ((1u32 << n) - 1) as __mmask16
-        });
+        let masks = panel_masks::<NV>(cols);
         let row_offsets = tile_row_offsets::<MR, PARTIAL>(job.lda, rows);
         let w = job.window;
         // SAFETY: all pointers below stay within the regions the contract of
@@ -620,16 +910,8 @@ mod avx512 {
             }
             let mut acc = [init; MR];
             let a_tile = job.a.add(row0 * job.lda);
-            // Short reductions are bound by streaming A: ask for the next tile's rows early.
-            // (Prefetches never fault; the address is only formed, not dereferenced.)
             if !PARTIAL && job.k * w.taps_y * w.taps_x <= 32 {
-                for r in 0..MR {
-                    _mm_prefetch::<_MM_HINT_T0>(a_tile.wrapping_add((MR + r) * job.lda).cast());
-                    let c_next = job.c.wrapping_add((row0 + MR + r) * job.ldc + col0);
-                    for v in 0..NV {
-                        _mm_prefetch::<_MM_HINT_ET0>(c_next.wrapping_add(v * PANEL_WIDTH).cast());
-                    }
-                }
+                prefetch_short::<MR, NV>(job, a_tile, row0, col0);
             }
             let b_block = b
                 .as_ptr()
@@ -638,6 +920,9 @@ mod avx512 {
                 for tx in 0..w.taps_x {
                     let a_tap = a_tile.offset(ty as isize * w.a_step_y + tx as isize * w.a_step_x);
                     let b_tap = b_block.add((ty * w.b_step_y + tx * w.b_step_x) * PANEL_WIDTH);
+                    if prefetch_a && !PARTIAL {
+                        prefetch_next_tile::<MR>(a_tap, job.lda, job.k);
+                    }
                     for p in 0..job.k {
                         let b_row: [__m512; NV] = std::array::from_fn(|v| {
                             _mm512_load_ps(b_tap.add(v * panel_stride + p * PANEL_WIDTH))
@@ -675,36 +960,12 @@ mod avx512 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Activation, PANEL_WIDTH, PackedB, RowBlock, tile_row_offsets};
+    use super::{
+        Activation, PANEL_WIDTH, PackedB, RowBlock, SHORT_REDUCTION, far_taps, prefetch_next_tile,
+        sub_block, tile_row_offsets,
+    };
     use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
-
-    /// Runs `$body` with `$act` bound to the activation as a closure the compiler sees whole:
-    /// one arm per common activation, so a tile's stores are a straight run of vector code
-    /// (a match per vector was a jump table, and kept the tile on the stack).
-    macro_rules! by_activation {
-        ($activation:expr, $act:ident => $body:expr) => {
-            match $activation {
-                Activation::None => {
-                    let $act = |x: __m256| x;
-                    $body
-                }
-                Activation::Relu => {
-                    let $act = |x: __m256| simd::activate::<simd::Avx2>(x, Activation::Relu, false);
-                    $body
-                }
-                Activation::Hardswish => {
-                    let $act =
-                        |x: __m256| simd::activate::<simd::Avx2>(x, Activation::Hardswish, false);
-                    $body
-                }
-                other => {
-                    let $act = move |x: __m256| simd::activate::<simd::Avx2>(x, other, false);
-                    $body
-                }
-            }
-        };
-    }
 
     /// Where a tile at output row `row0` of `panel` starts: its first `A` row (at the first
     /// tap) and its panel's `B` from the job's first row.
@@ -724,21 +985,6 @@ mod avx2 {
                 .as_ptr()
                 .add((panel * b.k + job.b_first_row) * PANEL_WIDTH);
             (job.a.add(row0 * job.lda), b_block)
-        }
-    }
-
-    /// Asks for the `A` values of the next `MR` rows after a tile's (`k` per row, `lda` apart)
-    /// to be brought into L1; prefetches only form addresses, they never fault.
-    #[inline(always)]
-    fn prefetch_next_tile<const MR: usize>(a_tap: *const f32, lda: usize, k: usize) {
-        for r in 0..MR {
-            let next = a_tap.wrapping_add((MR + r) * lda);
-            let mut p = 0;
-            while p < k {
-                // SAFETY: a prefetch reads nothing and cannot fault.
-                unsafe { _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(p).cast()) };
-                p += 16;
-            }
         }
     }
 
@@ -771,9 +1017,7 @@ mod avx2 {
             let tail24 = b.n >= 24 && b.n % PANEL_WIDTH == 8;
             let wide_panels = if tail24 { b.panels - 2 } else { b.panels };
             if tail24 {
-                let prefetch_a = wide_panels == 0
-                    && job.window.taps_x > 1
-                    && job.window.a_step_x.unsigned_abs() >= PAGE_FLOATS;
+                let prefetch_a = wide_panels == 0 && far_taps(job);
                 let full = band.rows / 3;
                 // SAFETY: forwarded contract; panels `wide_panels` and `wide_panels + 1` hold
                 // the last 24 columns (all of them valid); rows 0..3·full are in the band.
@@ -787,14 +1031,8 @@ mod avx2 {
             }
             for panel in 0..wide_panels {
                 let cols = (b.n - panel * PANEL_WIDTH).min(PANEL_WIDTH);
-                // An `A` of several taps (the column blocks of a sliced projection: 30 runs of
-                // 32 values per row, 285 KiB apart) defeats the hardware prefetcher, which
-                // stops at every run: the first panel, which brings `A` into L2, asks for the
-                // next tile's runs itself (2280 × 960 × 160 in 30 blocks: 9.8 → 8.6 ms, Zen 3).
-                // (A convolution's taps are neighbouring pixels, which the prefetcher follows.)
-                let prefetch_a = panel == 0
-                    && job.window.taps_x > 1
-                    && job.window.a_step_x.unsigned_abs() >= PAGE_FLOATS;
+                // Far-apart taps: the first panel brings `A` into L2 ([`far_taps`]).
+                let prefetch_a = panel == 0 && far_taps(job);
                 if cols < PANEL_WIDTH {
                     // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`;
                     // prefetches only form addresses, they never fault.
@@ -814,28 +1052,6 @@ mod avx2 {
                 }
             }
             r += rows;
-        }
-    }
-
-    /// Rows `r..r + rows` of `job`.
-    ///
-    /// # Safety
-    /// Those rows are inside the job.
-    #[inline(always)]
-    unsafe fn sub_block(job: &RowBlock, r: usize, rows: usize) -> RowBlock {
-        // SAFETY: the caller's contract.
-        unsafe {
-            RowBlock {
-                rows,
-                a: job.a.add(r * job.lda),
-                c: job.c.add(r * job.ldc),
-                residual: if job.residual.is_null() {
-                    job.residual
-                } else {
-                    job.residual.add(r * job.ld_residual)
-                },
-                ..*job
-            }
         }
     }
 
@@ -860,7 +1076,7 @@ mod avx2 {
     ) {
         // SAFETY: forwarded contract; the activation closures are register arithmetic on AVX2.
         unsafe {
-            by_activation!(job.activation, act => {
+            by_activation!(job.activation, __m256, simd::Avx2, act => {
                 full_tiles_with::<MR, U>(b, job, panel, prefetch_a, count, act)
             })
         }
@@ -932,10 +1148,6 @@ mod avx2 {
         std::array::from_fn(|u| b_tap.wrapping_add((u / 2) * panel_stride + (u % 2) * 8))
     }
 
-    /// `f32` in a 4 KiB page: taps whose `A` runs are farther apart are prefetched by hand.
-    const PAGE_FLOATS: usize = 1024;
-    /// Reductions up to this length take [`BAND_ROWS`] bands of rows across all panels.
-    const SHORT_REDUCTION: usize = 64;
     /// Rows of a band: a multiple of the 6-row tile, its C rows (`n` ≤ a few hundred values)
     /// a few KiB.
     const BAND_ROWS: usize = 24;
@@ -1014,7 +1226,7 @@ mod avx2 {
             // The store: one activation dispatch per tile ([`by_activation`]), and no lane
             // count checks per vector on full panels.
             let store = StoreTile::at(job, row0, col0, rows, cols == NV * PANEL_WIDTH);
-            by_activation!(job.activation, act => {
+            by_activation!(job.activation, __m256, simd::Avx2, act => {
                 store.rows::<MR, NV, PARTIAL>(&acc, &lanes, &masks, act)
             });
         }
@@ -1065,7 +1277,7 @@ mod avx2 {
                 }
             }
             let store = StoreTile::at(job, row0, col0, rows, true);
-            by_activation!(job.activation, act => store.rows24::<MR, PARTIAL>(&acc, act));
+            by_activation!(job.activation, __m256, simd::Avx2, act => store.rows24::<MR, PARTIAL>(&acc, act));
         }
     }
 
