@@ -312,15 +312,31 @@ const MAX_CHUNKS: usize = 8;
 /// Banding pays where the tensor it keeps in cache would not fit there: at least this many bytes.
 const BANDED_MIN_BYTES: usize = 2 << 20;
 
+/// A block is banded if its rows are at least this many times the filter's overlap, and
+/// otherwise sliced by channels ([`ChannelSlices`]) where it can be.
+const STRICT_ROWS_PER_OVERLAP: usize = 32;
+
+/// A block that cannot be sliced (channels not a multiple of 16) is still banded if its rows
+/// are at least this many times the overlap: features.5 and .6 at 960×604 (76 rows under a
+/// 5×5 filter, 120 channels) ran layer by layer and wrote their 4.4 MB expanded tensors out to
+/// L3; banded they took 0.75 of the time on one thread and 0.9 on two (AMD Zen 5, AVX-512).
+/// (Banding features.11 and .12, which slicing serves, was slower.)
+const LOOSE_ROWS_PER_OVERLAP: usize = 16;
+
 /// Bytes of expanded rows a band aims to keep (about half of a Zen 3 / Skylake-SP L2).
 const BAND_WINDOW_BYTES: usize = 256 << 10;
 
 impl BandPlan {
     /// The plan for `block` on an input of `in_shape`, or `None` where layer by layer is
     /// better: tensors below `min_bytes` (they stay in cache anyway), and where the rows each chunk
-    /// recomputes at its top (the filter's overlap) would be more than about 1/32 of the work
-    /// at [`MAX_CHUNKS`] chunks.
-    fn new(block: &InvertedResidual, in_shape: Shape, min_bytes: usize) -> Option<BandPlan> {
+    /// recomputes at its top (the filter's overlap) would be more than `1/rows_per_overlap` of
+    /// the block's rows ([`STRICT_ROWS_PER_OVERLAP`], [`LOOSE_ROWS_PER_OVERLAP`]).
+    fn new(
+        block: &InvertedResidual,
+        in_shape: Shape,
+        min_bytes: usize,
+        rows_per_overlap: usize,
+    ) -> Option<BandPlan> {
         let params = block.depthwise.params();
         let dw_in = in_shape.with_channels(block.depthwise_channels());
         let dw_out = block.depthwise.output_shape(dw_in)?;
@@ -330,7 +346,7 @@ impl BandPlan {
         } * std::mem::size_of::<f32>();
         let span = (params.kernel - 1) * params.dilation + 1;
         let overlap = span.saturating_sub(params.stride);
-        if kept_bytes < min_bytes || dw_out.h < 2 || dw_in.h < 32 * overlap.max(1) {
+        if kept_bytes < min_bytes || dw_out.h < 2 || dw_in.h < rows_per_overlap * overlap.max(1) {
             return None;
         }
         let row_bytes = dw_in.w * dw_in.c * std::mem::size_of::<f32>();
@@ -446,10 +462,17 @@ impl MobileNetV3Large {
                 Banding::Auto => Some(BANDED_MIN_BYTES),
                 Banding::AnySize => Some(0),
             };
-            let plan = min_bytes.and_then(|min| BandPlan::new(block, shape, min));
+            let plan =
+                min_bytes.and_then(|min| BandPlan::new(block, shape, min, STRICT_ROWS_PER_OVERLAP));
             let slices = match (min_bytes, plan) {
                 (Some(min), None) => ChannelSlices::new(block, shape, min),
                 _ => None,
+            };
+            let plan = match (min_bytes, &slices) {
+                (Some(min), None) if plan.is_none() => {
+                    BandPlan::new(block, shape, min, LOOSE_ROWS_PER_OVERLAP)
+                }
+                _ => plan,
             };
             let expanded = shape.with_channels(block.depthwise_channels());
             let dw_shape = block.depthwise.output_shape(expanded)?;
@@ -1004,7 +1027,7 @@ mod tests {
             .filter(|&i| ws.banded[i].is_some())
             .map(|i| i + 1)
             .collect();
-        assert_eq!(planned, [1, 2, 3, 4, 7]);
+        assert_eq!(planned, [1, 2, 3, 4, 5, 6, 7]);
         let sliced: Vec<(usize, usize)> = (0..model.blocks.len())
             .filter_map(|i| ws.sliced[i].as_ref().map(|s| (i + 1, s.width)))
             .collect();
