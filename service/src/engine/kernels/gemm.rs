@@ -13,7 +13,10 @@
 //! `(MR, NV) ∈ {(6, 4), (8, 3), (12, 2), (16, 1)}` zmm tiles (32 registers), AVX2 `(6, 1)`
 //! with two ymm per panel (16 registers) and, for the last 24 columns of a width 8 past a
 //! multiple of 16, 3 × 24 tiles; the portable path 4 × 1 panels the compiler
-//! vectorises. Rows are split into tasks for rayon's current pool; problems too small to pay
+//! vectorises. On both x86 paths the whole-row tiles of a column block run in one call
+//! (`full_tiles`: the accumulators in registers, the activation dispatched once), short
+//! reductions in bands of rows across all panels, and `A`s of far-apart taps (a sliced
+//! projection's column blocks) are prefetched by hand. Rows are split into tasks for rayon's current pool; problems too small to pay
 //! for a task run on the caller.
 
 use super::Activation;
