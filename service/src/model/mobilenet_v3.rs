@@ -246,28 +246,43 @@ struct ChannelSlices {
 /// Bytes of one slice of the expanded tensor (all pixels) that slicing aims for.
 const SLICE_BYTES: usize = 384 << 10;
 
-/// The most bytes a slice of the narrowest width (16 channels) may take.
-const MAX_SLICE_BYTES: usize = 640 << 10;
+/// Where no slice fits [`SLICE_BYTES`], the narrowest slice is at least this wide if the
+/// channels allow: a 16-channel slice is a one-panel expansion (a broadcast load per
+/// multiply-add) and a 16-long reduction per column block of the projection, and twice the
+/// slices each read the whole input. At 1920×1208 (`features.13`–`.15`, 9120 pixels) 32
+/// channels, 1.17 MB a slice, took 0.96 of the time of 16 on one thread and 0.98 on two
+/// (AMD Zen 5, AVX-512, whose L2 neither fits).
+const MIN_WIDE_SLICE: usize = 32;
+
+/// The most bytes the narrowest slice may take.
+const MAX_SLICE_BYTES: usize = 1280 << 10;
 
 impl ChannelSlices {
     /// Slices for `block` on an input of `in_shape`, if it has an expansion whose tensor is at
-    /// least `min_bytes` and a slice of 16 channels over all pixels fits [`MAX_SLICE_BYTES`].
+    /// least `min_bytes`, its channels are a multiple of 16 and a slice fits
+    /// [`MAX_SLICE_BYTES`]: the widest slice within [`SLICE_BYTES`], else the narrowest of at
+    /// least [`MIN_WIDE_SLICE`] channels.
     fn new(block: &InvertedResidual, in_shape: Shape, min_bytes: usize) -> Option<ChannelSlices> {
         let expand = block.expand.as_ref()?;
         let channels = block.depthwise_channels();
         let bytes_per_channel = in_shape.pixels() * std::mem::size_of::<f32>();
         let expanded_bytes = channels * bytes_per_channel;
-        if expanded_bytes < min_bytes
-            || !channels.is_multiple_of(16)
-            || 16 * bytes_per_channel > MAX_SLICE_BYTES
-        {
+        if expanded_bytes < min_bytes || !channels.is_multiple_of(16) {
             return None;
         }
-        let width = (16..=channels / 2)
-            .step_by(16)
-            .filter(|w| channels.is_multiple_of(*w) && w * bytes_per_channel <= SLICE_BYTES)
+        let widths = || {
+            (16..=channels / 2)
+                .step_by(16)
+                .filter(|w| channels.is_multiple_of(*w))
+        };
+        let width = widths()
+            .filter(|w| w * bytes_per_channel <= SLICE_BYTES)
             .max()
+            .or_else(|| widths().find(|&w| w >= MIN_WIDE_SLICE))
             .unwrap_or(16);
+        if width * bytes_per_channel > MAX_SLICE_BYTES {
+            return None;
+        }
         if channels / width < 2 {
             return None;
         }
