@@ -1047,6 +1047,12 @@ mod tests {
             .filter_map(|i| ws.sliced[i].as_ref().map(|s| (i + 1, s.width)))
             .collect();
         assert_eq!(sliced, [(11, 32), (12, 32), (13, 32), (14, 32), (15, 32)]);
+        // At 1920×1208 no slice of the 1/16 blocks fits the budget: the fallback is 32 wide.
+        let large = model.workspace(1208, 1920).unwrap();
+        let sliced: Vec<(usize, usize)> = (0..model.blocks.len())
+            .filter_map(|i| large.sliced[i].as_ref().map(|s| (i + 1, s.width)))
+            .collect();
+        assert_eq!(sliced, [(13, 32), (14, 32), (15, 32)]);
         let small = model.workspace(97, 131).unwrap();
         assert!(small.banded.iter().all(Option::is_none));
         assert!(small.sliced.iter().all(Option::is_none));
