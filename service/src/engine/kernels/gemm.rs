@@ -20,6 +20,8 @@
 //! for a task run on the caller.
 
 use super::Activation;
+#[cfg(target_arch = "x86_64")]
+use super::simd;
 use crate::engine::Isa;
 #[cfg(target_arch = "x86_64")]
 use crate::engine::IsaLevel;
@@ -642,6 +644,39 @@ unsafe fn sub_block(job: &RowBlock, r: usize, rows: usize) -> RowBlock {
     }
 }
 
+/// `acc += A · B` over `k` for an `MR × (U·LANES)` tile: rows of `A` at `a`, the `U` groups
+/// of `LANES` columns of `B` at `b` (rows [`PANEL_WIDTH`] values apart). A function of its own
+/// that returns the accumulators by value: inline in the tap loops, LLVM stored every
+/// accumulator to the stack on every step (the epilogue's arms read them from there), at half
+/// the speed.
+///
+/// # Safety
+/// `S`'s ISA is available; `k` values readable at every `a[r]`, `k` rows of `LANES` at every
+/// `b[u]`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn reduce<S: simd::Simd, const MR: usize, const U: usize>(
+    mut acc: [[S::V; U]; MR],
+    a: [*const f32; MR],
+    b: [*const f32; U],
+    k: usize,
+) -> [[S::V; U]; MR] {
+    // SAFETY: the caller's contract.
+    unsafe {
+        for p in 0..k {
+            let at = p * PANEL_WIDTH;
+            let b_row: [S::V; U] = std::array::from_fn(|u| S::load(b[u].add(at)));
+            for r in 0..MR {
+                let a_value = S::splat(*a[r].add(p));
+                for u in 0..U {
+                    acc[r][u] = S::fma(a_value, b_row[u], acc[r][u]);
+                }
+            }
+        }
+    }
+    acc
+}
+
 /// Reductions up to this length (`k` × taps) are bound by storing `C`, not by the
 /// multiply-adds: they take bands of rows across all panels, so whole `C` rows are written
 /// while their lines are in cache (`B` is a few KiB).
@@ -652,7 +687,7 @@ const SHORT_REDUCTION: usize = 64;
 mod avx512 {
     use super::{
         Activation, PANEL_WIDTH, PackedB, RowBlock, SHORT_REDUCTION, column_block_width, far_taps,
-        prefetch_next_tile, sub_block, tile_row_offsets,
+        prefetch_next_tile, reduce, sub_block, tile_row_offsets,
     };
     use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
@@ -665,6 +700,8 @@ mod avx512 {
     /// [`super::compute_row_block`] holds and the window is normalised (taps ≥ 1).
     #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
     pub(super) unsafe fn row_block(b: &PackedB, job: &RowBlock) {
+        // (The band loop of the AVX2 `row_block`; as a shared helper taking a closure it was
+        // 1.19× slower on 36240 × 16 → 16.)
         let reduction = job.k * job.window.taps_y * job.window.taps_x;
         let band_rows = if reduction <= SHORT_REDUCTION {
             BAND_ROWS
@@ -675,7 +712,7 @@ mod avx512 {
         while r < job.rows {
             let rows = band_rows.min(job.rows - r);
             // SAFETY: rows r..r + rows are inside the job.
-            let band = unsafe { sub_block(job, r, rows) };
+            let band = &unsafe { sub_block(job, r, rows) };
             let mut panel = 0;
             while panel < b.panels {
                 let nv = column_block_width(b.panels - panel, 4);
@@ -685,10 +722,10 @@ mod avx512 {
                 // SAFETY: forwarded contract; every panel of the block holds ≥ 1 of the `cols`.
                 unsafe {
                     match nv {
-                        4 => column_block::<6, 4>(b, &band, panel, cols, prefetch_a),
-                        3 => column_block::<8, 3>(b, &band, panel, cols, prefetch_a),
-                        2 => column_block::<12, 2>(b, &band, panel, cols, prefetch_a),
-                        _ => column_block::<16, 1>(b, &band, panel, cols, prefetch_a),
+                        4 => column_block::<6, 4>(b, band, panel, cols, prefetch_a),
+                        3 => column_block::<8, 3>(b, band, panel, cols, prefetch_a),
+                        2 => column_block::<12, 2>(b, band, panel, cols, prefetch_a),
+                        _ => column_block::<16, 1>(b, band, panel, cols, prefetch_a),
                     }
                 }
                 panel += nv;
@@ -808,7 +845,7 @@ mod avx512 {
                             std::array::from_fn(|r| a_tap.add(r * job.lda));
                         let b_panels: [*const f32; NV] =
                             std::array::from_fn(|v| b_tap.add(v * panel_stride));
-                        acc = reduce::<MR, NV>(acc, a_rows, b_panels, job.k);
+                        acc = reduce::<simd::Avx512, MR, NV>(acc, a_rows, b_panels, job.k);
                     }
                 }
                 let c = job.c.add(row0 * job.ldc + col0);
@@ -847,36 +884,6 @@ mod avx512 {
                 }
             }
         }
-    }
-
-    /// `acc += A · B` over `k` for an `MR × (NV·16)` tile: rows of `A` at `a`, the `NV` panels
-    /// of `B` at `b` (rows 16 values apart). Returns the accumulators by value, as the AVX2
-    /// `reduce` does (inline in the tap loops, LLVM keeps them on the stack).
-    ///
-    /// # Safety
-    /// AVX-512F; `k` values readable at every `a[r]`, `k` rows of 16 at every `b[v]` (64-byte
-    /// aligned).
-    #[inline(always)]
-    unsafe fn reduce<const MR: usize, const NV: usize>(
-        mut acc: [[__m512; NV]; MR],
-        a: [*const f32; MR],
-        b: [*const f32; NV],
-        k: usize,
-    ) -> [[__m512; NV]; MR] {
-        // SAFETY: the caller's contract.
-        unsafe {
-            for p in 0..k {
-                let at = p * PANEL_WIDTH;
-                let b_row: [__m512; NV] = std::array::from_fn(|v| _mm512_load_ps(b[v].add(at)));
-                for r in 0..MR {
-                    let a_value = _mm512_set1_ps(*a[r].add(p));
-                    for v in 0..NV {
-                        acc[r][v] = _mm512_fmadd_ps(a_value, b_row[v], acc[r][v]);
-                    }
-                }
-            }
-        }
-        acc
     }
 
     /// One `MR × (NV·16)` tile at output row `row0` (`rows ≤ MR` of them stored).
@@ -965,7 +972,7 @@ mod avx512 {
 mod avx2 {
     use super::{
         Activation, PANEL_WIDTH, PackedB, RowBlock, SHORT_REDUCTION, far_taps, prefetch_next_tile,
-        sub_block, tile_row_offsets,
+        reduce, sub_block, tile_row_offsets,
     };
     use crate::engine::kernels::simd;
     use core::arch::x86_64::*;
@@ -1011,7 +1018,7 @@ mod avx2 {
         while r < job.rows {
             let rows = band_rows.min(job.rows - r);
             // SAFETY: rows r..r + rows are inside the job.
-            let band = unsafe { sub_block(job, r, rows) };
+            let band = &unsafe { sub_block(job, r, rows) };
             // Where `n` is 8 past a multiple of 16 (24, 40, 72, 120, 184, 200: the early
             // blocks of MobileNetV3), the last 24 columns are 3 × 24 tiles instead of a full
             // and a half 16-column panel: no multiply-adds on padding (a third of the work of
@@ -1024,10 +1031,10 @@ mod avx2 {
                 let full = band.rows / 3;
                 // SAFETY: forwarded contract; panels `wide_panels` and `wide_panels + 1` hold
                 // the last 24 columns (all of them valid); rows 0..3·full are in the band.
-                unsafe { full_tiles::<3, 3>(b, &band, wide_panels, prefetch_a, full) };
+                unsafe { full_tiles::<3, 3>(b, band, wide_panels, prefetch_a, full) };
                 if full * 3 < band.rows {
                     // SAFETY: rows 3·full.. are inside the band.
-                    let tail = unsafe { sub_block(&band, full * 3, band.rows - full * 3) };
+                    let tail = unsafe { sub_block(band, full * 3, band.rows - full * 3) };
                     // SAFETY: as above.
                     unsafe { row_tiles!(tail, 3, 2, tile24, 1, b, &tail, wide_panels, prefetch_a) }
                 }
@@ -1039,17 +1046,17 @@ mod avx2 {
                 if cols < PANEL_WIDTH {
                     // SAFETY: forwarded contract; the panel holds ≥ 1 of the `cols`;
                     // prefetches only form addresses, they never fault.
-                    unsafe { row_tiles!(band, 6, 4, tile, 1, b, &band, panel, cols, prefetch_a) }
+                    unsafe { row_tiles!(band, 6, 4, tile, 1, b, band, panel, cols, prefetch_a) }
                     continue;
                 }
                 // A full panel: its whole 6-row tiles in one call (the setup and the store's
                 // dispatch once, not per tile), then the tail rows as before.
                 let full = band.rows / 6;
                 // SAFETY: forwarded contract; rows 0..6·full are inside the band.
-                unsafe { full_tiles::<6, 2>(b, &band, panel, prefetch_a, full) };
+                unsafe { full_tiles::<6, 2>(b, band, panel, prefetch_a, full) };
                 if full * 6 < band.rows {
                     // SAFETY: rows 6·full.. are inside the band.
-                    let tail = unsafe { sub_block(&band, full * 6, band.rows - full * 6) };
+                    let tail = unsafe { sub_block(band, full * 6, band.rows - full * 6) };
                     // SAFETY: as above.
                     unsafe { row_tiles!(tail, 6, 4, tile, 1, b, &tail, panel, cols, prefetch_a) }
                 }
@@ -1124,8 +1131,8 @@ mod avx2 {
                         }
                         let a_rows: [*const f32; MR] =
                             std::array::from_fn(|r| a_tap.add(r * job.lda));
-                        acc =
-                            reduce::<MR, U>(acc, a_rows, column_groups(b_tap, panel_stride), job.k);
+                        let b_groups = column_groups(b_tap, panel_stride);
+                        acc = reduce::<simd::Avx2, MR, U>(acc, a_rows, b_groups, job.k);
                     }
                 }
                 let c = job.c.add(row0 * job.ldc + col0);
@@ -1276,43 +1283,13 @@ mod avx2 {
                         std::array::from_fn(|r| a_tap.add(row_offsets[r]));
                     // The three groups of 8 columns: both halves of the panel and the first of
                     // the next (in a row of C: 0, 8, 16).
-                    acc = reduce::<MR, 3>(acc, a_rows, column_groups(b_tap, panel_stride), job.k);
+                    let b_groups = column_groups(b_tap, panel_stride);
+                    acc = reduce::<simd::Avx2, MR, 3>(acc, a_rows, b_groups, job.k);
                 }
             }
             let store = StoreTile::at(job, row0, col0, rows, true);
             by_activation!(job.activation, __m256, simd::Avx2, act => store.rows24::<MR, PARTIAL>(&acc, act));
         }
-    }
-
-    /// `acc += A · B` over `k` for an `MR × (U·8)` tile: rows of `A` at `a`, the `U` groups of
-    /// 8 columns of `B` at `b` (rows 16 values apart). A function of its own that returns the
-    /// accumulators by value: inline in the tap loops, LLVM stored every accumulator to the
-    /// stack on every step (the epilogue's arms read them from there), at half the speed.
-    ///
-    /// # Safety
-    /// AVX2 and FMA; `k` values readable at every `a[r]`, `k` rows of 8 at every `b[u]`
-    /// (32-byte aligned).
-    #[inline(always)]
-    unsafe fn reduce<const MR: usize, const U: usize>(
-        mut acc: [[__m256; U]; MR],
-        a: [*const f32; MR],
-        b: [*const f32; U],
-        k: usize,
-    ) -> [[__m256; U]; MR] {
-        // SAFETY: the caller's contract.
-        unsafe {
-            for p in 0..k {
-                let at = p * PANEL_WIDTH;
-                let b_row: [__m256; U] = std::array::from_fn(|u| _mm256_load_ps(b[u].add(at)));
-                for r in 0..MR {
-                    let a_value = _mm256_set1_ps(*a[r].add(p));
-                    for u in 0..U {
-                        acc[r][u] = _mm256_fmadd_ps(a_value, b_row[u], acc[r][u]);
-                    }
-                }
-            }
-        }
-        acc
     }
 
     /// Where one tile's values go: `rows` rows of `c` from its first column (`ldc` apart), the
