@@ -10,7 +10,7 @@
 
 use std::fmt;
 
-use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm};
+use crate::engine::kernels::gemm::{Epilogue, PackedB, gemm, gemm_on_caller};
 use crate::engine::kernels::pool::global_avg_pool;
 use crate::engine::kernels::resize::{resize_bilinear, upsample_argmax};
 use crate::engine::kernels::{Activation, AlignedBuf};
@@ -30,8 +30,10 @@ const HEAD_BN_EPS: f64 = 1e-5;
 pub struct LrasppMobileNetV3 {
     backbone: MobileNetV3Large,
     cbr: PointwiseConvBn,
-    /// `classifier.scale.1.weight` as `[inter][high]`, no bias.
-    scale_weight: Vec<f32>,
+    /// `classifier.scale.1.weight` (`[inter][high]`, no bias), packed: the attention is a
+    /// one-row GEMM (as a scalar dot product per output, 123 K dependent adds, it was ~0.1 ms
+    /// of one core that the other waited for).
+    scale_weight: PackedB,
     low_classifier: PackedB,
     low_bias: Vec<f32>,
     high_classifier: PackedB,
@@ -151,10 +153,14 @@ impl LrasppMobileNetV3 {
             HEAD_BN_EPS,
             Activation::Relu,
         )?;
-        let scale_weight = head
-            .pp("scale")
-            .pp(1)
-            .get("weight", &[INTER_CHANNELS, LAST_CHANNELS, 1, 1])?;
+        let scale_weight = PackedB::from_conv1x1(
+            INTER_CHANNELS,
+            LAST_CHANNELS,
+            &head
+                .pp("scale")
+                .pp(1)
+                .get("weight", &[INTER_CHANNELS, LAST_CHANNELS, 1, 1])?,
+        );
         let low = head.pp("low_classifier");
         let high = head.pp("high_classifier");
         Ok(LrasppMobileNetV3 {
@@ -244,11 +250,21 @@ impl LrasppMobileNetV3 {
             None,
         );
         global_avg_pool(isa, high, high_shape, &mut ws.pooled);
-        for (o, a) in ws.attention.iter_mut().enumerate() {
-            let row = &self.scale_weight[o * LAST_CHANNELS..(o + 1) * LAST_CHANNELS];
-            let dot: f32 = row.iter().zip(&ws.pooled).map(|(w, x)| w * x).sum();
-            *a = Activation::Sigmoid.apply(dot);
-        }
+        let attention = Epilogue {
+            bias: None,
+            activation: Activation::Sigmoid,
+            residual: None,
+        };
+        gemm_on_caller(
+            isa,
+            1,
+            &ws.pooled,
+            LAST_CHANNELS,
+            &self.scale_weight,
+            &mut ws.attention,
+            INTER_CHANNELS,
+            &attention,
+        );
         // torchvision: `high_classifier(upsample(cbr ⊙ attention)) + low_classifier(low)`. The
         // attention scales the classifier's input channels and the bilinear upsample commutes
         // with a 1×1 convolution (its weights sum to one), so the classes are computed at 1/16
