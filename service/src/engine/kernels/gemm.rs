@@ -700,8 +700,9 @@ mod avx512 {
     /// [`super::compute_row_block`] holds and the window is normalised (taps ≥ 1).
     #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
     pub(super) unsafe fn row_block(b: &PackedB, job: &RowBlock) {
-        // (The band loop of the AVX2 `row_block`; as a shared helper taking a closure it was
-        // 1.19× slower on 36240 × 16 → 16.)
+        // Short reductions in bands of rows across all panels, as in the AVX2 `row_block` (the
+        // same loop there: as one helper taking a closure it ran 1.19× slower on 36240 × 16 →
+        // 16).
         let reduction = job.k * job.window.taps_y * job.window.taps_x;
         let band_rows = if reduction <= SHORT_REDUCTION {
             BAND_ROWS
