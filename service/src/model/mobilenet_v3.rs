@@ -341,6 +341,24 @@ const LOOSE_ROWS_PER_OVERLAP: usize = 16;
 /// Bytes of expanded rows a band aims to keep (about half of a Zen 3 / Skylake-SP L2).
 const BAND_WINDOW_BYTES: usize = 256 << 10;
 
+/// How `block` runs on an input of `in_shape`: in row bands where the filter's overlap is
+/// small ([`STRICT_ROWS_PER_OVERLAP`]), else in channel slices where it can be, else in row
+/// bands at [`LOOSE_ROWS_PER_OVERLAP`]; neither where layer by layer is better.
+fn block_plan(
+    block: &InvertedResidual,
+    in_shape: Shape,
+    min_bytes: usize,
+) -> (Option<BandPlan>, Option<ChannelSlices>) {
+    if let Some(plan) = BandPlan::new(block, in_shape, min_bytes, STRICT_ROWS_PER_OVERLAP) {
+        return (Some(plan), None);
+    }
+    if let Some(slices) = ChannelSlices::new(block, in_shape, min_bytes) {
+        return (None, Some(slices));
+    }
+    let loose = BandPlan::new(block, in_shape, min_bytes, LOOSE_ROWS_PER_OVERLAP);
+    (loose, None)
+}
+
 impl BandPlan {
     /// The plan for `block` on an input of `in_shape`, or `None` where layer by layer is
     /// better: tensors below `min_bytes` (they stay in cache anyway), and where the rows each chunk
@@ -477,17 +495,9 @@ impl MobileNetV3Large {
                 Banding::Auto => Some(BANDED_MIN_BYTES),
                 Banding::AnySize => Some(0),
             };
-            let plan =
-                min_bytes.and_then(|min| BandPlan::new(block, shape, min, STRICT_ROWS_PER_OVERLAP));
-            let slices = match (min_bytes, plan) {
-                (Some(min), None) => ChannelSlices::new(block, shape, min),
-                _ => None,
-            };
-            let plan = match (min_bytes, &slices) {
-                (Some(min), None) if plan.is_none() => {
-                    BandPlan::new(block, shape, min, LOOSE_ROWS_PER_OVERLAP)
-                }
-                _ => plan,
+            let (plan, slices) = match min_bytes {
+                Some(min) => block_plan(block, shape, min),
+                None => (None, None),
             };
             let expanded = shape.with_channels(block.depthwise_channels());
             let dw_shape = block.depthwise.output_shape(expanded)?;

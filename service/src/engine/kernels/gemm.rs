@@ -16,8 +16,8 @@
 //! vectorises. On both x86 paths the whole-row tiles of a column block run in one call
 //! (`full_tiles`: the accumulators in registers, the activation dispatched once), short
 //! reductions in bands of rows across all panels, and `A`s of far-apart taps (a sliced
-//! projection's column blocks) are prefetched by hand. Rows are split into tasks for rayon's current pool; problems too small to pay
-//! for a task run on the caller.
+//! projection's column blocks) are prefetched by hand. Rows are split into tasks for rayon's
+//! current pool; problems too small to pay for a task run on the caller.
 
 use super::Activation;
 #[cfg(target_arch = "x86_64")]
@@ -695,6 +695,10 @@ mod avx512 {
     /// Rows of a band of a short reduction: a multiple of every tile height (6, 8, 12, 16).
     const BAND_ROWS: usize = 48;
 
+    /// Reductions (`k` × taps) up to this length prefetch the next tile's `A` and `C`
+    /// ([`prefetch_short`]).
+    const PREFETCH_REDUCTION: usize = 32;
+
     /// # Safety
     /// AVX-512F/BW/DQ/VL and FMA must be available; the memory contract of
     /// [`super::compute_row_block`] holds and the window is normalised (taps ≥ 1).
@@ -760,7 +764,7 @@ mod avx512 {
         }
     }
 
-    /// The lane masks of the `NV` panels from `panel` that hold `cols` columns.
+    /// The lane masks of `NV` consecutive panels that hold `cols` columns from the first.
     #[inline(always)]
     fn panel_masks<const NV: usize>(cols: usize) -> [__mmask16; NV] {
         std::array::from_fn(|v| {
@@ -813,7 +817,7 @@ mod avx512 {
         let col0 = panel * PANEL_WIDTH;
         let masks = panel_masks::<NV>(cols);
         let w = job.window;
-        let short = job.k * w.taps_y * w.taps_x <= 32;
+        let short = job.k * w.taps_y * w.taps_x <= PREFETCH_REDUCTION;
         // SAFETY: the caller's contract: every tile's `A` rows and taps, its panels' `B` rows,
         // the valid lanes of its columns of `C`, the bias and the residual are inside their
         // regions (masked lanes are not accessed).
@@ -921,7 +925,7 @@ mod avx512 {
             }
             let mut acc = [init; MR];
             let a_tile = job.a.add(row0 * job.lda);
-            if !PARTIAL && job.k * w.taps_y * w.taps_x <= 32 {
+            if !PARTIAL && job.k * w.taps_y * w.taps_x <= PREFETCH_REDUCTION {
                 prefetch_short::<MR, NV>(job, a_tile, row0, col0);
             }
             let b_block = b
@@ -1289,7 +1293,9 @@ mod avx2 {
                 }
             }
             let store = StoreTile::at(job, row0, col0, rows, true);
-            by_activation!(job.activation, __m256, simd::Avx2, act => store.rows24::<MR, PARTIAL>(&acc, act));
+            by_activation!(job.activation, __m256, simd::Avx2, act => {
+                store.rows24::<MR, PARTIAL>(&acc, act)
+            });
         }
     }
 
