@@ -254,6 +254,30 @@ class DualTightly(nn.Module):
         return out
 
 
+#: The optional per-class offsets of a calibrated dual file (`calibrate.py`), by output.
+LOGIT_BIAS = {"logit_bias60": "logits60", "logit_bias120": "logits120"}
+
+
+class WithLogitBias(nn.Module):
+    """A dual model whose cameras' final logits get per-class offsets (a calibrated file's
+    `logit_bias60` / `logit_bias120`), added after everything else as `DualModel::join` does."""
+
+    def __init__(self, model: nn.Module, bias: dict[str, Tensor]) -> None:
+        super().__init__()
+        unknown = set(bias) - set(LOGIT_BIAS)
+        if unknown:
+            raise ValueError(f"unknown logit offsets {sorted(unknown)}")
+        self.model = model
+        self.bias = bias
+
+    def forward(self, *args, **kwargs) -> dict[str, Tensor]:
+        out = self.model(*args, **kwargs)
+        for name, b in self.bias.items():
+            key = LOGIT_BIAS[name]
+            out[key] = out[key] + b.view(1, -1, 1, 1)
+        return out
+
+
 def labels(logits: Tensor, height: int, width: int) -> Tensor:
     return labels_and_margin(logits, height, width)[0]
 

@@ -155,7 +155,8 @@ def check_flow_against_semshared(flow_file: Path, pwc: str, a: Path, b: Path, se
 
 
 def load_dual(path: Path) -> nn.Module:
-    """An exported dual file as its PyTorch reference (`dual.DualLoosely` / `dual.DualTightly`)."""
+    """An exported dual file as its PyTorch reference (`dual.DualLoosely` / `dual.DualTightly`,
+    wrapped in `dual.WithLogitBias` if the file carries logit offsets)."""
     from safetensors import safe_open
     meta = safe_open(str(path), "pt").metadata()
     sd = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
@@ -168,8 +169,9 @@ def load_dual(path: Path) -> nn.Module:
         pwc = pwc_of(split_prefix(sd, "flow.")) if meta["semshare.flow"] == "pwc" else None
         model = dual.DualLoosely(build_model(), ffm60, ffm120, flow=pwc,
                                  flow_scale=float(meta.get("semshare.flow_scale", dual.FLOW_SCALE)))
+    bias = {name: sd.pop(name) for name in dual.LOGIT_BIAS if name in sd}
     model.load_state_dict(sd, strict=True)
-    return model.eval()
+    return (dual.WithLogitBias(model, bias) if bias else model).eval()
 
 
 def pwc_of(sd: dict[str, torch.Tensor]) -> nn.Module:

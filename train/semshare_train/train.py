@@ -294,6 +294,10 @@ def dual_file_init(path: Path) -> tuple[dict[str, Tensor], dict]:
     (the file's f16 values) and the config fields that the ffm and finetune stages check, so that
     a shipped model can be fine-tuned, or its FFMs retrained, without the run that made it."""
     meta, sd = read_safetensors(path, "--init")
+    offsets = [name for name in dual.LOGIT_BIAS if sd.pop(name, None) is not None]
+    if offsets:
+        print(f"note: --init {path}: its logit offsets {offsets} (fitted after training by calibrate.py) are "
+              "dropped; fit them again on the new run's export", flush=True)
     mode, flow = meta.get("semshare.mode"), meta.get("semshare.flow")
     if mode not in ("loosely", "tightly"):
         raise SystemExit(f"--init {path}: not an exported dual file (semshare.mode = {mode!r}); a segmentation "

@@ -13,6 +13,11 @@
 //! | `semshare.flow_scale` | with `pwc`: the flow network's working scale of the CAM-60 image, in (0, 1]; default 0.4 |
 //! | `semshare.ffm60`, `semshare.ffm120` | `basic`, `residual`, `bottleneck` (not in baseline) |
 //!
+//! Two optional tensors, `logit_bias60` and `logit_bias120` (`[classes]`, any mode), are per-class
+//! offsets added to each camera's final logits before the labels' argmax: post-hoc class
+//! balancing fitted on a calibration split (`train/semshare_train/calibrate.py`). The fusion
+//! modules end in a ReLU, so no bias inside them can shift the final logits; these do.
+//!
 //! Stage I of the loosely coupled PWC-Net ([`sample_onto_grid`]): both images are sampled onto
 //! the network's input grid over CAM-60 — `0.4 ×` the CAM-60 size, each side rounded up to a
 //! multiple of 64 — CAM-60 bilinearly, CAM-120 at `H⁻¹` of each grid point, as RGB in `[0, 1]`
@@ -155,6 +160,34 @@ pub struct DualModel {
     seg: LrasppMobileNetV3,
     /// What the mode adds to it: each mode's parts and nothing else.
     sharing: Sharing,
+    /// Per-class offsets of the final logits, CAM-60's then CAM-120's (`logit_bias60`,
+    /// `logit_bias120`), where the file has them.
+    logit_bias: [Option<Box<[f32]>>; 2],
+}
+
+/// Reads the optional per-class offsets `name` (`[classes]`).
+fn logit_bias(
+    file: &WeightFile,
+    name: &str,
+    classes: usize,
+) -> Result<Option<Box<[f32]>>, WeightLoadError> {
+    let root = file.root();
+    if root.contains(name) {
+        Ok(Some(root.get(name, &[classes])?.into_boxed_slice()))
+    } else {
+        Ok(None)
+    }
+}
+
+/// Adds `offsets[c]` to class `c` of every pixel of an NHWC logit map.
+fn add_logit_bias(logits: &mut [f32], offsets: Option<&[f32]>) {
+    if let Some(offsets) = offsets {
+        for pixel in logits.chunks_exact_mut(offsets.len()) {
+            for (l, b) in pixel.iter_mut().zip(offsets) {
+                *l += b;
+            }
+        }
+    }
 }
 
 /// A dual model's parts beside the segmentation network, one variant per mode, so that a
@@ -253,11 +286,16 @@ impl DualModel {
             .ok_or_else(|| bad("semshare.classes", "must be an integer in 1..=256".into()))?;
         let root = file.root();
         let seg = LrasppMobileNetV3::load(&root.pp("seg"), classes)?;
+        let logit_bias = [
+            logit_bias(file, "logit_bias60", classes)?,
+            logit_bias(file, "logit_bias120", classes)?,
+        ];
         if mode == DualMode::Baseline {
             file.check_all_used()?;
             return Ok(DualModel {
                 seg,
                 sharing: Sharing::Baseline,
+                logit_bias,
             });
         }
         let flow = match (mode, metadata(file, &meta, "semshare.flow")?) {
@@ -327,7 +365,17 @@ impl DualModel {
             Some((light, flow)) => Sharing::Tightly { ffm, light, flow },
             None => Sharing::Loosely { ffm, pwc },
         };
-        Ok(DualModel { seg, sharing })
+        Ok(DualModel {
+            seg,
+            sharing,
+            logit_bias,
+        })
+    }
+
+    /// The per-class offsets added to CAM-60's and CAM-120's final logits, where the file has
+    /// them (`logit_bias60`, `logit_bias120`).
+    pub fn logit_bias(&self) -> [Option<&[f32]>; 2] {
+        [self.logit_bias[0].as_deref(), self.logit_bias[1].as_deref()]
     }
 
     /// The sharing structure.
@@ -570,7 +618,8 @@ impl DualModel {
     }
 
     /// The sharing module and both fusion modules, after both branches ran (in baseline, each
-    /// camera's logits as they are); tightly coupled, the flow decoders first.
+    /// camera's logits as they are); tightly coupled, the flow decoders first; then each
+    /// camera's logit offsets, where the file has them.
     pub fn join(
         &self,
         isa: Isa,
@@ -579,6 +628,18 @@ impl DualModel {
         ws: &mut JoinWorkspace,
     ) {
         let _span = tracing::trace_span!("sharing_and_fusion").entered();
+        self.share_and_fuse(isa, cam120, cam60, ws);
+        add_logit_bias(&mut ws.logits60[..], self.logit_bias[0].as_deref());
+        add_logit_bias(&mut ws.logits120[..], self.logit_bias[1].as_deref());
+    }
+
+    fn share_and_fuse(
+        &self,
+        isa: Isa,
+        cam120: &Cam120Workspace,
+        cam60: &Cam60Workspace,
+        ws: &mut JoinWorkspace,
+    ) {
         let (logits120, logits120_shape) = cam120.seg.logits();
         assert_eq!(
             logits120_shape, ws.logits120_shape,

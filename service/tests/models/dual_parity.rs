@@ -467,3 +467,85 @@ fn coupled_files_with_the_wrong_flow_are_refused_naming_the_key() {
         .to_string();
     assert!(err.contains("`semshare.flow_scale`"), "{err}");
 }
+
+#[test]
+fn logit_offsets_shift_each_cameras_final_logits_and_a_misshaped_one_is_refused() {
+    let (cam120, cam60) = (
+        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
+        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
+    );
+    let size120 = (cam120.width as u32, cam120.height as u32);
+    let size60 = (cam60.width as u32, cam60.height as u32);
+    let kind = FfmKind::Residual;
+    let fusion = fixtures().join(format!("fusion/weights_{kind}.safetensors"));
+    let parts = [
+        ("seg.", fixtures().join("lraspp/weights.safetensors"), ""),
+        ("ffm60.", fusion.clone(), "ffm60."),
+        ("ffm120.", fusion, "ffm120."),
+    ];
+    let bias60 = [0.0f32, -0.5, 1.25, 0.0, 2.5, 1.0];
+    let bias120 = [0.0f32, 0.25, -1.0, 0.5, 0.0, 3.0];
+    let with = |extra: &[(&str, &[f32])]| {
+        let mut tensors = crate::dual_support::tensors(&parts, |_| {});
+        for (name, values) in extra {
+            let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+            tensors.push((name.to_string(), Dtype::F32, vec![values.len()], bytes));
+        }
+        let bytes = crate::dual_support::serialize(&tensors, &loosely_metadata(kind));
+        WeightFile::from_bytes("dual_offsets.safetensors", bytes).unwrap()
+    };
+    let run = |file: &WeightFile| {
+        let model = DualModel::from_file(file).unwrap();
+        let mut ws = model
+            .workspace(&RigGeometry::AUTHORS, size120, size60)
+            .unwrap();
+        let isa = Isa::best();
+        model.forward(isa, cam120.view().unwrap(), cam60.view().unwrap(), &mut ws);
+        let (l60, s60) = ws.logits60();
+        let (l120, s120) = ws.logits120();
+        assert_eq!((s60.c, s120.c), (6, 6));
+        (
+            model.logit_bias().map(|b| b.map(<[f32]>::to_vec)),
+            l60.to_vec(),
+            l120.to_vec(),
+        )
+    };
+    let (none, plain60, plain120) = run(&with(&[]));
+    assert_eq!(none, [None, None]);
+    let (read, biased60, biased120) = run(&with(&[
+        ("logit_bias60", &bias60),
+        ("logit_bias120", &bias120),
+    ]));
+    assert_eq!(read, [Some(bias60.to_vec()), Some(bias120.to_vec())]);
+    // Everything before the offsets is the same computation, so the difference is the offset
+    // (up to the last bit of the additions and the engine's pass-to-pass noise, see above).
+    for (plain, biased, bias) in [
+        (&plain60, &biased60, &bias60),
+        (&plain120, &biased120, &bias120),
+    ] {
+        for (k, (p, b)) in plain.iter().zip(biased.iter()).enumerate() {
+            let want = p + bias[k % 6];
+            assert!(
+                (b - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                "logit {k}: {b} against {p} + {}",
+                bias[k % 6]
+            );
+        }
+    }
+    // One camera's offsets alone leave the other's logits as they were.
+    let (_, only60, only120) = run(&with(&[("logit_bias60", &bias60)]));
+    assert!(max_abs(&only120, &plain120) <= 1e-5);
+    assert!(max_abs(&only60, &biased60) <= 1e-5);
+
+    let err = DualModel::from_file(&with(&[("logit_bias60", &bias60[..5])]))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("logit_bias60"), "{err}");
+    let err = DualModel::from_file(&with(&[(
+        "logit_bias60",
+        &[0.0, 1.0, f32::NAN, 0.0, 0.0, 0.0],
+    )]))
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("logit_bias60"), "{err}");
+}
