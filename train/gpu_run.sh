@@ -2,7 +2,8 @@
 # Every shipped model from nothing, in about ten minutes of wall time on one GPU machine (16 cores,
 # PyTorch installed, nothing installable): render the training data with the release `semshare`,
 # train each stage for a fixed number of minutes (`--minutes`: the step count is set by timing the
-# first steps), export the daemon's files and check each against `semshared` (when given).
+# first steps), export the daemon's files and check each against `semshared` (when given), then
+# fit each file's per-class logit offsets on a calibration split (`calibrate.sh`, seed 13).
 #
 #     cd train && ./gpu_run.sh OUT            # on the GPU machine (DEVICE=cuda)
 #     cd train && TINY=1 ./gpu_run.sh /tmp/g  # the same script at a tiny size on this CPU, first
@@ -26,6 +27,8 @@
 #   SEG_BATCH=32 PAIR_BATCH=8 PAIR_SIZE=960x604 (the dual stages' pair size)
 #   FT_LR=0.002 (the fine-tune's rate: the stage's default 0.015 is the from-scratch one, and
 #   0.002 is what lifted the CPU-trained default, models/README.md)
+#   CAL_PAIRS=60 (the calibration split, seed 13; 0: the files stay uncalibrated and
+#   `calibrate.sh` can calibrate them anywhere later, e.g. on 300 pairs as models/README.md did)
 #   PYTHON=python
 #   TINY=1: DEVICE=cpu, 12 pairs at 256x160, 0.1 minutes per stage (a check of the script itself)
 set -euo pipefail
@@ -36,12 +39,13 @@ if [[ ${TINY:-0} == 1 ]]; then
     : "${DEVICE:=cpu}" "${THREADS:=1}" "${WORKERS:=0}" "${PAIRS:=12}" "${SIZE:=256x160}" "${CROP:=128x80}"
     : "${SEG_MIN:=0.1}" "${FLOW_MIN:=0.1}" "${TIGHT_MIN:=0.1}" "${FFM_MIN:=0.1}" "${FT_MIN:=0.1}"
     : "${SEG_BATCH:=2}" "${PAIR_BATCH:=2}" "${PAIR_SIZE:=256x160}" "${FLOW_CROP:=128x64}" "${VAL_FRACTION:=0.34}"
+    : "${CAL_PAIRS:=4}"
 fi
 DEVICE=${DEVICE:-cuda} THREADS=${THREADS:-16} WORKERS=${WORKERS:-14} PAIRS=${PAIRS:-500}
 SIZE=${SIZE:-960x604} CROP=${CROP:-480x302} SCALES=${SCALES:-0.5,1.25}
 SEG_MIN=${SEG_MIN:-2} FLOW_MIN=${FLOW_MIN:-1} TIGHT_MIN=${TIGHT_MIN:-0.75} FFM_MIN=${FFM_MIN:-0.4}
 FT_MIN=${FT_MIN:-0.75} SEG_BATCH=${SEG_BATCH:-32} PAIR_BATCH=${PAIR_BATCH:-8} PAIR_SIZE=${PAIR_SIZE:-960x604}
-FLOW_CROP=${FLOW_CROP:-448x256} VAL_FRACTION=${VAL_FRACTION:-0.05}
+FLOW_CROP=${FLOW_CROP:-448x256} VAL_FRACTION=${VAL_FRACTION:-0.05} CAL_PAIRS=${CAL_PAIRS:-60}
 python=${PYTHON:-python}
 bin_dir=$repo/target/release
 [[ -x $here/bin/semshare ]] && bin_dir=$here/bin
@@ -119,6 +123,40 @@ export_one "$runs/ffm" --dual-out "$models/loosely_bottleneck.safetensors" "${du
 export_one "$runs/ft" --dual-out "$models/loosely_bottleneck_ft.safetensors" "${dual[@]}"
 export_one "$runs/ffm_pwc" --dual-out "$models/loosely_pwc_bottleneck.safetensors" --flow-scale 0.5 "${dual[@]}"
 export_one "$runs/ft_tight" --dual-out "$models/tightly_bottleneck.safetensors" "${dual[@]}"
+if [[ ${#check[@]} -gt 0 && $CAL_PAIRS -gt 0 ]]; then
+    cal=$out/cal
+    if [[ ! -f $cal/manifest.json ]]; then
+        say "render the calibration split: $CAL_PAIRS pairs at $SIZE (seed 13, used nowhere in training)"
+        "$SEMSHARE" sim export --pairs "$CAL_PAIRS" --seed 13 --size "$SIZE" --out "$cal" --threads "$THREADS" \
+            2>&1 | tr '\r' '\n' | tail -n 1 | tee -a "$log"
+    fi
+    # One calibration per file, all at once on a share of the cores each (most of a file's time
+    # is starting semshared once per pair), each file in place.
+    mkdir -p "$out/cal_logs"
+    files=("$models"/*.safetensors)
+    per=$(( THREADS / ${#files[@]} > 0 ? THREADS / ${#files[@]} : 1 ))
+    say "calibrate ${#files[@]} files on $CAL_PAIRS pairs, $per threads each"
+    t=$SECONDS
+    pids=()
+    for f in "${files[@]}"; do
+        (cd "$here" && PYTHON=$python ./calibrate.sh "$SEMSHARED" "$cal" "$f" "$f" "$per") \
+            > "$out/cal_logs/$(basename "$f" .safetensors).txt" 2>&1 &
+        pids+=($!)
+    done
+    failed=0
+    for i in "${!pids[@]}"; do
+        name=$(basename "${files[$i]}")
+        if wait "${pids[$i]}"; then
+            grep -v 'logit maps' "$out/cal_logs/${name%.safetensors}.txt" >> "$log"
+        else
+            say "calibrating $name failed:"; tee -a "$log" < "$out/cal_logs/${name%.safetensors}.txt"; failed=1
+        fi
+    done
+    [[ $failed == 0 ]] || exit 1
+    say "calibrated in $((SECONDS - t)) s"
+else
+    say "the files are not calibrated (no semshared, or CAL_PAIRS=0)"
+fi
 for f in "$models"/*.safetensors; do
     size=$(stat -c %s "$f")
     if (( size >= 16 * 1024 * 1024 )); then

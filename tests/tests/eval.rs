@@ -215,6 +215,21 @@ fn eval_of_several_models_sets_them_side_by_side() {
         (Some("baseline"), Some("loosely"))
     );
     assert_eq!(second["ffm"], "bottleneck / bottleneck");
+    // The shipped dual files are calibrated (`train/calibrate.sh`): each camera's offsets, six
+    // finite numbers with background's at 0; a segmentation file's are in its classifier bias.
+    for camera in ["60", "120"] {
+        let offsets = second["logit_bias"][camera]
+            .as_array()
+            .unwrap_or_else(|| panic!("no CAM-{camera} offsets in {}", second["logit_bias"]));
+        assert_eq!(offsets.len(), 6, "{offsets:?}");
+        assert_eq!(offsets[0].as_f64(), Some(0.0), "{offsets:?}");
+        assert!(
+            offsets
+                .iter()
+                .all(|v| v.as_f64().is_some_and(f64::is_finite))
+        );
+    }
+    assert!(first["logit_bias"]["60"].is_null() && first["logit_bias"]["120"].is_null());
     // The second model's figures are the ones it gets alone (up to the engine's last-bit noise
     // flipping a near-tie pixel).
     for camera in ["60", "120", "120-OL"] {

@@ -188,8 +188,10 @@ def apply(weights: Path, out: Path, bias60: Path | None, bias120: Path | None, b
         if bias is not None:
             raise ValueError(f"{weights} is a dual-camera file: give --bias60 / --bias120, not --bias")
         for camera, path in (("60", bias60), ("120", bias120)):
-            if path is not None:
-                tensors[DUAL_BIAS[camera]] = read_bias(path).astype(np.float32)
+            if path is not None:  # on top of offsets the file has: its logits were fitted with them
+                name = DUAL_BIAS[camera]
+                old = tensors.get(name, np.zeros(len(CLASSES), np.float32)).astype(np.float64)
+                tensors[name] = (old + read_bias(path)).astype(np.float32)
     else:
         if bias is None or bias60 is not None or bias120 is not None:
             raise ValueError(f"{weights} is a segmentation file: give --bias (one camera's fit)")
@@ -220,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--data", type=Path, required=True)
     e.add_argument("--camera", choices=("60", "120"), required=True)
     e.add_argument("--bias", type=Path, required=True)
-    a = sub.add_parser("apply", help="write a model file that carries the offsets")
+    a = sub.add_parser("apply", help="write a model file that carries the offsets (added to any it has)")
     a.add_argument("--weights", type=Path, required=True)
     a.add_argument("--out", type=Path, required=True)
     a.add_argument("--bias", type=Path, help="a segmentation file's offsets")

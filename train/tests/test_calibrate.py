@@ -38,13 +38,16 @@ def fake_split(root: Path, maps: int, rng: np.random.Generator, rare_shift: floa
         save_file({"logits": low[None]}, str(root / "logits" / f"{n:04}.safetensors"))
 
 
+def split_of(maps: int, seed: int, rare_shift: float, every: int = 1) -> calibrate.Split:
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        fake_split(root, maps, np.random.default_rng(seed), rare_shift)
+        return calibrate.Split([(root / "logits", "60")], root, None, every=every)
+
+
 class LineSearch(unittest.TestCase):
     def test_every_grid_value_matches_the_brute_force_confusion(self):
-        rng = np.random.default_rng(3)
-        with tempfile.TemporaryDirectory() as tmp:
-            root = Path(tmp)
-            fake_split(root, 5, rng, 1.5)
-            split = calibrate.Split([(root / "logits", "60")], root, None, every=1)
+        split = split_of(5, 3, 1.5)
         bias = np.array([0.0, 0.3, -0.2, 0.1, 0.7, -0.4])
         grid = np.arange(-3, 3.01, 0.25)
         for c in range(1, K):
@@ -55,11 +58,7 @@ class LineSearch(unittest.TestCase):
                 np.testing.assert_array_equal(got[i], split.confusion(trial), err_msg=f"class {c} at {v}")
 
     def test_the_fit_undoes_an_under_scored_class_and_never_lowers_the_miou(self):
-        rng = np.random.default_rng(5)
-        with tempfile.TemporaryDirectory() as tmp:
-            root = Path(tmp)
-            fake_split(root, 12, rng, 2.0)
-            split = calibrate.Split([(root / "logits", "60")], root, None, every=1)
+        split = split_of(12, 5, 2.0)
         before = split.miou(np.zeros(K))
         bias, after = calibrate.fit(split)
         self.assertEqual(bias[0], 0.0)
@@ -68,12 +67,7 @@ class LineSearch(unittest.TestCase):
         self.assertAlmostEqual(after, split.miou(bias))
 
     def test_the_pixels_left_out_are_a_subsample_of_each_map(self):
-        rng = np.random.default_rng(7)
-        with tempfile.TemporaryDirectory() as tmp:
-            root = Path(tmp)
-            fake_split(root, 2, rng, 0.0)
-            full = calibrate.Split([(root / "logits", "60")], root, None, every=1)
-            half = calibrate.Split([(root / "logits", "60")], root, None, every=2)
+        full, half = split_of(2, 7, 0.0), split_of(2, 7, 0.0, every=2)
         total = lambda s: int(s.fixed.sum()) + len(s.truth)
         self.assertEqual(total(full), 2 * (32 * 48 - 1))  # the ignored pixel is not counted
         self.assertEqual(total(half), 2 * (16 * 24 - 1))
@@ -99,6 +93,11 @@ class Apply(unittest.TestCase):
             out = load_file(str(root / "dual_cal.safetensors"))
             np.testing.assert_array_equal(out["logit_bias60"], np.array([0, -1, 0.5, 0, 2.5, 1], np.float32))
             self.assertNotIn("logit_bias120", out)
+            # A calibrated file calibrated again: its logits had the first offsets, so they add up.
+            calibrate.apply(root / "dual_cal.safetensors", root / "dual_cal2.safetensors", offsets, offsets, None)
+            out = load_file(str(root / "dual_cal2.safetensors"))
+            np.testing.assert_array_equal(out["logit_bias60"], np.array([0, -2, 1, 0, 5, 2], np.float32))
+            np.testing.assert_array_equal(out["logit_bias120"], np.array([0, -1, 0.5, 0, 2.5, 1], np.float32))
 
             with self.assertRaisesRegex(ValueError, "dual-camera file"):
                 calibrate.apply(dual, root / "x.safetensors", None, None, offsets)

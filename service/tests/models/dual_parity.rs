@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use safetensors::{Dtype, SafeTensors};
 use semshare_service::engine::Isa;
 use semshare_service::engine::weights::WeightFile;
-use semshare_service::image::read_rgb_png;
+use semshare_service::image::{RgbImage, read_rgb_png};
 use semshare_service::model::dual::{DualMode, DualModel, DualWorkspace, FlowKind};
 use semshare_service::model::fusion::FfmKind;
 use semshare_service::model::rig::RigGeometry;
@@ -38,6 +38,17 @@ fn dual_file(kind: FfmKind, metadata: &[(&str, &str)]) -> WeightFile {
         metadata,
     );
     WeightFile::from_bytes(format!("dual_loosely_{kind}.safetensors"), bytes).unwrap()
+}
+
+/// The fixture pair (CAM-120, CAM-60) and their sizes `(width, height)`.
+fn fixture_pair() -> (RgbImage, RgbImage, (u32, u32), (u32, u32)) {
+    let (cam120, cam60) = (
+        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
+        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
+    );
+    let size120 = (cam120.width as u32, cam120.height as u32);
+    let size60 = (cam60.width as u32, cam60.height as u32);
+    (cam120, cam60, size120, size60)
 }
 
 fn loosely_metadata(kind: FfmKind) -> Vec<(&'static str, &'static str)> {
@@ -76,12 +87,7 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
 
 #[test]
 fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
-    let (cam120, cam60) = (
-        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
-        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
-    );
-    let size120 = (cam120.width as u32, cam120.height as u32);
-    let size60 = (cam60.width as u32, cam60.height as u32);
+    let (cam120, cam60, size120, size60) = fixture_pair();
     for kind in FfmKind::ALL {
         let file = dual_file(kind, &loosely_metadata(kind));
         let model = DualModel::from_file(&file).unwrap();
@@ -111,12 +117,7 @@ fn loosely_coupled_with_stage_one_sharing_matches_pytorch_for_every_ffm() {
 
 #[test]
 fn a_baseline_file_runs_the_segmentation_network_on_each_camera() {
-    let (cam120, cam60) = (
-        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
-        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
-    );
-    let size120 = (cam120.width as u32, cam120.height as u32);
-    let size60 = (cam60.width as u32, cam60.height as u32);
+    let (cam120, cam60, size120, size60) = fixture_pair();
     let seg_only = [("seg.", fixtures().join("lraspp/weights.safetensors"), "")];
     let meta = [("semshare.mode", "baseline"), ("semshare.classes", "6")];
     let file = WeightFile::from_bytes("baseline.safetensors", assemble(&seg_only, &meta)).unwrap();
@@ -305,12 +306,7 @@ fn check_outputs(
 
 #[test]
 fn loosely_coupled_with_a_pwc_net_matches_pytorch() {
-    let (cam120, cam60) = (
-        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
-        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
-    );
-    let size120 = (cam120.width as u32, cam120.height as u32);
-    let size60 = (cam60.width as u32, cam60.height as u32);
+    let (cam120, cam60, size120, size60) = fixture_pair();
     let flow = [(
         "flow.",
         fixtures().join("pwcnet/lite_weights.safetensors"),
@@ -365,12 +361,7 @@ fn loosely_coupled_with_a_pwc_net_matches_pytorch() {
 
 #[test]
 fn tightly_coupled_matches_pytorch() {
-    let (cam120, cam60) = (
-        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
-        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
-    );
-    let size120 = (cam120.width as u32, cam120.height as u32);
-    let size60 = (cam60.width as u32, cam60.height as u32);
+    let (cam120, cam60, size120, size60) = fixture_pair();
     let tight = fixtures().join("dual/tightly_weights.safetensors");
     let extra = [
         ("light.", tight.clone(), "light."),
@@ -470,12 +461,7 @@ fn coupled_files_with_the_wrong_flow_are_refused_naming_the_key() {
 
 #[test]
 fn logit_offsets_shift_each_cameras_final_logits_and_a_misshaped_one_is_refused() {
-    let (cam120, cam60) = (
-        read_rgb_png(fixtures().join("dual/cam120.png")).unwrap(),
-        read_rgb_png(fixtures().join("dual/cam60.png")).unwrap(),
-    );
-    let size120 = (cam120.width as u32, cam120.height as u32);
-    let size60 = (cam60.width as u32, cam60.height as u32);
+    let (cam120, cam60, size120, size60) = fixture_pair();
     let kind = FfmKind::Residual;
     let fusion = fixtures().join(format!("fusion/weights_{kind}.safetensors"));
     let parts = [

@@ -418,6 +418,8 @@ struct ModelEval {
     flow: String,
     /// The FFM types `60 / 120` of a dual model with fusion.
     ffm: Option<String>,
+    /// A dual file's per-class logit offsets, CAM-60's and CAM-120's (`logit_bias60/120`).
+    logit_bias: [Option<Vec<f32>>; 2],
     params: u64,
     pairs: usize,
     /// CAM-60, CAM-120, 120-OL, pair by pair (in the order of the split) with each camera's
@@ -533,19 +535,30 @@ fn evaluate(
     let model = ServedModel::from_file(&file)?;
     drop(file);
     let classes = model.num_classes();
-    let (description, mode, flow, ffm) = match &model {
+    let (description, mode, flow, ffm, logit_bias) = match &model {
         ServedModel::Dual(model) => {
             let ffm = model.ffm_kinds().map(|(a, b)| format!("{a} / {b}"));
             let kinds = ffm
                 .as_ref()
                 .map(|k| format!(", FFM {k}"))
                 .unwrap_or_default();
-            let desc = format!("{} (flow {}{kinds})", model.mode(), model.flow().name());
+            let logit_bias = model.logit_bias().map(|b| b.map(<[f32]>::to_vec));
+            let offsets = if logit_bias.iter().any(Option::is_some) {
+                ", logit offsets"
+            } else {
+                ""
+            };
+            let desc = format!(
+                "{} (flow {}{kinds}{offsets})",
+                model.mode(),
+                model.flow().name()
+            );
             (
                 desc,
                 model.mode().to_string(),
                 model.flow().name().to_string(),
                 ffm,
+                logit_bias,
             )
         }
         ServedModel::Segmentation(_) => (
@@ -553,6 +566,7 @@ fn evaluate(
             "baseline".into(),
             "none".into(),
             None,
+            [None, None],
         ),
     };
     let with_flow = matches!(&model, ServedModel::Dual(m) if m.flow() != semshare_service::model::dual::FlowKind::None);
@@ -748,6 +762,7 @@ fn evaluate(
         mode,
         flow,
         ffm,
+        logit_bias,
         params,
         pairs: stems.len(),
         cameras,
@@ -1003,6 +1018,7 @@ fn json(r: &ModelEval, bootstrap: &Bootstrap) -> serde_json::Value {
         "mode": r.mode,
         "flow": r.flow,
         "ffm": r.ffm,
+        "logit_bias": {"60": r.logit_bias[0], "120": r.logit_bias[1]},
         "pairs": r.pairs,
         "bootstrap": {"resamples": bootstrap.resamples(), "seed": bootstrap.seed()},
         "classes": class_names(),
