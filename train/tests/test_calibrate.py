@@ -13,7 +13,7 @@ import numpy as np
 from PIL import Image
 from safetensors.numpy import load_file, save_file
 
-from semshare_train import calibrate, ceiling
+from semshare_train import calibrate, ceiling, compare_figure
 
 K = len(ceiling.CLASSES)
 
@@ -141,6 +141,30 @@ class Ceiling(unittest.TestCase):
         labels = np.kron(rows, np.ones((8, 96), np.int64)).astype(np.uint8)
         conf = ceiling.confusion(labels, ceiling.reference_labels(labels, 8, K), K)
         self.assertEqual(int(np.trace(conf)), labels.size)
+
+
+class CompareFigure(unittest.TestCase):
+    def test_one_column_per_pair_and_one_panel_per_model_in_the_engines_colours(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            root = Path(tmp)
+            labels = np.zeros((40, 30), np.uint8)
+            labels[10:20, 5:9] = 4
+            for stem in ("0000", "0001"):
+                Image.fromarray(labels).save(root / f"{stem}_60_labels.png")
+                Image.fromarray(np.full((40, 30, 3), 90, np.uint8)).save(root / f"{stem}_60.png")
+                (root / "m" / stem).mkdir(parents=True)
+                Image.fromarray(labels).save(root / "m" / stem / "labels60.png")
+            out = root / "fig.png"
+            args = ["--data", str(root), "--pairs", "0000", "0001", "--labels", f"m={root / 'm'}",
+                    "--rows", "20", "--scale", "1", "--out", str(out)]
+            self.assertEqual(compare_figure.main(args), 0)
+            picture = np.asarray(Image.open(out).convert("RGB"))
+            self.assertEqual(picture.shape, (3 * 20, 2 * 30 + 8, 3))  # image, truth, model; 2 pairs
+            # the crop starts 20 rows above the barrier (clamped at 0): the barrier's grey is in it
+            self.assertTrue((np.abs(picture.astype(int) - [153, 153, 153]).sum(axis=2) < 12).any())
+            labels[0, 0] = 9
+            Image.fromarray(labels).save(root / "m" / "0000" / "labels60.png")
+            self.assertEqual(compare_figure.main(args), 2)
 
 
 if __name__ == "__main__":
