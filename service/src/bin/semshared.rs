@@ -404,6 +404,8 @@ fn infer_dual(
     tracing::info!(
         mode = %model.mode(),
         ffm = ?model.ffm_kinds(),
+        logit_bias60 = ?model.logit_bias()[0],
+        logit_bias120 = ?model.logit_bias()[1],
         cam120 = format_args!("{}×{}", cam120.width, cam120.height),
         cam60 = format_args!("{}×{}", cam60.width, cam60.height),
         "dual-camera model loaded"

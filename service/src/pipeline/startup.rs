@@ -131,6 +131,8 @@ pub(super) fn log_loaded(model: &ServedModel, config: &ServeConfig, model_id: u6
             mode = model.mode().name(),
             ffm = ?dual.ffm_kinds(),
             flow = ?dual.flow(),
+            logit_bias60 = ?dual.logit_bias()[0],
+            logit_bias120 = ?dual.logit_bias()[1],
             "dual-camera model loaded"
         ),
     }
