@@ -16,8 +16,7 @@ files carry them:
 
 Input: the 1/8 logits that `semshared infer --logits-out` writes (`NNNN.safetensors`, tensor
 `logits`, or `logits60` and `logits120`) and the split's label maps. The fit upsamples the logits as
-the engine does (bilinear, `align_corners=False`; a per-class constant commutes with it), keeps
-the pixels whose top two classes are close enough for an offset in range to swap them, and runs
+the engine does (bilinear, `align_corners=False`; a per-class constant commutes with it) and runs
 coordinate ascent on the split's pooled mIoU, background's offset held at 0.
 
     python -m semshare_train.calibrate fit --logits DIR --data /work/train-data/cal960 --camera 60 --json b60.json
@@ -32,7 +31,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
 from .ceiling import CLASSES, IGNORE, iou, read_labels, upsample_matrix
 
@@ -60,7 +58,7 @@ def read_logits(path: Path, camera: str) -> np.ndarray:
 
 
 class Split:
-    """The pixels of a split that an offset within ±BOUND can move, and the fixed rest's confusion.
+    """A split's labelled pixels: their upsampled logits and their classes.
 
     `sources`: (folder of logits, camera) pairs, pooled into one confusion matrix (a segmentation
     network serves both cameras with one set of offsets). `every`: keep every n-th pixel of each
@@ -78,8 +76,7 @@ class Split:
                 raise ValueError(f"{logits_dir}: no .safetensors logits")
             jobs += [(path, camera) for path in files]
         k = len(CLASSES)
-        self.fixed = np.zeros((k, k), np.int64)
-        active, truths = [], []
+        logits, truths = [], []
         for n, (path, camera) in enumerate(jobs):
             truth = read_labels(data / f"{path.stem}_{camera}_labels.png")
             low = read_logits(path, camera)
@@ -88,23 +85,18 @@ class Split:
                            upsample_matrix(low.shape[2], big_w)[::every], optimize=True).reshape(-1, k)
             t = truth[::every, ::every].reshape(-1)
             valid = t != IGNORE
-            up, t = up[valid], t[valid]
-            top2 = np.partition(up, k - 2, axis=1)[:, k - 2:]
-            movable = top2[:, 1] - top2[:, 0] < 2.0 * BOUND
-            pred = up[~movable].argmax(1)
-            self.fixed += np.bincount(t[~movable].astype(np.int64) * k + pred, minlength=k * k).reshape(k, k)
-            active.append(up[movable].astype(np.float32))
-            truths.append(t[movable].astype(np.int64))
+            logits.append(up[valid].astype(np.float32))
+            truths.append(t[valid].astype(np.int64))
             print(f"\r{n + 1}/{len(jobs)} logit maps", end="", file=sys.stderr, flush=True)
         print(file=sys.stderr)
-        self.logits = np.concatenate(active)
+        self.logits = np.concatenate(logits)
         self.truth = np.concatenate(truths)
         self.maps = len(jobs)
 
     def confusion(self, bias: np.ndarray) -> np.ndarray:
         k = len(CLASSES)
         pred = (self.logits + bias.astype(np.float32)).argmax(1)
-        return self.fixed + np.bincount(self.truth * k + pred, minlength=k * k).reshape(k, k)
+        return np.bincount(self.truth * k + pred, minlength=k * k).reshape(k, k)
 
     def miou(self, bias: np.ndarray) -> float:
         return float(np.nanmean(iou(self.confusion(bias))))
@@ -130,7 +122,7 @@ def line_search(split: Split, bias: np.ndarray, c: int, grid: np.ndarray) -> np.
     out = np.broadcast_to(hist.sum(axis=2)[None], (n, k, k)).copy()
     out -= became_c.transpose(2, 0, 1)
     out[:, :, c] += became_c.sum(axis=1).T
-    return out + split.fixed[None]
+    return out
 
 
 def fit(split: Split, sweeps: int = 4) -> tuple[np.ndarray, float]:
@@ -240,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
             split = Split(list(zip(args.logits, args.camera)), args.data, args.limit, args.every)
             bias, best = fit(split)
             cameras = " + ".join(f"CAM-{c}" for c in args.camera)
-            print(f"{cameras}, {split.maps} maps, {len(split.truth)} movable pixels (every {args.every}. pixel)")
+            print(f"{cameras}, {split.maps} maps, {len(split.truth)} pixels (every {args.every}. pixel)")
             print(table(split, bias))
             args.json.write_text(json.dumps({"cameras": args.camera, "classes": list(CLASSES), "bias": bias.tolist(),
                                              "miou_before": split.miou(np.zeros(len(CLASSES))), "miou_after": best,
