@@ -68,9 +68,8 @@ class LineSearch(unittest.TestCase):
 
     def test_the_pixels_left_out_are_a_subsample_of_each_map(self):
         full, half = split_of(2, 7, 0.0), split_of(2, 7, 0.0, every=2)
-        total = lambda s: len(s.truth)
-        self.assertEqual(total(full), 2 * (32 * 48 - 1))  # the ignored pixel is not counted
-        self.assertEqual(total(half), 2 * (16 * 24 - 1))
+        self.assertEqual(len(full.truth), 2 * (32 * 48 - 1))  # the ignored pixel is not counted
+        self.assertEqual(len(half.truth), 2 * (16 * 24 - 1))
 
 
 class Apply(unittest.TestCase):
